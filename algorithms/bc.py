@@ -4,15 +4,7 @@
 """
 
 # ============================================================ shared: imports =========
-import difflib
-import json
-import os
-import re
-import socket
-import subprocess
-import sys
-import time
-import uuid
+import difflib, json, os, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -36,7 +28,7 @@ gym.register_envs(gymnasium_robotics)
 @dataclass
 class Args:
     # --- Experiment ---
-    seed: int = 0  # seeds initialisation, batch sampling and evaluation resets
+    seed: int = 0  # seeds initialisation, batch sampling and evaluation (resets and action noise)
     dataset: str = "unifloral-local/hopper/medium-v0"  # Minari id or D4RL-style name; default is the embedded local stand-in
     num_updates: int = 1_000_000  # gradient updates in total (a multiple of eval_interval)
     eval_interval: int = 2500  # updates between evaluations (one compiled lax.scan each)
@@ -44,12 +36,12 @@ class Args:
     eval_workers: int = 20  # parallel evaluation environments
     eval_final_episodes: int = 1000  # episodes of the final policy saved in the result record
     results_dir: str = "results"  # directory for result records (one file per run)
+    group: str | None = None  # sweep group, saved in the record (the bandit compares one group's policies); also the wandb group
     normalize_obs: bool = True  # standardise observations with dataset mean and std
     # --- Logging ---
     wandb: bool = False  # log to Weights & Biases
     wandb_project: str = "unifloral"  # wandb project
     wandb_entity: str | None = None  # wandb entity (user or team)
-    wandb_group: str | None = None  # wandb group, e.g. a sweep name
     wandb_mode: Literal["online", "offline", "disabled"] = "online"  # offline and disabled need no network
     # --- Optimisation ---
     lr: float = 3e-4  # Adam learning rate
@@ -58,20 +50,59 @@ class Args:
     hidden_dims: tuple[int, ...] = (256, 256)  # actor hidden layer widths
 
 
+class Actor(nn.Module):
+    action_dim: int
+    hidden_dims: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for h in self.hidden_dims:
+            x = nn.relu(nn.Dense(h)(x))
+        return jnp.tanh(nn.Dense(self.action_dim)(x))
+
+
+class State(NamedTuple):
+    actor: TrainState
+
+
+def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
+    actor = Actor(action_dim, args.hidden_dims)
+    params = actor.init(rng, jnp.zeros((1, obs_dim)))
+    return State(TrainState.create(apply_fn=actor.apply, params=params, tx=optax.adam(args.lr, eps=1e-5)))
+
+
+def make_train_step(args, data):
+    def train_step(state: State, rng):
+        batch = sample_batch(data, args.batch_size, rng)
+
+        def actor_loss(params):
+            return ((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()
+
+        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+        return State(state.actor.apply_gradients(grads=grads)), {"actor_loss": loss}
+
+    return train_step
+
+
+def make_act(args, action_dim: int):
+    """Evaluation action in [-1, 1]: the deterministic actor (the key is unused)."""
+    actor = Actor(action_dim, args.hidden_dims)
+    return jax.jit(lambda params, obs, rng: actor.apply(params, obs))
+
+
 # ============================================================ shared: data ============
 LOCAL_NAMESPACE = "unifloral-local"  # datasets built by dataset_builder/ (never official ids)
 MUJOCO, ADROIT = ("hopper", "halfcheetah", "walker2d"), ("pen", "door", "hammer", "relocate")
-ANTMAZE = ("umaze", "umaze-diverse", "medium-play", "medium-diverse", "large-play", "large-diverse")
 D4RL_TO_MINARI = {  # D4RL-style names -> Minari ids (README: "Datasets")
     **{f"{e}-{lvl}": f"mujoco/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("medium", "expert")},
-    # D4RL's medium-expert is the medium and expert datasets concatenated.
-    **{f"{e}-medium-expert": (f"mujoco/{e}/medium-v0", f"mujoco/{e}/expert-v0") for e in MUJOCO},
-    # No Minari counterpart: built locally with D4RL's recipe (dataset_builder/).
-    **{f"{e}-{lvl}": f"{LOCAL_NAMESPACE}/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("random", "medium-replay")},
+    **{f"{e}-medium-expert": (f"mujoco/{e}/medium-v0", f"mujoco/{e}/expert-v0") for e in MUJOCO},  # D4RL's: concatenated
+    **{f"{e}-{lvl}": f"{LOCAL_NAMESPACE}/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("random", "medium-replay")},  # local only
     **{f"{e}-{lvl}": f"D4RL/{e}/{lvl}-v2" for e in ADROIT for lvl in ("human", "cloned", "expert")},
     **{f"kitchen-{lvl}": f"D4RL/kitchen/{lvl}-v2" for lvl in ("complete", "partial", "mixed")},
     **{f"maze2d-{lvl}": f"D4RL/pointmaze/{lvl}-v2" for lvl in ("umaze", "medium", "large")},
-    **{f"antmaze-{lvl}": f"D4RL/antmaze/{lvl}-v1" for lvl in ANTMAZE},
+    **{f"antmaze-{lvl}": f"D4RL/antmaze/{lvl}-v1"
+       for lvl in ("umaze", "umaze-diverse", "medium-play", "medium-diverse", "large-play", "large-diverse")},
 }
 
 
@@ -102,30 +133,9 @@ def flatten_obs(obs) -> np.ndarray:
 
 
 def dataset_error(name: str, reason: str, hint: str = "") -> SystemExit:
-    known = [*D4RL_TO_MINARI, *minari.list_local_datasets()]
-    close = difflib.get_close_matches(name, known, n=3, cutoff=0.6)
-    close_msg = f" Did you mean: {', '.join(close)}?" if close and name not in known else ""
+    close = difflib.get_close_matches(name, [*D4RL_TO_MINARI, *minari.list_local_datasets()], n=3, cutoff=0.6)
+    close_msg = f" Did you mean: {', '.join(close)}?" if close and name not in close else ""
     return SystemExit(f"error: dataset '{name}': {reason}.{close_msg} {hint}".strip())
-
-
-def build_local_dataset(dataset_id: str, name: str):
-    """Build a missing local dataset from the behaviour policies shipped in dataset_builder/weights."""
-    if not re.fullmatch(rf"{LOCAL_NAMESPACE}/\w+/[\w-]+-v\d+", dataset_id):
-        raise dataset_error(name, f"'{dataset_id}' is not of the form {LOCAL_NAMESPACE}/<env>/<level>-v<version>")
-    _, env, level = dataset_id.split("/")
-    level, version = level.rsplit("-v", 1)
-    repo = Path(__file__).resolve().parents[1]
-    weights = sorted((repo / "dataset_builder" / "weights").glob(f"{env}-v*"))
-    env_id = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}.get(env, "<env id>")
-    build_cmd = f"python -m dataset_builder.build --env_id {env_id} --levels {level}"
-    if not weights or level == "medium-replay":
-        raise dataset_error(name, f"'{dataset_id}' is not in the local Minari root and no saved behaviour policy can make it",
-                            f"Build it offline with: {build_cmd}")
-    print(f"[data] building {dataset_id} from {weights[-1]} (offline, no training)", flush=True)
-    cmd = [sys.executable, "-m", "dataset_builder.build", "--from_weights", str(weights[-1]),
-           "--levels", level, "--version", version]
-    if subprocess.run(cmd, cwd=repo).returncode != 0:
-        raise dataset_error(name, f"building '{dataset_id}' from saved weights failed (see above)")
 
 
 def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
@@ -137,11 +147,13 @@ def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
     if "/" not in dataset_id:  # neither an alias nor a namespaced Minari id
         raise dataset_error(name, "unknown dataset name (not a D4RL-style alias, not a Minari id)",
                             "Names: README 'Datasets'; ids: `minari list remote`.")
-    if dataset_id.startswith(LOCAL_NAMESPACE + "/"):
-        build_local_dataset(dataset_id, name)
+    if dataset_id.startswith(LOCAL_NAMESPACE + "/"):  # the builder makes it offline from saved weights, or says why not
+        out = subprocess.run([sys.executable, "-m", "dataset_builder.build", "--dataset_id", dataset_id],
+                             cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True)
+        if out.returncode:
+            raise dataset_error(name, (out.stderr.strip().splitlines() or ["the local builder failed"])[-1].removeprefix("error: "))
         return minari.load_dataset(dataset_id)
-    offline = f"Offline: copy it into $MINARI_DATASETS_PATH (now {minari.storage.get_dataset_path()}), " \
-              f"or build a local stand-in with dataset_builder (README: Datasets)."
+    offline = f"Offline: copy it into $MINARI_DATASETS_PATH ({minari.storage.get_dataset_path()}) or build a stand-in with dataset_builder."
     try:  # fail in seconds, not after minutes of retries, when there is no network
         socket.create_connection(("huggingface.co", 443), timeout=5).close()
     except OSError as e:
@@ -153,59 +165,46 @@ def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
     return minari.load_dataset(dataset_id)
 
 
-def recover_env_spec(ds: minari.MinariDataset):
-    try:
-        env = ds.recover_environment(eval_env=True)
-    except Exception as e:
-        spec = ds.spec.env_spec
-        env_id = spec.id if spec else "unknown"
-        package = str(spec.entry_point).split(".")[0].split(":")[0].replace("_", "-") if spec else "?"
-        raise SystemExit(f"error: dataset '{ds.id}': evaluation environment '{env_id}' cannot be built "
-                         f"({type(e).__name__}: {e}); it needs the package '{package}' (pip install {package}).")
-    spec, obs_dim = env.spec, gym.spaces.flatdim(env.observation_space)
-    env.close()
-    return spec, obs_dim
-
-
-def episodes_to_transitions(ds: minari.MinariDataset, low, high):
-    parts, lengths = [], []
+def episodes_to_transitions(ds: minari.MinariDataset, low, high) -> Transitions:
+    parts = []
     for ep in ds.iterate_episodes():
         obs, n = flatten_obs(ep.observations), len(ep.rewards)
-        action = np.asarray(ep.actions, np.float32).reshape(n, -1)
+        action = np.clip(2 * (np.asarray(ep.actions, np.float32).reshape(n, -1) - low) / (high - low) - 1, -1, 1)
         if len(obs) != n + 1 or len(action) != n or len(ep.terminations) != n:
             raise SystemExit(f"error: dataset '{ds.id}' episode {ep.id}: mismatched lengths (obs {len(obs)}, "
                              f"actions {len(action)}, rewards {n}, terminations {len(ep.terminations)})")
-        action = np.clip(2 * (action - low) / (high - low) - 1, -1, 1)
         parts.append((obs[:-1], action, ep.rewards, obs[1:], ep.terminations, np.concatenate([action[1:], action[-1:]])))
-        lengths.append(n)
     data = Transitions(*(np.concatenate(x).astype(np.float32) for x in zip(*parts)))
-    for field, x in zip(data._fields, data):
-        if not np.isfinite(x).all():
-            raise SystemExit(f"error: dataset '{ds.id}': {field} has {(~np.isfinite(x)).sum()} NaN/inf values")
-    return data, np.asarray(lengths)
+    if bad := [f"{field} has {(~np.isfinite(x)).sum()} NaN/inf values" for field, x in zip(data._fields, data) if not np.isfinite(x).all()]:
+        raise SystemExit(f"error: dataset '{ds.id}': " + "; ".join(bad))
+    return data, np.array([len(p[1]) for p in parts])
 
 
 def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
     ids = D4RL_TO_MINARI.get(name, name)
     ids = (ids,) if isinstance(ids, str) else ids
     datasets = [open_minari(i, name) for i in ids]
-    spec, obs_dim = recover_env_spec(datasets[0])
-    space = datasets[0].action_space
+    try:
+        env = datasets[0].recover_environment(eval_env=True)
+    except Exception as e:
+        spec = datasets[0].spec.env_spec
+        package = str(spec.entry_point).split(".")[0].split(":")[0].replace("_", "-") if spec else "?"
+        raise SystemExit(f"error: dataset '{datasets[0].id}': evaluation environment '{spec.id if spec else 'unknown'}' "
+                         f"cannot be built ({type(e).__name__}: {e}); it needs the package '{package}' (pip install {package}).")
+    space, obs_dim = datasets[0].action_space, gym.spaces.flatdim(env.observation_space)
+    env.close()
     parts = [episodes_to_transitions(ds, space.low, space.high) for ds in datasets]
     data = Transitions(*(np.concatenate(x) for x in zip(*[p[0] for p in parts])))
-    meta = datasets[0].storage.metadata
-    info = DatasetInfo("+".join(ids), spec, space.low, space.high, meta.get("ref_min_score"),
-                       meta.get("ref_max_score"), np.concatenate([p[1] for p in parts]))
     if obs_dim != data.obs.shape[1]:
-        raise SystemExit(f"error: dataset '{name}': observations have {data.obs.shape[1]} dims, env {spec.id} has {obs_dim}")
-    return data, info
+        raise SystemExit(f"error: dataset '{name}': observations have {data.obs.shape[1]} dims, env {env.spec.id} has {obs_dim}")
+    refs = [datasets[0].storage.metadata.get(f"ref_{k}_score") for k in ("min", "max")]
+    return data, DatasetInfo("+".join(ids), env.spec, space.low, space.high, *refs, np.concatenate([p[1] for p in parts]))
 
 
 def normalised_score(returns: np.ndarray, info: DatasetInfo) -> np.ndarray | None:
     """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores."""
-    if info.ref_min_score is None or info.ref_max_score is None:
-        return None
-    return 100 * (np.asarray(returns) - info.ref_min_score) / (info.ref_max_score - info.ref_min_score)
+    lo, hi = info.ref_min_score, info.ref_max_score
+    return None if lo is None or hi is None else 100 * (np.asarray(returns) - lo) / (hi - lo)
 
 
 def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
@@ -216,17 +215,17 @@ def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
 
 # ============================================================ shared: evaluation ======
 def evaluate(act, actor_params, obs_mean, obs_std, info: DatasetInfo, num_episodes: int, num_workers: int, seed: int):
-    """Exactly `num_episodes` complete episodes, each worker running a fixed quota (no short-episode bias)."""
-    n = min(num_workers, num_episodes)
+    """Exactly `num_episodes` complete episodes, each worker running a fixed quota (no short-episode bias).
+    The seed fixes the resets and the key stream of act(params, obs, key) (stochastic policies sample with it)."""
+    n, rng = min(num_workers, num_episodes), jax.random.PRNGKey(seed)
     quota = np.full(n, num_episodes // n) + (np.arange(n) < num_episodes % n)
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(info.env_spec)] * n,
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(info.env_spec)] * n, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     obs, _ = envs.reset(seed=[seed + i for i in range(n)])
     returns, running = [[] for _ in range(n)], np.zeros(n)
     while any(len(r) < q for r, q in zip(returns, quota)):
-        action = np.asarray(act(actor_params, (flatten_obs(obs) - obs_mean) / obs_std))
-        action = info.action_low + (action + 1) * (info.action_high - info.action_low) / 2
-        obs, reward, terminated, truncated, _ = envs.step(action)
+        rng, key = jax.random.split(rng)
+        action = np.asarray(act(actor_params, (flatten_obs(obs) - obs_mean) / obs_std, key))
+        obs, reward, terminated, truncated, _ = envs.step(info.action_low + (action + 1) * (info.action_high - info.action_low) / 2)
         running += reward
         for i in np.flatnonzero(terminated | truncated):
             if len(returns[i]) < quota[i]:
@@ -247,8 +246,7 @@ def check_args(args):
         problems.append(f"--num_updates ({args.num_updates}) must be a multiple of --eval_interval ({args.eval_interval})")
     try:
         Path(args.results_dir).mkdir(parents=True, exist_ok=True)
-        probe = Path(args.results_dir) / f".write-test-{uuid.uuid4().hex}"
-        probe.touch()
+        (probe := Path(args.results_dir) / f".write-test-{uuid.uuid4().hex}").touch()
         probe.unlink()
     except OSError as e:
         problems.append(f"--results_dir {args.results_dir} is not writable ({e.strerror})")
@@ -261,16 +259,14 @@ def write_record(args, info: DatasetInfo, returns, params, wall_time: float, his
     scores = normalised_score(returns, info)
     run_id = f"{ALGORITHM}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:8]}"
     meta = {"format": "unifloral-record-v1", "algorithm": ALGORITHM, "dataset": info.dataset_id,
-            "dataset_arg": args.dataset, "run_id": run_id, "args": asdict(args), "env_id": info.env_spec.id,
-            "normalised": scores is not None, "ref_min_score": info.ref_min_score,
-            "ref_max_score": info.ref_max_score, "num_episodes": len(returns),
-            "mean_return": float(np.mean(returns)),
+            "dataset_arg": args.dataset, "group": args.group, "run_id": run_id, "args": asdict(args),
+            "env_id": info.env_spec.id, "normalised": scores is not None, "ref_min_score": info.ref_min_score,
+            "ref_max_score": info.ref_max_score, "num_episodes": len(returns), "mean_return": float(np.mean(returns)),
             "mean_score": None if scores is None else float(np.mean(scores)), "wall_time_s": wall_time,
             "history": history}
     arrays = {"returns": np.asarray(returns), **({} if scores is None else {"scores": scores}),
               **{f"params/{k}": np.asarray(v) for k, v in flatten_dict(jax.device_get(params), sep="/").items()}}
-    out = Path(args.results_dir)
-    tmp, final = out / f".{run_id}.tmp", out / f"{run_id}.npz"
+    tmp, final = Path(args.results_dir) / f".{run_id}.tmp", Path(args.results_dir) / f"{run_id}.npz"
     with open(tmp, "wb") as f:
         np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
         f.flush()
@@ -285,56 +281,10 @@ def make_logger(args):
     if not args.wandb:
         return (lambda metrics, step: None), (lambda summary: None)
     import wandb
-
-    run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, group=args.wandb_group,
+    run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, group=args.group,
                      mode=args.wandb_mode, config={"algorithm": ALGORITHM, **asdict(args)})
-
-    def finish(summary):
-        run.summary.update(summary)
-        run.finish()
-
-    return (lambda metrics, step: run.log(metrics, step=step)), finish
+    return (lambda metrics, step: run.log(metrics, step=step)), (lambda summary: (run.summary.update(summary), run.finish()))
 # ============================================================ end shared: results =====
-
-
-class Actor(nn.Module):
-    action_dim: int
-    hidden_dims: tuple[int, ...]
-
-    @nn.compact
-    def __call__(self, obs):
-        x = obs
-        for h in self.hidden_dims:
-            x = nn.relu(nn.Dense(h)(x))
-        return jnp.tanh(nn.Dense(self.action_dim)(x))
-
-
-class State(NamedTuple):
-    actor: TrainState
-
-
-def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
-    actor = Actor(action_dim, args.hidden_dims)
-    params = actor.init(rng, jnp.zeros((1, obs_dim)))
-    return State(TrainState.create(apply_fn=actor.apply, params=params, tx=optax.adam(args.lr)))
-
-
-def make_train_step(args, data: Transitions):
-    def train_step(state: State, rng):
-        batch = sample_batch(data, args.batch_size, rng)
-
-        def actor_loss(params):
-            return ((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()
-
-        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
-        return State(state.actor.apply_gradients(grads=grads)), {"actor_loss": loss}
-
-    return train_step
-
-
-def make_act(args, action_dim: int):
-    """Deterministic evaluation action in [-1, 1]."""
-    return jax.jit(Actor(action_dim, args.hidden_dims).apply)
 
 
 # ============================================================ shared: training loop ===
@@ -358,30 +308,28 @@ def main(args):
     def train_chunk(state, data, rng):  # eval_interval updates in one compiled call; data is an argument, not a constant
         return jax.lax.scan(make_train_step(args, data), state, jax.random.split(rng, args.eval_interval))
 
-    start, train_time, history = time.time(), 0.0, []
-    num_chunks = args.num_updates // args.eval_interval
+    start, train_time, history, num_chunks = time.time(), 0.0, [], args.num_updates // args.eval_interval
     for chunk in range(1, num_chunks + 1):
         t0 = time.time()
         state, metrics = jax.block_until_ready(train_chunk(state, data, jax.random.fold_in(rng_train, chunk)))
         train_time += time.time() - t0
         returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_episodes, args.eval_workers, args.seed * 100_003 + chunk)
         scores, done = normalised_score(returns, info), chunk * args.eval_interval
-        eta = (time.time() - start) / chunk * (num_chunks - chunk)
         score_msg = f"score {scores.mean():6.1f}" if scores is not None else "score unnormalised"
-        print(f"[{ALGORITHM}] {done}/{args.num_updates} updates | {score_msg} | return {returns.mean():8.1f} | "
-              f"{done / train_time:7.0f} updates/s | ETA {eta / 60:5.1f} min", flush=True)
+        print(f"[{ALGORITHM}] {done}/{args.num_updates} updates | {score_msg} | return {returns.mean():8.1f} | {done / train_time:7.0f} "
+              f"updates/s | ETA {(time.time() - start) / chunk * (num_chunks - chunk) / 60:5.1f} min", flush=True)
         history.append({"updates": done, "eval/return": float(returns.mean()),
                         **({} if scores is None else {"eval/score": float(scores.mean())}),
-                        **{k: float(np.nanmean(v)) for k, v in metrics.items()}})  # nan: steps without that update
+                        **{k: float(np.nanmean(v)) for k, v in metrics.items()}})
         log(history[-1], done)
     returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_final_episodes, args.eval_workers, args.seed * 100_003)
-    params = {"actor": state.actor.params, "obs_mean": obs_mean, "obs_std": obs_std}
-    path = write_record(args, info, returns, params, time.time() - start, history)
+    path = write_record(args, info, returns, {"actor": state.actor.params, "obs_mean": obs_mean, "obs_std": obs_std},
+                        time.time() - start, history)
     scores = normalised_score(returns, info)
-    summary = f"mean score {scores.mean():.1f}" if scores is not None else "unnormalised"
-    print(f"[{ALGORITHM}] final: {len(returns)} episodes, mean return {returns.mean():.1f}, {summary}; record: {path}")
-    finish_log({"final/return": float(returns.mean()), "record": str(path),
-                **({} if scores is None else {"final/score": float(scores.mean())})})
+    final = {"final/return": float(returns.mean()), **({} if scores is None else {"final/score": float(scores.mean())})}
+    print(f"[{ALGORITHM}] final: {len(returns)} episodes, " + ", ".join(f"mean {k[6:]} {v:.1f}" for k, v in final.items())
+          + ("" if scores is not None else " (unnormalised)") + f"; record: {path}")
+    finish_log({**final, "record": str(path)})
     return path
 
 

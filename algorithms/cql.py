@@ -4,15 +4,7 @@
 """
 
 # ============================================================ shared: imports =========
-import difflib
-import json
-import os
-import re
-import socket
-import subprocess
-import sys
-import time
-import uuid
+import difflib, json, os, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -36,7 +28,7 @@ gym.register_envs(gymnasium_robotics)
 @dataclass
 class Args:
     # --- Experiment ---
-    seed: int = 0  # seeds initialisation, batch sampling and evaluation resets
+    seed: int = 0  # seeds initialisation, batch sampling and evaluation (resets and action noise)
     dataset: str = "unifloral-local/hopper/medium-v0"  # Minari id or D4RL-style name; default is the embedded local stand-in
     num_updates: int = 1_000_000  # gradient updates in total (a multiple of eval_interval)
     eval_interval: int = 2500  # updates between evaluations (one compiled lax.scan each)
@@ -44,16 +36,16 @@ class Args:
     eval_workers: int = 20  # parallel evaluation environments
     eval_final_episodes: int = 1000  # episodes of the final policy saved in the result record
     results_dir: str = "results"  # directory for result records (one file per run)
+    group: str | None = None  # sweep group, saved in the record (the bandit compares one group's policies); also the wandb group
     normalize_obs: bool = False  # standardise observations with dataset mean and std
     # --- Logging ---
     wandb: bool = False  # log to Weights & Biases
     wandb_project: str = "unifloral"  # wandb project
     wandb_entity: str | None = None  # wandb entity (user or team)
-    wandb_group: str | None = None  # wandb group, e.g. a sweep name
     wandb_mode: Literal["online", "offline", "disabled"] = "online"  # offline and disabled need no network
     # --- Optimisation ---
     lr: float = 3e-4  # Adam learning rate (critic and entropy coefficient)
-    actor_lr: float = 1e-4  # Adam learning rate of the actor
+    actor_lr: float = 3e-5  # Adam learning rate of the actor
     batch_size: int = 256  # transitions per update
     gamma: float = 0.99  # discount factor
     polyak_step: float = 0.005  # target network update rate (tau)
@@ -61,251 +53,18 @@ class Args:
     hidden_dims: tuple[int, ...] = (256, 256, 256)  # actor and critic hidden layer widths
     num_critics: int = 10  # N: critics in the ensemble
     init_entropy_coef: float = 1.0  # initial alpha (learned, target entropy -|A|)
+    deterministic_eval: bool = False  # evaluate tanh(mean) instead of a policy sample (the paper evaluates a sample)
     cql_min_q_weight: float = 10.0  # alpha' in eq. 4: weight of the conservative penalty
     cql_temperature: float = 1.0  # temperature of the logsumexp
     cql_num_samples: int = 10  # random and policy actions per state in the logsumexp
 
 
-# ============================================================ shared: data ============
-LOCAL_NAMESPACE = "unifloral-local"  # datasets built by dataset_builder/ (never official ids)
-MUJOCO, ADROIT = ("hopper", "halfcheetah", "walker2d"), ("pen", "door", "hammer", "relocate")
-ANTMAZE = ("umaze", "umaze-diverse", "medium-play", "medium-diverse", "large-play", "large-diverse")
-D4RL_TO_MINARI = {  # D4RL-style names -> Minari ids (README: "Datasets")
-    **{f"{e}-{lvl}": f"mujoco/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("medium", "expert")},
-    # D4RL's medium-expert is the medium and expert datasets concatenated.
-    **{f"{e}-medium-expert": (f"mujoco/{e}/medium-v0", f"mujoco/{e}/expert-v0") for e in MUJOCO},
-    # No Minari counterpart: built locally with D4RL's recipe (dataset_builder/).
-    **{f"{e}-{lvl}": f"{LOCAL_NAMESPACE}/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("random", "medium-replay")},
-    **{f"{e}-{lvl}": f"D4RL/{e}/{lvl}-v2" for e in ADROIT for lvl in ("human", "cloned", "expert")},
-    **{f"kitchen-{lvl}": f"D4RL/kitchen/{lvl}-v2" for lvl in ("complete", "partial", "mixed")},
-    **{f"maze2d-{lvl}": f"D4RL/pointmaze/{lvl}-v2" for lvl in ("umaze", "medium", "large")},
-    **{f"antmaze-{lvl}": f"D4RL/antmaze/{lvl}-v1" for lvl in ANTMAZE},
-}
-
-
-class Transitions(NamedTuple):
-    obs: np.ndarray
-    action: np.ndarray  # rescaled to [-1, 1] from the action space's bounds
-    reward: np.ndarray
-    next_obs: np.ndarray
-    done: np.ndarray  # true terminations only: a time-limit truncation still bootstraps
-    next_action: np.ndarray  # dataset action at next_obs (an episode's last step repeats its own)
-
-
-class DatasetInfo(NamedTuple):
-    dataset_id: str  # Minari id ("a+b" when several are concatenated)
-    env_spec: gym.envs.registration.EnvSpec  # evaluation environment, recovered from the dataset
-    action_low: np.ndarray
-    action_high: np.ndarray
-    ref_min_score: float | None  # None: scores are reported unnormalised
-    ref_max_score: float | None
-    episode_lengths: np.ndarray  # transitions are stored episode after episode
-
-
-def flatten_obs(obs) -> np.ndarray:
-    """Batch of observations -> (batch, dim). Dicts: keys in sorted order at every level."""
-    if isinstance(obs, dict):
-        return np.concatenate([flatten_obs(obs[k]) for k in sorted(obs)], axis=-1)
-    return np.asarray(obs, np.float32).reshape(len(obs), -1)
-
-
-def dataset_error(name: str, reason: str, hint: str = "") -> SystemExit:
-    known = [*D4RL_TO_MINARI, *minari.list_local_datasets()]
-    close = difflib.get_close_matches(name, known, n=3, cutoff=0.6)
-    close_msg = f" Did you mean: {', '.join(close)}?" if close and name not in known else ""
-    return SystemExit(f"error: dataset '{name}': {reason}.{close_msg} {hint}".strip())
-
-
-def build_local_dataset(dataset_id: str, name: str):
-    """Build a missing local dataset from the behaviour policies shipped in dataset_builder/weights."""
-    if not re.fullmatch(rf"{LOCAL_NAMESPACE}/\w+/[\w-]+-v\d+", dataset_id):
-        raise dataset_error(name, f"'{dataset_id}' is not of the form {LOCAL_NAMESPACE}/<env>/<level>-v<version>")
-    _, env, level = dataset_id.split("/")
-    level, version = level.rsplit("-v", 1)
-    repo = Path(__file__).resolve().parents[1]
-    weights = sorted((repo / "dataset_builder" / "weights").glob(f"{env}-v*"))
-    env_id = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}.get(env, "<env id>")
-    build_cmd = f"python -m dataset_builder.build --env_id {env_id} --levels {level}"
-    if not weights or level == "medium-replay":
-        raise dataset_error(name, f"'{dataset_id}' is not in the local Minari root and no saved behaviour policy can make it",
-                            f"Build it offline with: {build_cmd}")
-    print(f"[data] building {dataset_id} from {weights[-1]} (offline, no training)", flush=True)
-    cmd = [sys.executable, "-m", "dataset_builder.build", "--from_weights", str(weights[-1]),
-           "--levels", level, "--version", version]
-    if subprocess.run(cmd, cwd=repo).returncode != 0:
-        raise dataset_error(name, f"building '{dataset_id}' from saved weights failed (see above)")
-
-
-def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
-    """Local copy, else a local build (our namespace) or a download through minari."""
-    try:
-        return minari.load_dataset(dataset_id)
-    except FileNotFoundError:
-        pass
-    if "/" not in dataset_id:  # neither an alias nor a namespaced Minari id
-        raise dataset_error(name, "unknown dataset name (not a D4RL-style alias, not a Minari id)",
-                            "Names: README 'Datasets'; ids: `minari list remote`.")
-    if dataset_id.startswith(LOCAL_NAMESPACE + "/"):
-        build_local_dataset(dataset_id, name)
-        return minari.load_dataset(dataset_id)
-    offline = f"Offline: copy it into $MINARI_DATASETS_PATH (now {minari.storage.get_dataset_path()}), " \
-              f"or build a local stand-in with dataset_builder (README: Datasets)."
-    try:  # fail in seconds, not after minutes of retries, when there is no network
-        socket.create_connection(("huggingface.co", 443), timeout=5).close()
-    except OSError as e:
-        raise dataset_error(name, f"Minari id '{dataset_id}' is not local and cannot be downloaded (no network: {e})", offline)
-    try:
-        minari.download_dataset(dataset_id)
-    except Exception as e:  # minari raises ValueError/ImportError/connection errors
-        raise dataset_error(name, f"download of Minari id '{dataset_id}' failed ({type(e).__name__}: {e})", offline)
-    return minari.load_dataset(dataset_id)
-
-
-def recover_env_spec(ds: minari.MinariDataset):
-    try:
-        env = ds.recover_environment(eval_env=True)
-    except Exception as e:
-        spec = ds.spec.env_spec
-        env_id = spec.id if spec else "unknown"
-        package = str(spec.entry_point).split(".")[0].split(":")[0].replace("_", "-") if spec else "?"
-        raise SystemExit(f"error: dataset '{ds.id}': evaluation environment '{env_id}' cannot be built "
-                         f"({type(e).__name__}: {e}); it needs the package '{package}' (pip install {package}).")
-    spec, obs_dim = env.spec, gym.spaces.flatdim(env.observation_space)
-    env.close()
-    return spec, obs_dim
-
-
-def episodes_to_transitions(ds: minari.MinariDataset, low, high):
-    parts, lengths = [], []
-    for ep in ds.iterate_episodes():
-        obs, n = flatten_obs(ep.observations), len(ep.rewards)
-        action = np.asarray(ep.actions, np.float32).reshape(n, -1)
-        if len(obs) != n + 1 or len(action) != n or len(ep.terminations) != n:
-            raise SystemExit(f"error: dataset '{ds.id}' episode {ep.id}: mismatched lengths (obs {len(obs)}, "
-                             f"actions {len(action)}, rewards {n}, terminations {len(ep.terminations)})")
-        action = np.clip(2 * (action - low) / (high - low) - 1, -1, 1)
-        parts.append((obs[:-1], action, ep.rewards, obs[1:], ep.terminations, np.concatenate([action[1:], action[-1:]])))
-        lengths.append(n)
-    data = Transitions(*(np.concatenate(x).astype(np.float32) for x in zip(*parts)))
-    for field, x in zip(data._fields, data):
-        if not np.isfinite(x).all():
-            raise SystemExit(f"error: dataset '{ds.id}': {field} has {(~np.isfinite(x)).sum()} NaN/inf values")
-    return data, np.asarray(lengths)
-
-
-def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
-    ids = D4RL_TO_MINARI.get(name, name)
-    ids = (ids,) if isinstance(ids, str) else ids
-    datasets = [open_minari(i, name) for i in ids]
-    spec, obs_dim = recover_env_spec(datasets[0])
-    space = datasets[0].action_space
-    parts = [episodes_to_transitions(ds, space.low, space.high) for ds in datasets]
-    data = Transitions(*(np.concatenate(x) for x in zip(*[p[0] for p in parts])))
-    meta = datasets[0].storage.metadata
-    info = DatasetInfo("+".join(ids), spec, space.low, space.high, meta.get("ref_min_score"),
-                       meta.get("ref_max_score"), np.concatenate([p[1] for p in parts]))
-    if obs_dim != data.obs.shape[1]:
-        raise SystemExit(f"error: dataset '{name}': observations have {data.obs.shape[1]} dims, env {spec.id} has {obs_dim}")
-    return data, info
-
-
-def normalised_score(returns: np.ndarray, info: DatasetInfo) -> np.ndarray | None:
-    """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores."""
-    if info.ref_min_score is None or info.ref_max_score is None:
-        return None
-    return 100 * (np.asarray(returns) - info.ref_min_score) / (info.ref_max_score - info.ref_min_score)
-
-
-def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
-    idx = jax.random.randint(rng, (batch_size,), 0, data.obs.shape[0])
-    return jax.tree.map(lambda x: x[idx], data)
-# ============================================================ end shared: data ========
-
-
-# ============================================================ shared: evaluation ======
-def evaluate(act, actor_params, obs_mean, obs_std, info: DatasetInfo, num_episodes: int, num_workers: int, seed: int):
-    """Exactly `num_episodes` complete episodes, each worker running a fixed quota (no short-episode bias)."""
-    n = min(num_workers, num_episodes)
-    quota = np.full(n, num_episodes // n) + (np.arange(n) < num_episodes % n)
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(info.env_spec)] * n,
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    obs, _ = envs.reset(seed=[seed + i for i in range(n)])
-    returns, running = [[] for _ in range(n)], np.zeros(n)
-    while any(len(r) < q for r, q in zip(returns, quota)):
-        action = np.asarray(act(actor_params, (flatten_obs(obs) - obs_mean) / obs_std))
-        action = info.action_low + (action + 1) * (info.action_high - info.action_low) / 2
-        obs, reward, terminated, truncated, _ = envs.step(action)
-        running += reward
-        for i in np.flatnonzero(terminated | truncated):
-            if len(returns[i]) < quota[i]:
-                returns[i].append(running[i])
-            running[i] = 0.0
-    envs.close()
-    return np.concatenate([np.asarray(r, np.float64) for r in returns])
-# ============================================================ end shared: evaluation ==
-
-
-# ============================================================ shared: results =========
-def check_args(args):
-    """Fail in one line, before anything compiles."""
-    problems = [f"--{k} must be positive (got {getattr(args, k)})" for k in
-                ("num_updates", "eval_interval", "eval_episodes", "eval_workers", "eval_final_episodes", "batch_size")
-                if getattr(args, k) <= 0]
-    if not problems and args.num_updates % args.eval_interval:
-        problems.append(f"--num_updates ({args.num_updates}) must be a multiple of --eval_interval ({args.eval_interval})")
-    try:
-        Path(args.results_dir).mkdir(parents=True, exist_ok=True)
-        probe = Path(args.results_dir) / f".write-test-{uuid.uuid4().hex}"
-        probe.touch()
-        probe.unlink()
-    except OSError as e:
-        problems.append(f"--results_dir {args.results_dir} is not writable ({e.strerror})")
-    if problems:
-        raise SystemExit("error: " + "; ".join(problems))
-
-
-def write_record(args, info: DatasetInfo, returns, params, wall_time: float, history: list) -> Path:
-    """One self-describing .npz per run, written atomically, never replacing another run's file."""
-    scores = normalised_score(returns, info)
-    run_id = f"{ALGORITHM}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:8]}"
-    meta = {"format": "unifloral-record-v1", "algorithm": ALGORITHM, "dataset": info.dataset_id,
-            "dataset_arg": args.dataset, "run_id": run_id, "args": asdict(args), "env_id": info.env_spec.id,
-            "normalised": scores is not None, "ref_min_score": info.ref_min_score,
-            "ref_max_score": info.ref_max_score, "num_episodes": len(returns),
-            "mean_return": float(np.mean(returns)),
-            "mean_score": None if scores is None else float(np.mean(scores)), "wall_time_s": wall_time,
-            "history": history}
-    arrays = {"returns": np.asarray(returns), **({} if scores is None else {"scores": scores}),
-              **{f"params/{k}": np.asarray(v) for k, v in flatten_dict(jax.device_get(params), sep="/").items()}}
-    out = Path(args.results_dir)
-    tmp, final = out / f".{run_id}.tmp", out / f"{run_id}.npz"
-    with open(tmp, "wb") as f:
-        np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.link(tmp, final)  # fails rather than overwrite an existing record
-    os.unlink(tmp)
-    return final
-
-
-def make_logger(args):
-    """(log(metrics, step), finish(summary)); both do nothing unless --wandb True."""
-    if not args.wandb:
-        return (lambda metrics, step: None), (lambda summary: None)
-    import wandb
-
-    run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, group=args.wandb_group,
-                     mode=args.wandb_mode, config={"algorithm": ALGORITHM, **asdict(args)})
-
-    def finish(summary):
-        run.summary.update(summary)
-        run.finish()
-
-    return (lambda metrics, step: run.log(metrics, step=step)), finish
-# ============================================================ end shared: results =====
-
-
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def uniform(scale: float):
+    """U(-scale, scale): the output-layer initialisation of the released code and CORL."""
+    return lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -scale, scale)
 
 
 class Actor(nn.Module):
@@ -317,15 +76,16 @@ class Actor(nn.Module):
     def __call__(self, obs):
         x = obs
         for h in self.hidden_dims:
-            x = nn.relu(nn.Dense(h)(x))
-        log_std = jnp.clip(nn.Dense(self.action_dim)(x), LOG_STD_MIN, LOG_STD_MAX)
-        return nn.Dense(self.action_dim)(x), log_std
+            x = nn.relu(nn.Dense(h, bias_init=nn.initializers.constant(0.1))(x))
+        head = lambda: nn.Dense(self.action_dim, kernel_init=uniform(1e-3), bias_init=uniform(1e-3))
+        log_std = jnp.clip(head()(x), LOG_STD_MIN, LOG_STD_MAX)
+        return head()(x), log_std
 
 
-def sample_action(apply_fn, params, obs, rng):
-    """Reparameterised tanh-Gaussian sample and its log-probability (SAC, appendix C)."""
+def sample_action(apply_fn, params, obs, rng, num: int | None = None):
+    """Reparameterised tanh-Gaussian sample and its log-probability (SAC, appendix C); `num` draws per state if given."""
     mean, log_std = apply_fn(params, obs)
-    pre_tanh = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
+    pre_tanh = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape if num is None else (num, *mean.shape))
     log_prob = (-0.5 * ((pre_tanh - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
     log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(-1)  # tanh change of variables
     return jnp.tanh(pre_tanh), log_prob
@@ -346,8 +106,8 @@ class Critic(nn.Module):
     def __call__(self, obs, action):
         x = jnp.concatenate([obs, action], -1)
         for h in self.hidden_dims:
-            x = nn.relu(nn.Dense(h)(x))
-        return nn.Dense(1)(x).squeeze(-1)
+            x = nn.relu(nn.Dense(h, bias_init=nn.initializers.constant(0.1))(x))
+        return nn.Dense(1, kernel_init=uniform(3e-3), bias_init=uniform(3e-3))(x).squeeze(-1)
 
 
 class Ensemble(nn.Module):
@@ -375,30 +135,32 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     actor_params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))
     critic_params = critic.init(rng_critic, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim)))
     alpha = EntropyCoef(args.init_entropy_coef)
-    return State(TrainState.create(apply_fn=actor.apply, params=actor_params, tx=optax.adam(args.actor_lr)),
-                 TrainState.create(apply_fn=critic.apply, params=critic_params, tx=optax.adam(args.lr)),
-                 critic_params, TrainState.create(apply_fn=alpha.apply, params=alpha.init(rng), tx=optax.adam(args.lr)))
+    return State(TrainState.create(apply_fn=actor.apply, params=actor_params, tx=optax.adam(args.actor_lr, eps=1e-5)),
+                 TrainState.create(apply_fn=critic.apply, params=critic_params, tx=optax.adam(args.lr, eps=1e-5)),
+                 critic_params, TrainState.create(apply_fn=alpha.apply, params=alpha.init(rng), tx=optax.adam(args.lr, eps=1e-5)))
 
 
-def conservative_penalty(state: State, critic_params, batch: Transitions, rng, args):
-    """CQL(H) eq. 4 with importance sampling (appendix F): temperature * logsumexp(Q / temperature) per critic.
-
-    Uniform actions (density 0.5^|A|) and policy actions at s and s' (their log-probs), all scored by Q(s, .).
-    """
-    n, (batch_size, action_dim) = args.cql_num_samples, batch.action.shape
-    rng_rand, rng_pi, rng_next = jax.random.split(rng, 3)
-    obs = jnp.broadcast_to(batch.obs, (n, *batch.obs.shape))
+def cql_actions(state: State, batch, rng, num_samples: int):
+    """CQL(H)'s importance samples (appendix F), (3n, batch, |A|), and their log-densities, (3n, batch): n uniform
+    actions (density 0.5^|A|), then n policy actions at s and n at s'. The actor runs once, on [s; s'], with n draws."""
+    n, (batch_size, action_dim) = num_samples, batch.action.shape
+    rng_rand, rng_pi = jax.random.split(rng)
     random_action = jax.random.uniform(rng_rand, (n, batch_size, action_dim), minval=-1, maxval=1)
-    pi_action, pi_log_prob = sample_action(state.actor.apply_fn, state.actor.params, obs, rng_pi)
-    next_action, next_log_prob = sample_action(state.actor.apply_fn, state.actor.params,
-                                               jnp.broadcast_to(batch.next_obs, obs.shape), rng_next)
-    q = lambda a: state.critic.apply_fn(critic_params, obs, jax.lax.stop_gradient(a))  # (N, n, batch)
-    scores = jnp.concatenate([q(random_action) - action_dim * jnp.log(0.5), q(pi_action) - pi_log_prob,
-                              q(next_action) - next_log_prob], axis=1)
-    return args.cql_temperature * jax.nn.logsumexp(scores / args.cql_temperature, axis=1)  # (N, batch)
+    pi_action, pi_log_prob = sample_action(state.actor.apply_fn, state.actor.params,
+                                           jnp.concatenate([batch.obs, batch.next_obs]), rng_pi, n)  # (n, 2 * batch, ...)
+    actions = jnp.concatenate([random_action, pi_action[:, :batch_size], pi_action[:, batch_size:]])
+    log_density = jnp.concatenate([jnp.full((n, batch_size), action_dim * jnp.log(0.5)), pi_log_prob[:, :batch_size],
+                                   pi_log_prob[:, batch_size:]])
+    return jax.lax.stop_gradient(actions), jax.lax.stop_gradient(log_density)
 
 
-def make_train_step(args, data: Transitions):
+def conservative_penalty(q_samples, log_density, temperature: float):
+    """CQL(H) eq. 4: temperature * logsumexp((Q(s, a) - log density(a)) / temperature) over the samples, per critic:
+    (N, samples, batch) -> (N, batch). All samples are scored at Q(s, .), including the policy's actions at s'."""
+    return temperature * jax.nn.logsumexp((q_samples - log_density) / temperature, axis=1)
+
+
+def make_train_step(args, data):
     target_entropy = -data.action.shape[1]
 
     def update_critic(state: State, batch: Transitions, rng):
@@ -409,10 +171,14 @@ def make_train_step(args, data: Transitions):
         next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob
         target = batch.reward + args.gamma * (1 - batch.done) * next_q
 
+        samples, log_density = cql_actions(state, batch, rng_cql, args.cql_num_samples)
+        actions = jnp.concatenate([batch.action[None], samples])  # the data action and every sample: one ensemble call
+        obs = jnp.broadcast_to(batch.obs, (len(actions), *batch.obs.shape))
+
         def critic_loss(params):
-            q = state.critic.apply_fn(params, batch.obs, batch.action)
-            penalty = conservative_penalty(state, params, batch, rng_cql, args) - q  # gradients flow through both
-            return ((q - target) ** 2).mean(1).sum() + args.cql_min_q_weight * penalty.mean(1).sum()
+            q = state.critic.apply_fn(params, obs, actions)  # (N, 1 + 3n, batch)
+            penalty = conservative_penalty(q[:, 1:], log_density, args.cql_temperature) - q[:, 0]  # gradients through both
+            return ((q[:, 0] - target) ** 2).mean(1).sum() + args.cql_min_q_weight * penalty.mean(1).sum()
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)
         critic = state.critic.apply_gradients(grads=grads)
@@ -451,9 +217,207 @@ def make_train_step(args, data: Transitions):
 
 
 def make_act(args, action_dim: int):
-    """Deterministic evaluation action in [-1, 1]: the tanh of the mean."""
+    """Evaluation action in [-1, 1]: a policy sample drawn with the key, or tanh(mean) with --deterministic_eval True."""
     actor = Actor(action_dim, args.hidden_dims)
-    return jax.jit(lambda params, obs: jnp.tanh(actor.apply(params, obs)[0]))
+    if args.deterministic_eval:
+        return jax.jit(lambda params, obs, rng: jnp.tanh(actor.apply(params, obs)[0]))
+    return jax.jit(lambda params, obs, rng: sample_action(actor.apply, params, obs, rng)[0])
+
+
+# ============================================================ shared: data ============
+LOCAL_NAMESPACE = "unifloral-local"  # datasets built by dataset_builder/ (never official ids)
+MUJOCO, ADROIT = ("hopper", "halfcheetah", "walker2d"), ("pen", "door", "hammer", "relocate")
+D4RL_TO_MINARI = {  # D4RL-style names -> Minari ids (README: "Datasets")
+    **{f"{e}-{lvl}": f"mujoco/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("medium", "expert")},
+    **{f"{e}-medium-expert": (f"mujoco/{e}/medium-v0", f"mujoco/{e}/expert-v0") for e in MUJOCO},  # D4RL's: concatenated
+    **{f"{e}-{lvl}": f"{LOCAL_NAMESPACE}/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("random", "medium-replay")},  # local only
+    **{f"{e}-{lvl}": f"D4RL/{e}/{lvl}-v2" for e in ADROIT for lvl in ("human", "cloned", "expert")},
+    **{f"kitchen-{lvl}": f"D4RL/kitchen/{lvl}-v2" for lvl in ("complete", "partial", "mixed")},
+    **{f"maze2d-{lvl}": f"D4RL/pointmaze/{lvl}-v2" for lvl in ("umaze", "medium", "large")},
+    **{f"antmaze-{lvl}": f"D4RL/antmaze/{lvl}-v1"
+       for lvl in ("umaze", "umaze-diverse", "medium-play", "medium-diverse", "large-play", "large-diverse")},
+}
+
+
+class Transitions(NamedTuple):
+    obs: np.ndarray
+    action: np.ndarray  # rescaled to [-1, 1] from the action space's bounds
+    reward: np.ndarray
+    next_obs: np.ndarray
+    done: np.ndarray  # true terminations only: a time-limit truncation still bootstraps
+    next_action: np.ndarray  # dataset action at next_obs (an episode's last step repeats its own)
+
+
+class DatasetInfo(NamedTuple):
+    dataset_id: str  # Minari id ("a+b" when several are concatenated)
+    env_spec: gym.envs.registration.EnvSpec  # evaluation environment, recovered from the dataset
+    action_low: np.ndarray
+    action_high: np.ndarray
+    ref_min_score: float | None  # None: scores are reported unnormalised
+    ref_max_score: float | None
+    episode_lengths: np.ndarray  # transitions are stored episode after episode
+
+
+def flatten_obs(obs) -> np.ndarray:
+    """Batch of observations -> (batch, dim). Dicts: keys in sorted order at every level."""
+    if isinstance(obs, dict):
+        return np.concatenate([flatten_obs(obs[k]) for k in sorted(obs)], axis=-1)
+    return np.asarray(obs, np.float32).reshape(len(obs), -1)
+
+
+def dataset_error(name: str, reason: str, hint: str = "") -> SystemExit:
+    close = difflib.get_close_matches(name, [*D4RL_TO_MINARI, *minari.list_local_datasets()], n=3, cutoff=0.6)
+    close_msg = f" Did you mean: {', '.join(close)}?" if close and name not in close else ""
+    return SystemExit(f"error: dataset '{name}': {reason}.{close_msg} {hint}".strip())
+
+
+def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
+    """Local copy, else a local build (our namespace) or a download through minari."""
+    try:
+        return minari.load_dataset(dataset_id)
+    except FileNotFoundError:
+        pass
+    if "/" not in dataset_id:  # neither an alias nor a namespaced Minari id
+        raise dataset_error(name, "unknown dataset name (not a D4RL-style alias, not a Minari id)",
+                            "Names: README 'Datasets'; ids: `minari list remote`.")
+    if dataset_id.startswith(LOCAL_NAMESPACE + "/"):  # the builder makes it offline from saved weights, or says why not
+        out = subprocess.run([sys.executable, "-m", "dataset_builder.build", "--dataset_id", dataset_id],
+                             cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True)
+        if out.returncode:
+            raise dataset_error(name, (out.stderr.strip().splitlines() or ["the local builder failed"])[-1].removeprefix("error: "))
+        return minari.load_dataset(dataset_id)
+    offline = f"Offline: copy it into $MINARI_DATASETS_PATH ({minari.storage.get_dataset_path()}) or build a stand-in with dataset_builder."
+    try:  # fail in seconds, not after minutes of retries, when there is no network
+        socket.create_connection(("huggingface.co", 443), timeout=5).close()
+    except OSError as e:
+        raise dataset_error(name, f"Minari id '{dataset_id}' is not local and cannot be downloaded (no network: {e})", offline)
+    try:
+        minari.download_dataset(dataset_id)
+    except Exception as e:  # minari raises ValueError/ImportError/connection errors
+        raise dataset_error(name, f"download of Minari id '{dataset_id}' failed ({type(e).__name__}: {e})", offline)
+    return minari.load_dataset(dataset_id)
+
+
+def episodes_to_transitions(ds: minari.MinariDataset, low, high) -> Transitions:
+    parts = []
+    for ep in ds.iterate_episodes():
+        obs, n = flatten_obs(ep.observations), len(ep.rewards)
+        action = np.clip(2 * (np.asarray(ep.actions, np.float32).reshape(n, -1) - low) / (high - low) - 1, -1, 1)
+        if len(obs) != n + 1 or len(action) != n or len(ep.terminations) != n:
+            raise SystemExit(f"error: dataset '{ds.id}' episode {ep.id}: mismatched lengths (obs {len(obs)}, "
+                             f"actions {len(action)}, rewards {n}, terminations {len(ep.terminations)})")
+        parts.append((obs[:-1], action, ep.rewards, obs[1:], ep.terminations, np.concatenate([action[1:], action[-1:]])))
+    data = Transitions(*(np.concatenate(x).astype(np.float32) for x in zip(*parts)))
+    if bad := [f"{field} has {(~np.isfinite(x)).sum()} NaN/inf values" for field, x in zip(data._fields, data) if not np.isfinite(x).all()]:
+        raise SystemExit(f"error: dataset '{ds.id}': " + "; ".join(bad))
+    return data, np.array([len(p[1]) for p in parts])
+
+
+def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
+    ids = D4RL_TO_MINARI.get(name, name)
+    ids = (ids,) if isinstance(ids, str) else ids
+    datasets = [open_minari(i, name) for i in ids]
+    try:
+        env = datasets[0].recover_environment(eval_env=True)
+    except Exception as e:
+        spec = datasets[0].spec.env_spec
+        package = str(spec.entry_point).split(".")[0].split(":")[0].replace("_", "-") if spec else "?"
+        raise SystemExit(f"error: dataset '{datasets[0].id}': evaluation environment '{spec.id if spec else 'unknown'}' "
+                         f"cannot be built ({type(e).__name__}: {e}); it needs the package '{package}' (pip install {package}).")
+    space, obs_dim = datasets[0].action_space, gym.spaces.flatdim(env.observation_space)
+    env.close()
+    parts = [episodes_to_transitions(ds, space.low, space.high) for ds in datasets]
+    data = Transitions(*(np.concatenate(x) for x in zip(*[p[0] for p in parts])))
+    if obs_dim != data.obs.shape[1]:
+        raise SystemExit(f"error: dataset '{name}': observations have {data.obs.shape[1]} dims, env {env.spec.id} has {obs_dim}")
+    refs = [datasets[0].storage.metadata.get(f"ref_{k}_score") for k in ("min", "max")]
+    return data, DatasetInfo("+".join(ids), env.spec, space.low, space.high, *refs, np.concatenate([p[1] for p in parts]))
+
+
+def normalised_score(returns: np.ndarray, info: DatasetInfo) -> np.ndarray | None:
+    """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores."""
+    lo, hi = info.ref_min_score, info.ref_max_score
+    return None if lo is None or hi is None else 100 * (np.asarray(returns) - lo) / (hi - lo)
+
+
+def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
+    idx = jax.random.randint(rng, (batch_size,), 0, data.obs.shape[0])
+    return jax.tree.map(lambda x: x[idx], data)
+# ============================================================ end shared: data ========
+
+
+# ============================================================ shared: evaluation ======
+def evaluate(act, actor_params, obs_mean, obs_std, info: DatasetInfo, num_episodes: int, num_workers: int, seed: int):
+    """Exactly `num_episodes` complete episodes, each worker running a fixed quota (no short-episode bias).
+    The seed fixes the resets and the key stream of act(params, obs, key) (stochastic policies sample with it)."""
+    n, rng = min(num_workers, num_episodes), jax.random.PRNGKey(seed)
+    quota = np.full(n, num_episodes // n) + (np.arange(n) < num_episodes % n)
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(info.env_spec)] * n, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    obs, _ = envs.reset(seed=[seed + i for i in range(n)])
+    returns, running = [[] for _ in range(n)], np.zeros(n)
+    while any(len(r) < q for r, q in zip(returns, quota)):
+        rng, key = jax.random.split(rng)
+        action = np.asarray(act(actor_params, (flatten_obs(obs) - obs_mean) / obs_std, key))
+        obs, reward, terminated, truncated, _ = envs.step(info.action_low + (action + 1) * (info.action_high - info.action_low) / 2)
+        running += reward
+        for i in np.flatnonzero(terminated | truncated):
+            if len(returns[i]) < quota[i]:
+                returns[i].append(running[i])
+            running[i] = 0.0
+    envs.close()
+    return np.concatenate([np.asarray(r, np.float64) for r in returns])
+# ============================================================ end shared: evaluation ==
+
+
+# ============================================================ shared: results =========
+def check_args(args):
+    """Fail in one line, before anything compiles."""
+    problems = [f"--{k} must be positive (got {getattr(args, k)})" for k in
+                ("num_updates", "eval_interval", "eval_episodes", "eval_workers", "eval_final_episodes", "batch_size")
+                if getattr(args, k) <= 0]
+    if not problems and args.num_updates % args.eval_interval:
+        problems.append(f"--num_updates ({args.num_updates}) must be a multiple of --eval_interval ({args.eval_interval})")
+    try:
+        Path(args.results_dir).mkdir(parents=True, exist_ok=True)
+        (probe := Path(args.results_dir) / f".write-test-{uuid.uuid4().hex}").touch()
+        probe.unlink()
+    except OSError as e:
+        problems.append(f"--results_dir {args.results_dir} is not writable ({e.strerror})")
+    if problems:
+        raise SystemExit("error: " + "; ".join(problems))
+
+
+def write_record(args, info: DatasetInfo, returns, params, wall_time: float, history: list) -> Path:
+    """One self-describing .npz per run, written atomically, never replacing another run's file."""
+    scores = normalised_score(returns, info)
+    run_id = f"{ALGORITHM}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:8]}"
+    meta = {"format": "unifloral-record-v1", "algorithm": ALGORITHM, "dataset": info.dataset_id,
+            "dataset_arg": args.dataset, "group": args.group, "run_id": run_id, "args": asdict(args),
+            "env_id": info.env_spec.id, "normalised": scores is not None, "ref_min_score": info.ref_min_score,
+            "ref_max_score": info.ref_max_score, "num_episodes": len(returns), "mean_return": float(np.mean(returns)),
+            "mean_score": None if scores is None else float(np.mean(scores)), "wall_time_s": wall_time,
+            "history": history}
+    arrays = {"returns": np.asarray(returns), **({} if scores is None else {"scores": scores}),
+              **{f"params/{k}": np.asarray(v) for k, v in flatten_dict(jax.device_get(params), sep="/").items()}}
+    tmp, final = Path(args.results_dir) / f".{run_id}.tmp", Path(args.results_dir) / f"{run_id}.npz"
+    with open(tmp, "wb") as f:
+        np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.link(tmp, final)  # fails rather than overwrite an existing record
+    os.unlink(tmp)
+    return final
+
+
+def make_logger(args):
+    """(log(metrics, step), finish(summary)); both do nothing unless --wandb True."""
+    if not args.wandb:
+        return (lambda metrics, step: None), (lambda summary: None)
+    import wandb
+    run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, group=args.group,
+                     mode=args.wandb_mode, config={"algorithm": ALGORITHM, **asdict(args)})
+    return (lambda metrics, step: run.log(metrics, step=step)), (lambda summary: (run.summary.update(summary), run.finish()))
+# ============================================================ end shared: results =====
 
 
 # ============================================================ shared: training loop ===
@@ -477,30 +441,28 @@ def main(args):
     def train_chunk(state, data, rng):  # eval_interval updates in one compiled call; data is an argument, not a constant
         return jax.lax.scan(make_train_step(args, data), state, jax.random.split(rng, args.eval_interval))
 
-    start, train_time, history = time.time(), 0.0, []
-    num_chunks = args.num_updates // args.eval_interval
+    start, train_time, history, num_chunks = time.time(), 0.0, [], args.num_updates // args.eval_interval
     for chunk in range(1, num_chunks + 1):
         t0 = time.time()
         state, metrics = jax.block_until_ready(train_chunk(state, data, jax.random.fold_in(rng_train, chunk)))
         train_time += time.time() - t0
         returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_episodes, args.eval_workers, args.seed * 100_003 + chunk)
         scores, done = normalised_score(returns, info), chunk * args.eval_interval
-        eta = (time.time() - start) / chunk * (num_chunks - chunk)
         score_msg = f"score {scores.mean():6.1f}" if scores is not None else "score unnormalised"
-        print(f"[{ALGORITHM}] {done}/{args.num_updates} updates | {score_msg} | return {returns.mean():8.1f} | "
-              f"{done / train_time:7.0f} updates/s | ETA {eta / 60:5.1f} min", flush=True)
+        print(f"[{ALGORITHM}] {done}/{args.num_updates} updates | {score_msg} | return {returns.mean():8.1f} | {done / train_time:7.0f} "
+              f"updates/s | ETA {(time.time() - start) / chunk * (num_chunks - chunk) / 60:5.1f} min", flush=True)
         history.append({"updates": done, "eval/return": float(returns.mean()),
                         **({} if scores is None else {"eval/score": float(scores.mean())}),
-                        **{k: float(np.nanmean(v)) for k, v in metrics.items()}})  # nan: steps without that update
+                        **{k: float(np.nanmean(v)) for k, v in metrics.items()}})
         log(history[-1], done)
     returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_final_episodes, args.eval_workers, args.seed * 100_003)
-    params = {"actor": state.actor.params, "obs_mean": obs_mean, "obs_std": obs_std}
-    path = write_record(args, info, returns, params, time.time() - start, history)
+    path = write_record(args, info, returns, {"actor": state.actor.params, "obs_mean": obs_mean, "obs_std": obs_std},
+                        time.time() - start, history)
     scores = normalised_score(returns, info)
-    summary = f"mean score {scores.mean():.1f}" if scores is not None else "unnormalised"
-    print(f"[{ALGORITHM}] final: {len(returns)} episodes, mean return {returns.mean():.1f}, {summary}; record: {path}")
-    finish_log({"final/return": float(returns.mean()), "record": str(path),
-                **({} if scores is None else {"final/score": float(scores.mean())})})
+    final = {"final/return": float(returns.mean()), **({} if scores is None else {"final/score": float(scores.mean())})}
+    print(f"[{ALGORITHM}] final: {len(returns)} episodes, " + ", ".join(f"mean {k[6:]} {v:.1f}" for k, v in final.items())
+          + ("" if scores is not None else " (unnormalised)") + f"; record: {path}")
+    finish_log({**final, "record": str(path)})
     return path
 
 

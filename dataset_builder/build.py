@@ -14,7 +14,9 @@ policy and our expert, 100 episodes each), so they are not comparable with D4RL'
 """
 
 import copy
+import dataclasses
 import json
+import re
 import time
 import warnings
 from dataclasses import dataclass
@@ -30,6 +32,7 @@ from dataset_builder.sac import SAC, ReplayBuffer
 
 LOCAL_NAMESPACE = "unifloral-local"
 LEVELS = ("random", "medium", "expert", "medium-replay", "medium-expert")
+KNOWN_ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 
 
 @dataclass
@@ -47,6 +50,7 @@ class Args:
     weights_dir: str = "dataset_builder/weights"  # where trained behaviour policies are saved
     version: int = 0  # dataset version suffix (-v0)
     overwrite: bool = False  # replace existing local datasets of the same id
+    dataset_id: str | None = None  # build just this local id from the saved weights, offline (what method files ask for)
 
 
 def env_name(env_id: str) -> str:
@@ -220,7 +224,24 @@ def load_weights(folder: Path):
 
 
 # ----------------------------------------------------------------------------- main
+def from_dataset_id(args: Args) -> Args:
+    """`unifloral-local/<env>/<level>-v<N>` -> the offline rebuild from the weights shipped for <env>, or a one-line reason."""
+    match = re.fullmatch(rf"{LOCAL_NAMESPACE}/(\w+)/([\w-]+)-v(\d+)", args.dataset_id)
+    if not match:
+        raise SystemExit(f"error: '{args.dataset_id}' is not of the form {LOCAL_NAMESPACE}/<env>/<level>-v<version>")
+    env, level, version = match.groups()
+    weights = sorted(Path(args.weights_dir).glob(f"{env}-v*"))
+    env_id = json.loads((weights[-1] / "meta.json").read_text())["env_id"] if weights else KNOWN_ENV_IDS.get(env, "<env id>")
+    if not weights or level == "medium-replay":
+        raise SystemExit(f"error: '{args.dataset_id}' is not in the local Minari root and no saved behaviour policy can "
+                         f"make it; build it offline with: python -m dataset_builder.build --env_id {env_id} --levels {level}")
+    print(f"[build] {args.dataset_id} from {weights[-1]} (offline, no training)", flush=True)
+    return dataclasses.replace(args, env_id=env_id, levels=(level,), version=int(version), from_weights=str(weights[-1]))
+
+
 def build(args: Args):
+    if args.dataset_id:
+        args = from_dataset_id(args)
     unknown = set(args.levels) - set(LEVELS)
     if unknown:
         raise SystemExit(f"unknown level(s) {sorted(unknown)}; choose from {LEVELS}")

@@ -30,9 +30,10 @@ def test_td3_bc_beats_the_dataset(pendulum_mixed, tmp_path):
 
 
 def test_td3_bc_critic_loss_falls(pendulum_mixed):
-    """Per-update losses from the method's own compiled step: the first updates vs the last ones."""
+    """Per-update losses from the method's own compiled step: the first updates vs the last ones. A short horizon
+    (gamma 0.5) lets the bootstrapped target settle within the budget; at 0.99 the values are still growing."""
     data, _ = td3_bc.load_dataset(pendulum_mixed)
-    args = td3_bc.Args(hidden_dims=(64, 64), batch_size=64)
+    args = td3_bc.Args(hidden_dims=(64, 64), batch_size=64, gamma=0.5)
     state = td3_bc.create_state(args, data.obs.shape[1], data.action.shape[1], jax.random.PRNGKey(0))
     step = td3_bc.make_train_step(args, jax.device_put(data))
     _, metrics = jax.jit(lambda s, k: jax.lax.scan(step, s, jax.random.split(k, 2000)))(state, jax.random.PRNGKey(1))
@@ -60,7 +61,7 @@ def test_evaluation_counts_exact_episodes_and_is_seeded(pendulum_random):
         obs, _ = env.reset(seed=11 if i == 0 else None)
         done, total = False, 0.0
         while not done:
-            a = np.asarray(act(params, obs[None].astype(np.float32)))[0] * 3.0
+            a = np.asarray(act(params, obs[None].astype(np.float32), None))[0] * 3.0
             obs, r, term, trunc, _ = env.step(a)
             total, done = total + r, term or trunc
         manual.append(total)

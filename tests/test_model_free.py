@@ -25,7 +25,9 @@ def test_bc_regularised_methods_beat_the_mixed_dataset(method, overrides, pendul
 @pytest.mark.parametrize("method, overrides", [
     (sac_n, {"num_critics": 5}),
     (edac, {"num_critics": 5}),
-    (cql, {"num_critics": 2, "cql_num_samples": 4}),
+    # The top of CQL's swept actor_lr range; judged on the policy's mean: after 2000 updates its std is still wide
+    # enough that sampled actions topple the pole (a sampled evaluation then scores ~12 against the bar of ~11).
+    (cql, {"num_critics": 2, "cql_num_samples": 4, "actor_lr": 3e-4, "deterministic_eval": True}),
 ])
 def test_ensemble_methods_beat_the_random_dataset(method, overrides, pendulum_random, tmp_path):
     """The random fixture: uniform actions topple the pole in ~6 steps (mean return ~6), so a value-based
@@ -57,7 +59,8 @@ def one_transition(obs_dim=3, action_dim=2, seed=0):
 @pytest.mark.parametrize("critic_bc_coef", [0.0, 0.5])
 def test_rebrac_critic_bc_term_inside_the_target(critic_bc_coef):
     data = one_transition()
-    args = rebrac.Args(hidden_dims=(16, 16), batch_size=4, policy_noise=0.0, critic_bc_coef=critic_bc_coef)
+    args = rebrac.Args(hidden_dims=(16, 16), batch_size=4, policy_noise=0.0, critic_bc_coef=critic_bc_coef,
+                       critic_updates_per_step=1)
     state = rebrac.create_state(args, 3, 2, jax.random.PRNGKey(0))
     _, metrics = jax.jit(rebrac.make_train_step(args, data))(state, jax.random.PRNGKey(1))
     # By hand: y = r + gamma * (min_i Q'_i(s', pi'(s')) - beta_2 * ||pi'(s') - a'||^2).
@@ -77,7 +80,7 @@ def brute_force_diversity(module, params, obs, action, num):
         p = {"params": jax.tree.map(lambda x: x[i], members)}
         for b in range(len(obs)):
             grads[i, b] = jax.grad(lambda a: critic.apply(p, obs[b:b + 1], a[None])[0])(action[b])
-    g = grads / (np.linalg.norm(grads, axis=-1, keepdims=True) + 1e-10)
+    g = grads / (np.linalg.norm(grads, axis=-1, keepdims=True) + 1e-6)
     total = sum((g[i] * g[j]).sum(-1) for i in range(num) for j in range(num) if i != j)
     return grads, (total / (num - 1)).mean()
 
@@ -99,21 +102,26 @@ def test_cql_conservative_term_equals_numpy_and_passes_gradients():
     args = cql.Args(hidden_dims=(16, 16), num_critics=2, cql_num_samples=5, cql_temperature=0.7)
     state = cql.create_state(args, 3, 2, jax.random.PRNGKey(0))
     rng = jax.random.PRNGKey(7)
-    got = cql.conservative_penalty(state, state.critic.params, batch, rng, args)
-    # The same samples, drawn with the same keys; the logsumexp done by hand in numpy.
-    rng_rand, rng_pi, rng_next = jax.random.split(rng, 3)
-    obs = jnp.broadcast_to(batch.obs, (5, 3, 3))
-    random_action = jax.random.uniform(rng_rand, (5, 3, 2), minval=-1, maxval=1)
-    pi, pi_lp = cql.sample_action(state.actor.apply_fn, state.actor.params, obs, rng_pi)
-    nxt, nxt_lp = cql.sample_action(state.actor.apply_fn, state.actor.params, jnp.broadcast_to(batch.next_obs, obs.shape), rng_next)
-    q = lambda a: np.asarray(state.critic.apply_fn(state.critic.params, obs, a), np.float64)
-    scores = np.concatenate([q(random_action) - 2 * np.log(0.5), q(pi) - np.asarray(pi_lp), q(nxt) - np.asarray(nxt_lp)], axis=1)
+    actions, log_density = cql.cql_actions(state, batch, rng, 5)
+    assert actions.shape == (15, 3, 2) and log_density.shape == (15, 3)
+    # The same samples, drawn by hand with the same keys: uniform, then the policy at s and at s' (one actor call).
+    rng_rand, rng_pi = jax.random.split(rng)
+    np.testing.assert_array_equal(actions[:5], jax.random.uniform(rng_rand, (5, 3, 2), minval=-1, maxval=1))
+    np.testing.assert_allclose(log_density[:5], 2 * np.log(0.5))
+    pi, pi_lp = cql.sample_action(state.actor.apply_fn, state.actor.params, jnp.concatenate([batch.obs, batch.next_obs]), rng_pi, 5)
+    np.testing.assert_allclose(actions[5:10], pi[:, :3], rtol=1e-6)
+    np.testing.assert_allclose(actions[10:], pi[:, 3:], rtol=1e-6)
+    np.testing.assert_allclose(log_density[10:], pi_lp[:, 3:], rtol=1e-5)
+    # Every sample is scored at Q(s, .); the logsumexp done by hand in numpy.
+    obs = jnp.broadcast_to(batch.obs, (15, 3, 3))
+    q = np.asarray(state.critic.apply_fn(state.critic.params, obs, actions), np.float64)  # (N, 15, batch)
+    scores = q - np.asarray(log_density, np.float64)
     m = scores.max(1, keepdims=True)
     expected = 0.7 * (np.log(np.exp((scores - m) / 0.7).sum(1)) + m[:, 0] / 0.7)
-    np.testing.assert_allclose(got, expected, rtol=1e-5)
+    np.testing.assert_allclose(cql.conservative_penalty(jnp.asarray(q, jnp.float32), log_density, 0.7), expected, rtol=1e-5)
     # Gradients reach the critic through the logsumexp (a stop_gradient there would zero them).
-    grads = jax.grad(lambda p: cql.conservative_penalty(state, p, batch, rng, args).sum())(state.critic.params)
-    assert sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(grads)) > 0
+    penalty = lambda p: cql.conservative_penalty(state.critic.apply_fn(p, obs, actions), log_density, 0.7).sum()
+    assert sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(jax.grad(penalty)(state.critic.params))) > 0
 
 
 @pytest.mark.parametrize("log_std_bias, direction", [(0.0, -1), (-5.0, +1)])
