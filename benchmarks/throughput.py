@@ -87,4 +87,4 @@ def run(bench: Bench, method_argv: list[str]):
 if __name__ == "__main__":
     argv = sys.argv[1:]
     split = argv.index("--") if "--" in argv else len(argv)
-    run(tyro.cli(Bench, args=argv[:split]), argv[split + 1:])
+    run(tyro.cli(Bench, args=argv[:split], config=(tyro.conf.FlagConversionOff,), use_underscores=True), argv[split + 1:])

@@ -2,16 +2,19 @@
 
     python -m evaluation.bandit --results_dir results --out_dir results/bandit
 
-For every (algorithm, dataset) found in the records' content, repeat B times: subsample K
-trained policies without replacement, run UCB1 over them where one pull is one episode (a
-return drawn at random from that policy's saved final-evaluation episodes), and after each
-pull record the *true* mean (over all its saved episodes) of the arm with the best empirical
-mean among the arms pulled so far. The curve is the mean over repeats, with a bootstrap
-confidence interval. Units: normalised score where every record of the group has reference
-scores, raw return otherwise (the CSV's `units` column says which).
+For every (algorithm, dataset, sweep group) found in the records' content, repeat B times:
+subsample K trained policies without replacement, run UCB1 over them where one pull is one
+episode (a score drawn at random from that policy's saved final-evaluation episodes), and after
+each pull record the *true* mean (over all its saved episodes) of the arm with the best
+empirical mean among the arms pulled so far. The curve is the mean over repeats, with a
+bootstrap confidence interval. This is the released protocol (its evaluation script): UCB1
+with alpha 2 on the normalised scores themselves, never rescaled, so alpha means the same for
+every method; raw returns where a group has no reference scores (the CSV's `units` column
+says which). Unlike the released script, an arm that was never pulled is never reported.
 """
 
 import csv
+import json
 import sys
 from collections import defaultdict
 from dataclasses import dataclass
@@ -31,8 +34,8 @@ class BanditArgs:
     out_dir: str | None = None  # CSV and plots; default <results_dir>/bandit
     repeats: int = 1000  # B: bandit runs per (algorithm, dataset)
     policies: int = 8  # K: policies subsampled per run (all of them if fewer exist)
-    max_pulls: int = 100  # pulls per bandit run
-    ucb_alpha: float = 2.0  # exploration coefficient: bonus sqrt(alpha * ln t / n), on returns scaled to [0, 1]
+    max_pulls: int = 200  # pulls per bandit run
+    ucb_alpha: float = 2.0  # exploration coefficient: bonus sqrt(alpha * ln(t + 1) / n) after t pulls, on the scores
     confidence: float = 0.95  # bootstrap confidence interval level
     bootstrap: int = 1000  # bootstrap resamples
     seed: int = 0  # seeds subsampling, pulls and bootstrap
@@ -40,10 +43,13 @@ class BanditArgs:
 
 
 class Group:
-    """The policies of one (algorithm, dataset): padded episode matrix plus counts."""
+    """The policies of one (algorithm, dataset, sweep group): padded episode matrix plus counts."""
 
-    def __init__(self, algorithm, dataset, records):
-        self.algorithm, self.dataset = algorithm, dataset
+    def __init__(self, algorithm, dataset, group, records):
+        self.algorithm, self.dataset, self.group = algorithm, dataset, group
+        self.label = algorithm if group in (None, algorithm) else f"{algorithm} [{group}]"
+        args = [r.meta["args"] for r in records]
+        self.varying = sorted(k for k in set().union(*args) if len({json.dumps(a.get(k)) for a in args}) > 1)
         self.normalised = all(r.meta["normalised"] for r in records)
         self.units = "normalised score" if self.normalised else "return (unnormalised)"
         episodes = [r.scores if self.normalised else r.returns for r in records]
@@ -59,13 +65,11 @@ def ucb_curves(episodes, counts, true_means, policies, max_pulls, alpha, repeats
     """Curve (repeats, max_pulls): true mean of the empirically best pulled arm after each pull;
     also the policy pulled and the policy reported at each pull (same shape).
 
-    UCB1: each arm once (in random order), then argmax of mean + sqrt(alpha * ln t / n), with
-    rewards rescaled to [0, 1] by the group's range so alpha means the same on every dataset.
-    An arm never pulled is never reported (its empirical mean does not exist).
+    UCB1 as released: each arm once (in random order), then, after t pulls, the arm maximising
+    mean + sqrt(alpha * ln(t + 1) / n) on the unscaled rewards, ties broken at random. An arm never
+    pulled is never reported (its empirical mean does not exist; the released script read it as 0).
     """
     num, k = len(counts), min(policies, len(counts))
-    lo, hi = min(e[:c].min() for e, c in zip(episodes, counts)), max(e[:c].max() for e, c in zip(episodes, counts))
-    scale = (hi - lo) or 1.0
     arms = np.argsort(rng.random((repeats, num)), axis=1)[:, :k]  # K policies without replacement
     order = np.argsort(rng.random((repeats, k)), axis=1)  # initial round-robin order
     pulls, sums = np.zeros((repeats, k)), np.zeros((repeats, k))
@@ -75,11 +79,11 @@ def ucb_curves(episodes, counts, true_means, policies, max_pulls, alpha, repeats
         if t < k:
             arm = order[:, t]
         else:
-            mean = sums / pulls
-            arm = np.argmax(mean + np.sqrt(alpha * np.log(t) / pulls), axis=1)
+            ucb = sums / pulls + np.sqrt(alpha * np.log(t + 1) / pulls)
+            arm = np.argmax((ucb == ucb.max(1, keepdims=True)) * rng.random((repeats, k)), axis=1)
         policy = arms[rows, arm]
         episode = (rng.random(repeats) * counts[policy]).astype(int)
-        reward = (episodes[policy, episode] - lo) / scale
+        reward = episodes[policy, episode]
         pulls[rows, arm] += 1
         sums[rows, arm] += reward
         empirical = np.where(pulls > 0, sums / np.maximum(pulls, 1), -np.inf)
@@ -99,12 +103,13 @@ def bootstrap_ci(curves, confidence, resamples, rng):
 
 
 def load_groups(results_dir):
+    """Records grouped by (algorithm, dataset, sweep group), read from their content."""
     records = defaultdict(list)
     for rec in iter_records(results_dir):
-        records[(rec.meta["algorithm"], rec.meta["dataset"])].append(rec)
+        records[(rec.meta["algorithm"], rec.meta["dataset"], rec.meta.get("group"))].append(rec)
     if not records:
         raise SystemExit(f"error: no result records under {results_dir}")
-    return [Group(a, d, rs) for (a, d), rs in sorted(records.items())]
+    return [Group(a, d, g, rs) for (a, d, g), rs in sorted(records.items(), key=lambda kv: tuple(map(str, kv[0])))]
 
 
 def safe_name(text: str) -> str:
@@ -121,7 +126,7 @@ def plot_curves(rows_by_dataset, out_dir: Path):
         fig, ax = plt.subplots(figsize=(6, 4))
         for group, mean, low, high in entries:
             pulls = np.arange(1, len(mean) + 1)
-            ax.plot(pulls, mean, label=group.algorithm)
+            ax.plot(pulls, mean, label=group.label)
             ax.fill_between(pulls, low, high, alpha=0.25)
         ax.set_xscale("log")
         ax.set_xlabel("number of online evaluations (episodes pulled)")
@@ -152,10 +157,10 @@ def plot_ranked_policies(group: Group, out_dir: Path):
     ax.plot(x, [e.max() for e in eps], "^", label="max")
     ax.set_xlabel("policy (sorted by mean)")
     ax.set_ylabel(group.units)
-    ax.set_title(f"{group.algorithm} on {group.dataset}: {len(eps)} policies")
+    ax.set_title(f"{group.label} on {group.dataset}: {len(eps)} policies")
     ax.legend()
     fig.tight_layout()
-    path = out_dir / f"policies-{safe_name(group.algorithm)}-{safe_name(group.dataset)}.png"
+    path = out_dir / f"policies-{safe_name(group.label)}-{safe_name(group.dataset)}.png"
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
@@ -168,16 +173,20 @@ def run(args: BanditArgs):
     out_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
     rows, by_dataset, table = [], defaultdict(list), []
-    for g in load_groups(args.results_dir):
+    groups = load_groups(args.results_dir)
+    print(f"[bandit] {len(groups)} group(s) under {args.results_dir} (algorithm, dataset, sweep group):")
+    for g in groups:
+        print(f"  {g.label} on {g.dataset}: {len(g.counts)} policies; arguments that vary: {', '.join(g.varying) or 'none'}")
+    for g in groups:
         if len(g.counts) < args.policies:
-            print(f"warning: {g.algorithm} on {g.dataset}: only {len(g.counts)} policies (< K={args.policies}); "
+            print(f"warning: {g.label} on {g.dataset}: only {len(g.counts)} policies (< K={args.policies}); "
                   f"every bandit run uses all of them", file=sys.stderr)
         curves, _, _ = ucb_curves(g.episodes, g.counts, g.true_means, args.policies, args.max_pulls, args.ucb_alpha,
                             args.repeats, rng)
         mean = curves.mean(0)
         low, high = bootstrap_ci(curves, args.confidence, args.bootstrap, rng)
         by_dataset[g.dataset].append((g, mean, low, high))
-        rows += [(g.algorithm, g.dataset, t + 1, mean[t], low[t], high[t], g.units) for t in range(args.max_pulls)]
+        rows += [(g.algorithm, g.group, g.dataset, t + 1, mean[t], low[t], high[t], g.units) for t in range(args.max_pulls)]
         at = [p for p in TABLE_PULLS if p < args.max_pulls] + [args.max_pulls]
         table.append((g, len(g.counts), [(p, mean[p - 1], low[p - 1], high[p - 1]) for p in at]))
         if args.plots:
@@ -185,13 +194,13 @@ def run(args: BanditArgs):
     csv_path = out_dir / "tuning_curves.csv"
     with open(csv_path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["algorithm", "dataset", "pulls", "mean", "ci_low", "ci_high", "units"])
+        writer.writerow(["algorithm", "group", "dataset", "pulls", "mean", "ci_low", "ci_high", "units"])
         writer.writerows(rows)
     plots = plot_curves(by_dataset, out_dir) if args.plots else []
     print(f"UCB tuning budget: {args.repeats} repeats, K={args.policies}, alpha={args.ucb_alpha}, "
           f"{int(args.confidence * 100)}% bootstrap CI")
     for g, n, entries in table:
-        print(f"\n{g.algorithm} on {g.dataset} ({n} policies; {g.units})")
+        print(f"\n{g.label} on {g.dataset} ({n} policies; {g.units})")
         print("  " + "  ".join(f"{'N=' + str(p):>20}" for p, *_ in entries))
         print("  " + "  ".join(f"{m:7.1f} [{lo:5.1f},{hi:5.1f}]" for _, m, lo, hi in entries))
     print(f"\nCSV: {csv_path}" + "".join(f"\nplot: {p}" for p in plots))
@@ -199,4 +208,4 @@ def run(args: BanditArgs):
 
 
 if __name__ == "__main__":
-    run(tyro.cli(BanditArgs))
+    run(tyro.cli(BanditArgs, config=(tyro.conf.FlagConversionOff,), use_underscores=True))

@@ -6,9 +6,13 @@
 Each run gets values drawn uniformly, with replacement, from every `values` list, plus a
 fresh seed (drawn without replacement from the config's seed values); the draw is
 reproducible from --sweep_seed. Every record lands in --results_dir, logs in
-<results_dir>/logs/. Rerunning the same command skips the runs whose records already exist
-(a run is identified by its sampled arguments, read back from the records' content), so an
-interrupted sweep loses at most the runs in flight. The same YAML works with `wandb sweep`.
+<results_dir>/logs/, each marked with the sweep's group (--group, default the config file's
+stem), which the bandit compares as one method. Records of one group share every argument but
+the seed and the swept ones: a sweep whose fixed arguments differ from the group's existing
+records is refused (name another --group). Rerunning the same command skips the runs whose
+records already exist (a run is identified by its sampled arguments, read back from the
+records' content), so an interrupted sweep loses at most the runs in flight. The same YAML
+works with `wandb sweep`.
 """
 
 import concurrent.futures as cf
@@ -42,6 +46,7 @@ class SweepArgs:
     results_dir: str = "results"  # where every run writes its record
     sweep_seed: int = 0  # seeds the sampling of configurations and run seeds
     set: tuple[str, ...] = ()  # fixed overrides KEY=VALUE for every run, e.g. num_updates=5000
+    group: str | None = None  # sweep group written into every record (the bandit compares one group); default: the config's stem
 
 
 class ConfigError(SystemExit):
@@ -134,6 +139,20 @@ def canonical(args_obj) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(args_obj), default=list))
 
 
+def check_group(results_dir: Path, algorithm: str, group: str, planned: dict, swept: set):
+    """One group, one method: its records share every argument except the seed and the swept ones."""
+    ignore = {"seed", "results_dir", *swept}
+    mine = {k: v for k, v in planned.items() if k not in ignore}
+    for rec in iter_records(results_dir) if results_dir.exists() else ():
+        theirs = {k: v for k, v in rec.meta["args"].items() if k not in ignore}
+        if (rec.meta["algorithm"], rec.meta.get("group"), theirs.get("dataset")) == (algorithm, group, mine["dataset"]) \
+                and theirs != mine:
+            diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
+            shown = ", ".join(f"{k}={theirs.get(k)!r} there, {mine.get(k)!r} here" for k in diff[:3])
+            raise ConfigError(f"error: {results_dir} already holds {algorithm} records of group '{group}' on "
+                              f"{mine['dataset']} with other fixed arguments ({shown}); pass --group NAME for a new group")
+
+
 def execute(program: Path, assignments: dict, results_dir: Path, log: Path) -> int:
     argv = [x for k, v in assignments.items() for x in (f"--{k}", *cli_value(v).split(" "))]
     with open(log, "w") as f:
@@ -147,14 +166,17 @@ def sweep(args: SweepArgs) -> dict:
     program, Args, fixed, swept = load_config(args.config, args.dataset, args.set)
     if "results_dir" in fixed:
         raise ConfigError("error: set the results directory with the runner's --results_dir, not in the config")
+    fixed["group"] = args.group or fixed.get("group") or Path(args.config).stem
     keys = set(fixed) | set(swept)
     results_dir = Path(args.results_dir)
-    (results_dir / "logs").mkdir(parents=True, exist_ok=True)
     algorithm = program.stem
+    runs = sample_runs(fixed, swept, args.runs, args.sweep_seed)
+    check_group(results_dir, algorithm, fixed["group"], canonical(parse_method_args(Args, runs[0])), set(swept))
+    (results_dir / "logs").mkdir(parents=True, exist_ok=True)
     existing = {run_key(algorithm, r.meta["args"], keys) for r in iter_records(results_dir)
                 if r.meta["algorithm"] == algorithm and keys <= set(r.meta["args"])}
     todo, skipped = [], 0
-    for assignments in sample_runs(fixed, swept, args.runs, args.sweep_seed):
+    for assignments in runs:
         key = run_key(algorithm, canonical(parse_method_args(Args, assignments)), keys)
         if key in existing:
             skipped += 1
@@ -185,5 +207,5 @@ def sweep(args: SweepArgs) -> dict:
 
 
 if __name__ == "__main__":
-    summary = sweep(tyro.cli(SweepArgs))
+    summary = sweep(tyro.cli(SweepArgs, config=(tyro.conf.FlagConversionOff,), use_underscores=True))
     sys.exit(1 if summary["failed"] else 0)

@@ -137,3 +137,90 @@ def test_sac_entropy_coefficient_moves_toward_the_target(log_std_bias, direction
     _, metrics = jax.jit(sac_n.make_train_step(args, data))(state, jax.random.PRNGKey(1))
     assert np.sign(float(metrics["alpha"]) - args.init_entropy_coef) == direction
     assert (float(metrics["entropy"]) > -2) == (direction < 0)
+
+
+td3_bc = load_method("td3_bc")
+
+
+@pytest.mark.parametrize("method", [td3_bc, rebrac], ids=["td3_bc", "rebrac"])
+def test_one_update_is_two_critic_steps_then_one_actor_step(method):
+    """The paper's count: after N updates the critic optimiser has stepped 2N times and the actor's N times."""
+    data = one_transition()
+    args = method.Args(hidden_dims=(16, 16), batch_size=4)
+    state = method.create_state(args, 3, 2, jax.random.PRNGKey(0))
+    step = method.make_train_step(args, data)
+    state, metrics = jax.jit(lambda s, k: jax.lax.scan(step, s, jax.random.split(k, 7)))(state, jax.random.PRNGKey(1))
+    assert int(state.critic.step) == 2 * 7 and int(state.actor.step) == 7
+    assert np.isfinite(metrics["actor_loss"]).all()  # an actor step in every update, none skipped
+
+
+@pytest.mark.parametrize("method", [rebrac, sac_n, edac, cql], ids=["rebrac", "sac_n", "edac", "cql"])
+def test_released_initialisation(method):
+    """Hidden-layer biases 0.1; output layers uniform in +-3e-3 (critics) and +-1e-3 (actors)."""
+    args = method.Args(num_critics=3) if hasattr(method.Args, "num_critics") else method.Args()
+    state = method.create_state(args, 5, 2, jax.random.PRNGKey(0))
+    for params, bound, outputs in [(state.actor.params, 1e-3, 1 if method is rebrac else 2), (state.critic.params, 3e-3, 1)]:
+        dense = {k: v for k, v in jax.tree_util.tree_leaves_with_path(params) if "Dense" in jax.tree_util.keystr(k)}
+        layers = sorted({jax.tree_util.keystr(k).split("'Dense_")[1].split("'")[0] for k in dense}, key=int)
+        hidden, heads = layers[:-outputs], layers[-outputs:]
+        for k, v in dense.items():
+            name = jax.tree_util.keystr(k).split("'Dense_")[1].split("'")[0]
+            if name in hidden and "bias" in jax.tree_util.keystr(k):
+                np.testing.assert_array_equal(v, np.float32(0.1))
+            if name in heads:
+                assert np.abs(v).max() <= bound and np.abs(v).max() > bound / 10, (jax.tree_util.keystr(k), np.abs(v).max())
+
+
+def test_rebrac_critic_is_dense_relu_layernorm():
+    args = rebrac.Args(hidden_dims=(32, 32))
+    critic = rebrac.Critic(args.hidden_dims)
+    r = np.random.default_rng(0)
+    obs, action = jnp.asarray(r.normal(size=(6, 5)), jnp.float32), jnp.asarray(r.uniform(-1, 1, (6, 2)), jnp.float32)
+    params = critic.init(jax.random.PRNGKey(0), obs, action)
+    _, inter = critic.apply(params, obs, action, capture_intermediates=True)
+    pre = np.asarray(inter["intermediates"]["Dense_0"]["__call__"][0], np.float64)
+    post = np.asarray(inter["intermediates"]["LayerNorm_0"]["__call__"][0], np.float64)
+    relu = np.maximum(pre, 0)  # LayerNorm of the ReLU's output (not ReLU of the LayerNorm's output)
+    expected = (relu - relu.mean(-1, keepdims=True)) / np.sqrt(relu.var(-1, keepdims=True) + 1e-6)
+    np.testing.assert_allclose(post, expected, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("method", [sac_n, edac, cql], ids=["sac_n", "edac", "cql"])
+def test_sac_family_evaluates_a_sample_unless_deterministic(method):
+    args = method.Args(hidden_dims=(16,), num_critics=2)
+    state = method.create_state(args, 3, 2, jax.random.PRNGKey(0))
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(4, 3)), jnp.float32)
+    act = method.make_act(args, 2)
+    a, b = act(state.actor.params, obs, jax.random.PRNGKey(1)), act(state.actor.params, obs, jax.random.PRNGKey(2))
+    assert not np.allclose(a, b) and np.abs(a).max() <= 1
+    np.testing.assert_array_equal(a, act(state.actor.params, obs, jax.random.PRNGKey(1)))  # the key decides
+    mean_act = method.make_act(method.Args(hidden_dims=(16,), num_critics=2, deterministic_eval=True), 2)
+    mean = jnp.tanh(state.actor.apply_fn(state.actor.params, obs)[0])
+    np.testing.assert_allclose(mean_act(state.actor.params, obs, jax.random.PRNGKey(1)), mean, rtol=1e-6)
+    np.testing.assert_allclose(mean_act(state.actor.params, obs, jax.random.PRNGKey(2)), mean, rtol=1e-6)
+
+
+def test_iql_cosine_schedule_reaches_zero_for_actor_critics_and_value():
+    """lr decays to 0 at num_updates for every network: a further update changes none of them."""
+    data = one_transition()
+    args = iql.Args(hidden_dims=(16, 16), batch_size=4, num_updates=6)
+    state = iql.create_state(args, 3, 2, jax.random.PRNGKey(0))
+    step = jax.jit(iql.make_train_step(args, data))
+    for k in range(6):
+        before = state
+        state, _ = step(state, jax.random.PRNGKey(k))
+        for name in ("actor", "critic", "value"):  # every network still learns before the end
+            assert not all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(getattr(before, name).params),
+                                                                 jax.tree.leaves(getattr(state, name).params))), (k, name)
+    after, _ = step(state, jax.random.PRNGKey(9))
+    for name in ("actor", "critic", "value"):
+        for x, y in zip(jax.tree.leaves(getattr(state, name).params), jax.tree.leaves(getattr(after, name).params)):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_defaults_follow_the_released_code():
+    assert (td3_bc.Args().critic_updates_per_step, rebrac.Args().critic_updates_per_step) == (2, 2)
+    assert (rebrac.Args().critic_bc_coef, rebrac.Args().actor_bc_coef) == (0.01, 1e-3)
+    assert cql.Args().actor_lr == 3e-5 and cql.Args().num_updates == 1_000_000
+    assert sac_n.Args().num_updates == edac.Args().num_updates == 3_000_000
+    assert not any(m.Args().deterministic_eval for m in (sac_n, edac, cql))

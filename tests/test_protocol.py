@@ -46,6 +46,51 @@ def test_a_distractor_is_preferred_early_then_the_curve_recovers():
     assert curve[:, 2].mean() < curve[:, -1].mean() and curve[:, -1].mean() > 0.97
 
 
+def exact_released_curve(det, noisy, alpha=2.0, max_pulls=200):
+    """Exact mean and std (over bandit runs) of the released protocol's curve for K=2 arms: one arm always returns
+    `det`, the other returns noisy[0] or noisy[1] with probability 1/2 (its saved episodes). Dynamic programming over
+    (pulls of the noisy arm, how many of them were high), with the released rule: both arms once in random order, then
+    argmax of mean + sqrt(alpha * ln(t + 1) / n) after t pulls; report the true mean of the best empirical mean."""
+    lo, hi, true_noisy = noisy[0], noisy[1], (noisy[0] + noisy[1]) / 2
+    n_c, h_c = np.meshgrid(np.arange(max_pulls + 1), np.arange(max_pulls + 1), indexing="ij")
+    prob = np.zeros((max_pulls + 1, max_pulls + 1))
+    prob[0, 0], prob[1, 0], prob[1, 1] = 0.5, 0.25, 0.25  # first pull: the deterministic arm or the noisy one
+    mean, second = np.zeros(max_pulls), np.zeros(max_pulls)
+    for t in range(1, max_pulls + 1):  # t pulls done
+        n_det = t - n_c
+        emp = np.where(n_c > 0, (h_c * hi + (n_c - h_c) * lo) / np.maximum(n_c, 1), -np.inf)
+        reported = np.where((n_det > 0) & (emp < det), det, true_noisy)
+        mean[t - 1], second[t - 1] = (prob * reported).sum(), (prob * reported ** 2).sum()
+        if t == max_pulls:
+            break
+        if t == 1:  # the second pull takes the arm not yet pulled
+            pull_noisy = n_c == 0
+        else:
+            bonus = lambda n: np.sqrt(alpha * np.log(t + 1) / np.maximum(n, 1))
+            pull_noisy = emp + bonus(n_c) > det + bonus(n_det)
+        stay = np.where(pull_noisy, 0.0, prob)
+        moved = np.where(pull_noisy, prob, 0.0) / 2
+        prob = stay.copy()
+        prob[1:, :] += moved[:-1, :]  # a low episode
+        prob[1:, 1:] += moved[:-1, :-1]  # a high one
+    return mean, np.sqrt(np.maximum(second - mean ** 2, 0))
+
+
+def test_curve_matches_the_released_protocol_within_its_interval():
+    """Three policies, K=2 subsampled (each pair equally likely): A always 61.3, B always 40.7, C 20.1 or 90.2 (mean
+    55.15; no empirical mean of C can tie A or B within 200 pulls). The released script's curve, computed exactly by
+    dynamic programming per pair, has a 95% interval of about +-1.96 sigma / sqrt(1000) at its 1000 repeats; our
+    curve (20,000 repeats) must lie inside it at every pull count from 1 to 200. Rescaling the rewards to [0, 1] by the
+    group's range (the previous protocol here) moves it outside."""
+    pairs = [exact_released_curve(61.3, (20.1, 90.2)), exact_released_curve(40.7, (20.1, 90.2))]
+    pairs.append((np.r_[51.0, np.full(199, 61.3)], np.r_[10.3, np.zeros(199)]))  # A and B: exact by hand
+    mean = np.mean([m for m, _ in pairs], axis=0)
+    sigma = np.sqrt(np.mean([s ** 2 + m ** 2 for m, s in pairs], axis=0) - mean ** 2)
+    curve, _, _ = curves_for([[61.3, 61.3], [40.7, 40.7], [20.1, 90.2]], policies=2, max_pulls=200, repeats=20_000)
+    gap = np.abs(curve.mean(0) - mean)
+    assert (gap <= 1.96 * sigma / np.sqrt(1000) + 1e-9).all(), (np.flatnonzero(gap > 1.96 * sigma / np.sqrt(1000)), gap.max())
+
+
 def test_bootstrap_ci_contains_the_mean_and_shrinks_with_repeats():
     rng = np.random.default_rng(0)
     widths = []
@@ -149,3 +194,44 @@ def test_booleans_reach_the_cli_as_wandb_passes_them():
         parsed = tyro.cli(Args, args=[f"--normalize_obs={text}"], config=(tyro.conf.FlagConversionOff,), use_underscores=True)
         assert parsed.normalize_obs is value
     assert parse_method_args(Args, {"normalize_obs": False}).normalize_obs is False
+
+
+def test_sweep_groups_records_and_never_mixes_fixed_arguments(sweep_config, tmp_path, capsys):
+    path, cfg = sweep_config
+    results = tmp_path / "results"
+    sweep(SweepArgs(config=str(path), runs=2, workers=2, results_dir=str(results)))
+    assert {r.meta["group"] for r in iter_records(results)} == {"bc"}  # default group: the config file's stem
+    with pytest.raises(ConfigError, match=r"other fixed arguments \(eval_final_episodes=3 there, 4 here\).*--group"):
+        sweep(SweepArgs(config=str(path), runs=2, results_dir=str(results), set=("eval_final_episodes=4",)))
+    sweep(SweepArgs(config=str(path), runs=2, workers=2, results_dir=str(results), set=("eval_final_episodes=4",),
+                    group="bc-long"))
+    groups = bandit.load_groups(results)
+    assert sorted((g.label, len(g.counts)) for g in groups) == [("bc", 2), ("bc [bc-long]", 2)]
+    assert all("seed" in g.varying and "eval_final_episodes" not in g.varying for g in groups)
+    csv_path = bandit.run(bandit.BanditArgs(results_dir=str(results), repeats=20, bootstrap=20, max_pulls=5, plots=False))
+    out = capsys.readouterr().out
+    assert "2 group(s)" in out and "bc [bc-long] on" in out and "arguments that vary:" in out
+    assert {line.split(",")[1] for line in csv_path.read_text().splitlines()[1:]} == {"bc", "bc-long"}
+
+
+@pytest.mark.parametrize("command, flags", [
+    (["-m", "evaluation.bandit"], ["--results_dir", "--max_pulls", "--plots {True,False}"]),
+    (["-m", "evaluation.sweep"], ["--results_dir", "--sweep_seed", "--group"]),
+    (["benchmarks/throughput.py"], ["--chunk_updates", "--eval_workers"]),
+], ids=["bandit", "sweep", "throughput"])
+def test_scripts_take_flags_as_the_method_files_do(command, flags):
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, *command, "--help"], capture_output=True, text=True, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    for flag in flags:
+        assert flag in out.stdout, flag
+    assert "--results-dir" not in out.stdout and "--no-plots" not in out.stdout
+
+
+def test_bandit_cli_takes_boolean_values(tmp_path):
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "evaluation.bandit", "--results_dir", str(tmp_path), "--plots", "False"],
+                         capture_output=True, text=True, cwd=REPO)
+    assert out.returncode != 0 and "no result records" in out.stderr, out.stderr

@@ -18,7 +18,7 @@ parameters:
   normalize_q: {value: true}
   policy_noise: {value: 0.2}
   noise_clip: {value: 0.5}
-  critic_updates_per_actor: {value: 2}
+  critic_updates_per_step: {value: 2}
   actor_bc_coef:
     values: [0.0005, 0.001, 0.002, 0.003, 0.03, 0.1, 0.3, 1.0]
   critic_bc_coef:

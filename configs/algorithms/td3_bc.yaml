@@ -17,7 +17,7 @@ parameters:
   normalize_obs: {value: true}
   policy_noise: {value: 0.2}
   noise_clip: {value: 0.5}
-  critic_updates_per_actor: {value: 2}
+  critic_updates_per_step: {value: 2}
   td3_alpha:
     values: [1.0, 2.0, 2.5, 3.0, 4.0]
   seed:
