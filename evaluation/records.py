@@ -1,7 +1,8 @@
 """Read result records: one `.npz` per training run, written by every method file.
 
 A record holds
-  meta     JSON: format, algorithm, dataset (Minari id), dataset_arg, run_id, args (all flags),
+  meta     JSON: format, algorithm, dataset (Minari id), dataset_arg, group (sweep group or None),
+           run_id, args (all flags),
            env_id, normalised, ref_min_score, ref_max_score, num_episodes, mean_return,
            mean_score, wall_time_s, history (one entry per evaluation during training)
   returns  per-episode undiscounted returns of the final policy (float64)
