@@ -4,7 +4,7 @@
 """
 
 # ============================================================ shared: imports =========
-import difflib, json, os, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
+import contextlib, difflib, json, os, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -210,10 +210,8 @@ def dataset_error(name: str, reason: str, hint: str = "") -> SystemExit:
 
 def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
     """Local copy, else a local build (our namespace) or a download through minari."""
-    try:
+    with contextlib.suppress(FileNotFoundError):
         return minari.load_dataset(dataset_id)
-    except FileNotFoundError:
-        pass
     if "/" not in dataset_id:  # neither an alias nor a namespaced Minari id
         raise dataset_error(name, "unknown dataset name (not a D4RL-style alias, not a Minari id)",
                             "Names: README 'Datasets'; ids: `minari list remote`.")
@@ -291,10 +289,11 @@ def evaluate(act, actor_params, obs_mean, obs_std, info: DatasetInfo, num_episod
     quota = np.full(n, num_episodes // n) + (np.arange(n) < num_episodes % n)
     envs = gym.vector.SyncVectorEnv([lambda: gym.make(info.env_spec)] * n, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     obs, _ = envs.reset(seed=[seed + i for i in range(n)])
-    returns, running = [[] for _ in range(n)], np.zeros(n)
+    returns, running, t = [[] for _ in range(n)], np.zeros(n), 0
     while any(len(r) < q for r, q in zip(returns, quota)):
-        rng, key = jax.random.split(rng)
-        action = np.asarray(act(actor_params, (flatten_obs(obs) - obs_mean) / obs_std, key))
+        keys = np.asarray(jax.random.split(jax.random.fold_in(rng, t), 1024)) if t % 1024 == 0 else keys  # ~0.1 ms a split
+        action = np.asarray(act(actor_params, (flatten_obs(obs) - obs_mean) / obs_std, keys[t % 1024]))
+        t += 1
         obs, reward, terminated, truncated, _ = envs.step(info.action_low + (action + 1) * (info.action_high - info.action_low) / 2)
         running += reward
         for i in np.flatnonzero(terminated | truncated):

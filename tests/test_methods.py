@@ -136,6 +136,16 @@ def test_shared_blocks_are_identical_in_every_method_file():
             assert blocks[name] == reference[name], f"shared block '{name}' differs in {f.name}"
 
 
+def test_the_method_comes_first_and_the_shared_blocks_stay_short():
+    """Docstring, imports, Args, the method (networks ... make_act), then the shared plumbing: under 260 lines."""
+    for f in method_files():
+        text = f.read_text()
+        order = [text.index(s) for s in ("# ===", "class Args", "def create_state", "def make_train_step",
+                                         "def make_act", "# ============================================================ shared: data")]
+        assert order == sorted(order), f.name
+        assert sum(block.count("\n") + 1 for block in extract_blocks(text).values()) < 260, f.name
+
+
 @pytest.mark.parametrize("method", [f.stem for f in method_files()])
 def test_every_method_file_loads_data_through_its_own_block(method, pendulum_expert):
     module = load_method(method)
