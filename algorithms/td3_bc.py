@@ -175,6 +175,7 @@ class Transitions(NamedTuple):
     next_obs: np.ndarray
     done: np.ndarray  # true terminations only: a time-limit truncation still bootstraps
     next_action: np.ndarray  # dataset action at next_obs (an episode's last step repeats its own)
+    timestep: np.ndarray  # step index within its episode (0 at each reset)
 
 
 class DatasetInfo(NamedTuple):
@@ -184,7 +185,7 @@ class DatasetInfo(NamedTuple):
     action_high: np.ndarray
     ref_min_score: float | None  # None: scores are reported unnormalised
     ref_max_score: float | None
-    episode_lengths: np.ndarray  # transitions are stored episode after episode
+    episode_returns: np.ndarray  # one per episode; transitions are stored episode after episode
 
 
 def flatten_obs(obs) -> np.ndarray:
@@ -233,11 +234,11 @@ def episodes_to_transitions(ds: minari.MinariDataset, low, high) -> Transitions:
         if len(obs) != n + 1 or len(action) != n or len(ep.terminations) != n:
             raise SystemExit(f"error: dataset '{ds.id}' episode {ep.id}: mismatched lengths (obs {len(obs)}, "
                              f"actions {len(action)}, rewards {n}, terminations {len(ep.terminations)})")
-        parts.append((obs[:-1], action, ep.rewards, obs[1:], ep.terminations, np.concatenate([action[1:], action[-1:]])))
+        parts.append((obs[:-1], action, ep.rewards, obs[1:], ep.terminations, np.concatenate([action[1:], action[-1:]]), np.arange(n)))
     data = Transitions(*(np.concatenate(x).astype(np.float32) for x in zip(*parts)))
     if bad := [f"{field} has {(~np.isfinite(x)).sum()} NaN/inf values" for field, x in zip(data._fields, data) if not np.isfinite(x).all()]:
         raise SystemExit(f"error: dataset '{ds.id}': " + "; ".join(bad))
-    return data, np.array([len(p[1]) for p in parts])
+    return data, np.array([np.sum(p[2], dtype=np.float64) for p in parts])
 
 
 def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
@@ -359,7 +360,7 @@ def main(args):
     obs_mean = data.obs.mean(0) if args.normalize_obs else np.zeros(obs_dim, np.float32)
     obs_std = data.obs.std(0) + 1e-3 if args.normalize_obs else np.ones(obs_dim, np.float32)
     data = jax.device_put(data._replace(obs=(data.obs - obs_mean) / obs_std, next_obs=(data.next_obs - obs_mean) / obs_std))
-    print(f"[{ALGORITHM}] {info.dataset_id}: {len(data.obs)} transitions, {len(info.episode_lengths)} episodes, "
+    print(f"[{ALGORITHM}] {info.dataset_id}: {len(data.obs)} transitions, {len(info.episode_returns)} episodes, "
           f"eval env {info.env_spec.id}, scores {'normalised' if info.ref_min_score is not None else 'UNNORMALISED (no ref scores)'}")
     log, finish_log = make_logger(args)
     rng_init, rng_train = jax.random.split(jax.random.PRNGKey(args.seed))

@@ -28,9 +28,9 @@ PENDULUM = dict(env_id="InvertedPendulum-v5", env_kwargs={"max_episode_steps": 2
 PENDULUM_GAINS = np.array([1.0, 20.0, 2.0, 2.0])  # linear state feedback: balances from any reset
 
 
-def pendulum_controller(noise: float):
-    """Policy factory (env -> policy(obs, rng)) for the linear controller plus Gaussian noise."""
-    return lambda env: lambda obs, rng: np.clip([PENDULUM_GAINS @ obs + noise * rng.normal()], -3.0, 3.0)
+def pendulum_controller(noise: float, gain: float = 1.0):
+    """Policy factory (env -> policy(obs, rng)) for the linear controller (gains scaled by `gain`) plus Gaussian noise."""
+    return lambda env: lambda obs, rng: np.clip([gain * PENDULUM_GAINS @ obs + noise * rng.normal()], -3.0, 3.0)
 
 
 def random_policy(env):
@@ -75,6 +75,15 @@ def pendulum_mixed():
     """Expert episodes plus noisy-controller episodes: the dataset's mean return is far below 200."""
     return make_fixture("unifloral-test/invertedpendulum/mixed-v0", PENDULUM["env_id"],
                         [pendulum_controller(0.3), pendulum_controller(2.0)], [1000, 4000],
+                        env_kwargs=PENDULUM["env_kwargs"], refs=(5.0, 200.0))
+
+
+@pytest.fixture(scope="session")
+def pendulum_expert_and_weak():
+    """Expert episodes (return 200) and a weak controller's (5% of the gains: it topples the pole after ~75 steps). Two
+    behaviours a return-conditioned policy can tell apart, unlike pure action noise, which no deterministic policy imitates."""
+    return make_fixture("unifloral-test/invertedpendulum/expert-weak-v0", PENDULUM["env_id"],
+                        [pendulum_controller(0.3), pendulum_controller(0.1, gain=0.05)], [2000, 2000],
                         env_kwargs=PENDULUM["env_kwargs"], refs=(5.0, 200.0))
 
 

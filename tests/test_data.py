@@ -20,8 +20,10 @@ def test_round_trip_done_and_next_obs(pendulum_mixed):
     data, info = bc.load_dataset(pendulum_mixed)
     episodes = _built[pendulum_mixed]
     assert len(data.obs) == sum(len(e["rewards"]) for e in episodes)
-    np.testing.assert_array_equal(info.episode_lengths, [len(e["rewards"]) for e in episodes])
-    ends = np.cumsum(info.episode_lengths)
+    lengths = [len(e["rewards"]) for e in episodes]
+    np.testing.assert_array_equal(data.timestep, np.concatenate([np.arange(n) for n in lengths]))  # 0 at each reset
+    np.testing.assert_allclose(info.episode_returns, [e["rewards"].sum() for e in episodes])
+    ends = np.cumsum(lengths)
     starts = np.concatenate([[0], ends[:-1]])
     for ep, s, e in zip(episodes, starts, ends):
         np.testing.assert_allclose(data.obs[s:e], ep["observations"][:-1], rtol=1e-6)
@@ -141,7 +143,7 @@ def test_local_datasets_listed_by_minari(pendulum_expert):
 
 def test_next_action_is_the_following_dataset_action(pendulum_mixed):
     data, info = bc.load_dataset(pendulum_mixed)
-    ends = np.cumsum(info.episode_lengths)
+    ends = np.append(np.flatnonzero(data.timestep[1:] == 0) + 1, len(data.timestep))
     inner = np.setdiff1d(np.arange(len(data.obs)), ends - 1)
     np.testing.assert_array_equal(data.next_action[inner], data.action[inner + 1])
     np.testing.assert_array_equal(data.next_action[ends - 1], data.action[ends - 1])

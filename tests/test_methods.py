@@ -94,9 +94,9 @@ def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnorm
     assert rec.meta["normalised"] is False and rec.scores is None and rec.meta["mean_score"] is None
 
 
-@pytest.mark.parametrize("method", ["bc", "td3_bc"])
+@pytest.mark.parametrize("method", ["bc", "td3_bc", "dt"])
 def test_help_lists_every_field_and_bad_flags_fail(method):
-    module = {"bc": bc, "td3_bc": td3_bc}[method]
+    module = load_method(method)
     script = str(REPO / "algorithms" / f"{method}.py")
     out = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
@@ -131,8 +131,9 @@ def test_shared_blocks_are_identical_in_every_method_file():
     assert set(reference) == {"imports", "data", "evaluation", "results", "training loop"}
     for f in files[1:]:
         blocks = extract_blocks(f.read_text())
-        assert set(blocks) == set(reference), f.name
-        for name in reference:
+        # DT evaluates with a per-worker context of past steps, so only its evaluation is its own.
+        assert set(blocks) == set(reference) - ({"evaluation"} if f.stem == "dt" else set()), f.name
+        for name in blocks:
             assert blocks[name] == reference[name], f"shared block '{name}' differs in {f.name}"
 
 

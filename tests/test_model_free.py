@@ -53,7 +53,7 @@ def one_transition(obs_dim=3, action_dim=2, seed=0):
     r = np.random.default_rng(seed)
     f = lambda *shape: jnp.asarray(r.uniform(-1, 1, shape), jnp.float32)
     return rebrac.Transitions(f(1, obs_dim), f(1, action_dim), jnp.array([0.7]), f(1, obs_dim), jnp.array([0.0]),
-                              f(1, action_dim))
+                              f(1, action_dim), jnp.array([0.0]))
 
 
 @pytest.mark.parametrize("critic_bc_coef", [0.0, 0.5])

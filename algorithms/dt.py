@@ -1,0 +1,463 @@
+"""Decision Transformer (Chen et al., 2021): a causal transformer over (return-to-go, state, action) tokens, trained
+to predict each action from the tokens before it; at evaluation it is conditioned on a target return.
+
+    python algorithms/dt.py --dataset hopper-medium --num_updates 100000
+"""
+
+# ============================================================ shared: imports =========
+import contextlib, difflib, json, os, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import flax.linen as nn
+import gymnasium as gym
+import gymnasium_robotics
+import jax
+import jax.numpy as jnp
+import minari
+import numpy as np
+import optax
+import tyro
+from flax.training.train_state import TrainState
+from flax.traverse_util import flatten_dict
+
+gym.register_envs(gymnasium_robotics)
+# ============================================================ end shared: imports =====
+
+
+@dataclass
+class Args:
+    # --- Experiment ---
+    seed: int = 0  # seeds initialisation, batch sampling, dropout and evaluation resets
+    dataset: str = "unifloral-local/hopper/medium-v0"  # Minari id or D4RL-style name; default is the embedded local stand-in
+    num_updates: int = 100_000  # gradient updates in total (a multiple of eval_interval)
+    eval_interval: int = 2500  # updates between evaluations (one compiled lax.scan each)
+    eval_episodes: int = 10  # episodes per intermediate evaluation
+    eval_workers: int = 20  # parallel evaluation environments, each with its own context
+    eval_final_episodes: int = 1000  # episodes of the final policy saved in the result record
+    results_dir: str = "results"  # directory for result records (one file per run)
+    group: str | None = None  # sweep group, saved in the record (the bandit compares one group's policies); also the wandb group
+    normalize_obs: bool = True  # standardise observations with dataset mean and std
+    # --- Logging ---
+    wandb: bool = False  # log to Weights & Biases
+    wandb_project: str = "unifloral"  # wandb project
+    wandb_entity: str | None = None  # wandb entity (user or team)
+    wandb_mode: Literal["online", "offline", "disabled"] = "online"  # offline and disabled need no network
+    # --- Optimisation ---
+    lr: float = 1e-4  # AdamW learning rate after the warm-up
+    batch_size: int = 64  # sub-trajectories of context_len steps per update
+    weight_decay: float = 1e-4  # AdamW weight decay
+    warmup_updates: int = 10_000  # linear learning-rate warm-up from lr / warmup_updates
+    clip_grad_norm: float = 0.25  # global gradient-norm clip
+    # --- DT ---
+    context_len: int = 20  # K: steps of (return-to-go, state, action) the transformer attends over
+    embed_dim: int = 128  # token width
+    num_layers: int = 3  # transformer blocks
+    num_heads: int = 1  # attention heads per block
+    dropout: float = 0.1  # dropout on embeddings, attention and MLP outputs
+    max_timestep: int = 1000  # entries of the learned timestep embedding; later steps share the last one
+    reward_scale: float = 0.001  # returns-to-go are multiplied by this (the DT paper's 1/1000 for locomotion)
+    target_return: float | None = None  # evaluation target (unscaled); default: the DT paper's for Hopper 3600,
+    # HalfCheetah 12000, Walker2d 5000, else the dataset's best episode return
+    target_multiple: float | None = None  # instead: the target as this multiple of the dataset's best episode return
+
+
+DT_TARGET_RETURNS = {"Hopper": 3600.0, "HalfCheetah": 12000.0, "Walker2d": 5000.0}  # by exact environment name
+
+
+class Block(nn.Module):
+    """GPT-2 block: pre-LayerNorm masked self-attention and a GELU MLP, each added to the residual stream."""
+    embed_dim: int
+    num_heads: int
+    dropout: float
+
+    @nn.compact
+    def __call__(self, x, mask, deterministic: bool):
+        h = nn.LayerNorm()(x)
+        h = nn.MultiHeadDotProductAttention(self.num_heads, dropout_rate=self.dropout)(h, h, mask=mask, deterministic=deterministic)
+        x = x + nn.Dropout(self.dropout)(h, deterministic)
+        h = nn.Dense(self.embed_dim)(nn.gelu(nn.Dense(4 * self.embed_dim)(nn.LayerNorm()(x))))
+        return x + nn.Dropout(self.dropout)(h, deterministic)
+
+
+class DecisionTransformer(nn.Module):
+    action_dim: int
+    embed_dim: int
+    num_layers: int
+    num_heads: int
+    dropout: float
+    max_timestep: int
+
+    @nn.compact
+    def __call__(self, rtg, obs, action, timestep, valid, deterministic: bool = True):
+        """(batch, K) returns-to-go, (batch, K, obs_dim) states, (batch, K, |A|) actions, (batch, K) timesteps and
+        valid-step flags -> (batch, K, |A|) actions in [-1, 1], each predicted from its step's state token."""
+        batch, k = rtg.shape
+        time = nn.Embed(self.max_timestep, self.embed_dim)(jnp.clip(timestep, 0, self.max_timestep - 1))
+        tokens = jnp.stack([nn.Dense(self.embed_dim)(rtg[..., None]), nn.Dense(self.embed_dim)(obs),
+                            nn.Dense(self.embed_dim)(action)], axis=2) + time[:, :, None]  # R_t, s_t, a_t per step
+        x = nn.Dropout(self.dropout)(nn.LayerNorm()(tokens.reshape(batch, 3 * k, self.embed_dim)), deterministic)
+        # Causal over the interleaved sequence, and padding (steps before the episode began) is never attended to.
+        mask = jnp.tril(jnp.ones((3 * k, 3 * k), bool))[None, None] & jnp.repeat(valid, 3, axis=1)[:, None, None, :]
+        for _ in range(self.num_layers):
+            x = Block(self.embed_dim, self.num_heads, self.dropout)(x, mask, deterministic)
+        states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 1]
+        return jnp.tanh(nn.Dense(self.action_dim)(states))
+
+
+class State(NamedTuple):
+    actor: TrainState
+
+
+def make_model(args, action_dim: int) -> DecisionTransformer:
+    return DecisionTransformer(action_dim, args.embed_dim, args.num_layers, args.num_heads, args.dropout, args.max_timestep)
+
+
+def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
+    k = args.context_len
+    params = make_model(args, action_dim).init(rng, jnp.zeros((1, k)), jnp.zeros((1, k, obs_dim)), jnp.zeros((1, k, action_dim)),
+                                               jnp.zeros((1, k), jnp.int32), jnp.ones((1, k), bool))
+    warmup = lambda step: args.lr * jnp.minimum(1.0, (step + 1) / args.warmup_updates)
+    tx = optax.chain(optax.clip_by_global_norm(args.clip_grad_norm), optax.adamw(warmup, weight_decay=args.weight_decay))
+    return State(TrainState.create(apply_fn=make_model(args, action_dim).apply, params=params, tx=tx))
+
+
+def returns_to_go(reward, timestep):
+    """sum_{i >= t} r_i within each episode (transitions are stored episode after episode; timestep 0 starts one):
+    a segmented cumulative sum from the end, restarting at every episode's last step."""
+    last = jnp.append(timestep[1:] == 0, True)
+    segment_sum = lambda a, b: (jnp.where(b[1], b[0], a[0] + b[0]), a[1] | b[1])
+    return jax.lax.associative_scan(segment_sum, (reward[::-1], last[::-1]))[0][::-1]
+
+
+def sample_windows(data, rtg, batch_size: int, context_len: int, rng):
+    """Sub-trajectories of K steps, each ending at a uniformly drawn transition; steps before its episode's start are
+    padding: zeroed and flagged invalid, so no context crosses an episode boundary."""
+    end = jax.random.randint(rng, (batch_size,), 0, data.obs.shape[0])
+    idx = end[:, None] + jnp.arange(1 - context_len, 1)
+    valid = idx >= (end - data.timestep[end].astype(jnp.int32))[:, None]
+    take = lambda x: jnp.where(valid.reshape(*valid.shape, *[1] * (x.ndim - 1)), x[jnp.where(valid, idx, 0)], 0)
+    return take(rtg), take(data.obs), take(data.action), take(data.timestep).astype(jnp.int32), valid
+
+
+def make_train_step(args, data):
+    rtg = returns_to_go(data.reward, data.timestep) * args.reward_scale  # once per compiled chunk, not per update
+
+    def train_step(state: State, rng):
+        rng_batch, rng_dropout = jax.random.split(rng)
+        window_rtg, obs, action, timestep, valid = sample_windows(data, rtg, args.batch_size, args.context_len, rng_batch)
+
+        def action_loss(params):  # mean squared error over the valid steps
+            pred = state.actor.apply_fn(params, window_rtg, obs, action, timestep, valid, deterministic=False,
+                                        rngs={"dropout": rng_dropout})
+            return (((pred - action) ** 2).mean(-1) * valid).sum() / valid.sum()
+
+        loss, grads = jax.value_and_grad(action_loss)(state.actor.params)
+        return State(state.actor.apply_gradients(grads=grads)), {"actor_loss": loss}
+
+    return train_step
+
+
+class ContextPolicy(NamedTuple):
+    """DT's policy for evaluation: the compiled forward pass (the current step's action) and how to condition it."""
+    predict: object  # jitted (params, rtg, obs, action, timestep, valid) -> (workers, |A|)
+    context_len: int
+    reward_scale: float
+    target_return: float | None
+    target_multiple: float | None
+
+
+def make_act(args, action_dim: int) -> ContextPolicy:
+    model = make_model(args, action_dim)
+    return ContextPolicy(jax.jit(lambda params, *context: model.apply(params, *context)[:, -1]), args.context_len,
+                         args.reward_scale, args.target_return, args.target_multiple)
+
+
+class Context(NamedTuple):
+    """Each evaluation worker's last K steps, oldest first; `valid` is False for steps from before its episode."""
+    rtg: np.ndarray  # (workers, K), scaled
+    obs: np.ndarray  # (workers, K, obs_dim), normalised
+    action: np.ndarray  # (workers, K, |A|), in [-1, 1]; the newest step's is filled in once it is taken
+    timestep: np.ndarray  # (workers, K)
+    valid: np.ndarray  # (workers, K)
+
+
+def push_step(ctx: Context, obs, rtg, new_episode) -> Context:
+    """Shift every worker's context one step and append (rtg, obs); a worker starting a new episode forgets its old one."""
+    shift = lambda x, new: np.concatenate([x[:, 1:], new[:, None].astype(x.dtype)], axis=1)
+    timestep = np.where(new_episode, 0, ctx.timestep[:, -1] + 1)
+    return Context(shift(ctx.rtg, rtg), shift(ctx.obs, obs), shift(ctx.action, np.zeros_like(ctx.action[:, 0])),
+                   shift(ctx.timestep, timestep), shift(ctx.valid & ~new_episode[:, None], np.ones(len(obs), bool)))
+
+
+ANNOUNCED_TARGETS = set()
+
+
+def target_return(policy: ContextPolicy, info) -> float:
+    """The unscaled return the evaluation conditions on (said once per run)."""
+    best = float(np.max(info.episode_returns))
+    if policy.target_return is not None:
+        target, why = policy.target_return, "--target_return"
+    elif policy.target_multiple is not None:
+        target, why = policy.target_multiple * best, f"{policy.target_multiple} x the dataset's best episode return {best:.1f}"
+    elif info.env_spec.name in DT_TARGET_RETURNS:
+        target, why = DT_TARGET_RETURNS[info.env_spec.name], f"the DT paper's for {info.env_spec.name}"
+    else:
+        target, why = best, "the dataset's best episode return"
+    if (target, why) not in ANNOUNCED_TARGETS:
+        ANNOUNCED_TARGETS.add((target, why))
+        print(f"[{ALGORITHM}] evaluation conditions on a target return of {target:.1f} ({why})", flush=True)
+    return target
+
+
+def evaluate(act: ContextPolicy, actor_params, obs_mean, obs_std, info, num_episodes: int, num_workers: int, seed: int):
+    """The shared evaluation's protocol (exactly `num_episodes` episodes in fixed per-worker quotas, seeded resets), with
+    a context per worker: its return-to-go starts at the target and falls by each reward received, and a worker whose
+    episode ends starts a fresh context with the next one."""
+    n, target = min(num_workers, num_episodes), target_return(act, info) * act.reward_scale
+    quota = np.full(n, num_episodes // n) + (np.arange(n) < num_episodes % n)
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(info.env_spec)] * n, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    obs, _ = envs.reset(seed=[seed + i for i in range(n)])
+    norm = lambda o: ((flatten_obs(o) - obs_mean) / obs_std).astype(np.float32)
+    k, action_dim = act.context_len, len(info.action_low)
+    ctx = Context(np.zeros((n, k), np.float32), np.zeros((n, k, len(obs_mean)), np.float32),
+                  np.zeros((n, k, action_dim), np.float32), np.zeros((n, k), np.int32), np.zeros((n, k), bool))
+    ctx = push_step(ctx, norm(obs), np.full(n, target, np.float32), np.ones(n, bool))
+    returns, running = [[] for _ in range(n)], np.zeros(n)
+    while any(len(r) < q for r, q in zip(returns, quota)):
+        action = np.asarray(act.predict(actor_params, *ctx))
+        ctx.action[:, -1] = action
+        obs, reward, terminated, truncated, _ = envs.step(info.action_low + (action + 1) * (info.action_high - info.action_low) / 2)
+        running += reward
+        done = terminated | truncated
+        for i in np.flatnonzero(done):
+            if len(returns[i]) < quota[i]:
+                returns[i].append(running[i])
+            running[i] = 0.0
+        ctx = push_step(ctx, norm(obs), np.where(done, target, ctx.rtg[:, -1] - reward * act.reward_scale), done)
+    envs.close()
+    return np.concatenate([np.asarray(r, np.float64) for r in returns])
+
+
+# ============================================================ shared: data ============
+LOCAL_NAMESPACE = "unifloral-local"  # datasets built by dataset_builder/ (never official ids)
+MUJOCO, ADROIT = ("hopper", "halfcheetah", "walker2d"), ("pen", "door", "hammer", "relocate")
+D4RL_TO_MINARI = {  # D4RL-style names -> Minari ids (README: "Datasets")
+    **{f"{e}-{lvl}": f"mujoco/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("medium", "expert")},
+    **{f"{e}-medium-expert": (f"mujoco/{e}/medium-v0", f"mujoco/{e}/expert-v0") for e in MUJOCO},  # D4RL's: concatenated
+    **{f"{e}-{lvl}": f"{LOCAL_NAMESPACE}/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("random", "medium-replay")},  # local only
+    **{f"{e}-{lvl}": f"D4RL/{e}/{lvl}-v2" for e in ADROIT for lvl in ("human", "cloned", "expert")},
+    **{f"kitchen-{lvl}": f"D4RL/kitchen/{lvl}-v2" for lvl in ("complete", "partial", "mixed")},
+    **{f"maze2d-{lvl}": f"D4RL/pointmaze/{lvl}-v2" for lvl in ("umaze", "medium", "large")},
+    **{f"antmaze-{lvl}": f"D4RL/antmaze/{lvl}-v1"
+       for lvl in ("umaze", "umaze-diverse", "medium-play", "medium-diverse", "large-play", "large-diverse")},
+}
+
+
+class Transitions(NamedTuple):
+    obs: np.ndarray
+    action: np.ndarray  # rescaled to [-1, 1] from the action space's bounds
+    reward: np.ndarray
+    next_obs: np.ndarray
+    done: np.ndarray  # true terminations only: a time-limit truncation still bootstraps
+    next_action: np.ndarray  # dataset action at next_obs (an episode's last step repeats its own)
+    timestep: np.ndarray  # step index within its episode (0 at each reset)
+
+
+class DatasetInfo(NamedTuple):
+    dataset_id: str  # Minari id ("a+b" when several are concatenated)
+    env_spec: gym.envs.registration.EnvSpec  # evaluation environment, recovered from the dataset
+    action_low: np.ndarray
+    action_high: np.ndarray
+    ref_min_score: float | None  # None: scores are reported unnormalised
+    ref_max_score: float | None
+    episode_returns: np.ndarray  # one per episode; transitions are stored episode after episode
+
+
+def flatten_obs(obs) -> np.ndarray:
+    """Batch of observations -> (batch, dim). Dicts: keys in sorted order at every level."""
+    if isinstance(obs, dict):
+        return np.concatenate([flatten_obs(obs[k]) for k in sorted(obs)], axis=-1)
+    return np.asarray(obs, np.float32).reshape(len(obs), -1)
+
+
+def dataset_error(name: str, reason: str, hint: str = "") -> SystemExit:
+    close = difflib.get_close_matches(name, [*D4RL_TO_MINARI, *minari.list_local_datasets()], n=3, cutoff=0.6)
+    close_msg = f" Did you mean: {', '.join(close)}?" if close and name not in close else ""
+    return SystemExit(f"error: dataset '{name}': {reason}.{close_msg} {hint}".strip())
+
+
+def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
+    """Local copy, else a local build (our namespace) or a download through minari."""
+    with contextlib.suppress(FileNotFoundError):
+        return minari.load_dataset(dataset_id)
+    if "/" not in dataset_id:  # neither an alias nor a namespaced Minari id
+        raise dataset_error(name, "unknown dataset name (not a D4RL-style alias, not a Minari id)",
+                            "Names: README 'Datasets'; ids: `minari list remote`.")
+    if dataset_id.startswith(LOCAL_NAMESPACE + "/"):  # the builder makes it offline from saved weights, or says why not
+        out = subprocess.run([sys.executable, "-m", "dataset_builder.build", "--dataset_id", dataset_id],
+                             cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True)
+        if out.returncode:
+            raise dataset_error(name, (out.stderr.strip().splitlines() or ["the local builder failed"])[-1].removeprefix("error: "))
+        return minari.load_dataset(dataset_id)
+    offline = f"Offline: copy it into $MINARI_DATASETS_PATH ({minari.storage.get_dataset_path()}) or build a stand-in with dataset_builder."
+    try:  # fail in seconds, not after minutes of retries, when there is no network
+        socket.create_connection(("huggingface.co", 443), timeout=5).close()
+    except OSError as e:
+        raise dataset_error(name, f"Minari id '{dataset_id}' is not local and cannot be downloaded (no network: {e})", offline)
+    try:
+        minari.download_dataset(dataset_id)
+    except Exception as e:  # minari raises ValueError/ImportError/connection errors
+        raise dataset_error(name, f"download of Minari id '{dataset_id}' failed ({type(e).__name__}: {e})", offline)
+    return minari.load_dataset(dataset_id)
+
+
+def episodes_to_transitions(ds: minari.MinariDataset, low, high) -> Transitions:
+    parts = []
+    for ep in ds.iterate_episodes():
+        obs, n = flatten_obs(ep.observations), len(ep.rewards)
+        action = np.clip(2 * (np.asarray(ep.actions, np.float32).reshape(n, -1) - low) / (high - low) - 1, -1, 1)
+        if len(obs) != n + 1 or len(action) != n or len(ep.terminations) != n:
+            raise SystemExit(f"error: dataset '{ds.id}' episode {ep.id}: mismatched lengths (obs {len(obs)}, "
+                             f"actions {len(action)}, rewards {n}, terminations {len(ep.terminations)})")
+        parts.append((obs[:-1], action, ep.rewards, obs[1:], ep.terminations, np.concatenate([action[1:], action[-1:]]), np.arange(n)))
+    data = Transitions(*(np.concatenate(x).astype(np.float32) for x in zip(*parts)))
+    if bad := [f"{field} has {(~np.isfinite(x)).sum()} NaN/inf values" for field, x in zip(data._fields, data) if not np.isfinite(x).all()]:
+        raise SystemExit(f"error: dataset '{ds.id}': " + "; ".join(bad))
+    return data, np.array([np.sum(p[2], dtype=np.float64) for p in parts])
+
+
+def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
+    ids = D4RL_TO_MINARI.get(name, name)
+    ids = (ids,) if isinstance(ids, str) else ids
+    datasets = [open_minari(i, name) for i in ids]
+    try:
+        env = datasets[0].recover_environment(eval_env=True)
+    except Exception as e:
+        spec = datasets[0].spec.env_spec
+        package = str(spec.entry_point).split(".")[0].split(":")[0].replace("_", "-") if spec else "?"
+        raise SystemExit(f"error: dataset '{datasets[0].id}': evaluation environment '{spec.id if spec else 'unknown'}' "
+                         f"cannot be built ({type(e).__name__}: {e}); it needs the package '{package}' (pip install {package}).")
+    space, obs_dim = datasets[0].action_space, gym.spaces.flatdim(env.observation_space)
+    env.close()
+    parts = [episodes_to_transitions(ds, space.low, space.high) for ds in datasets]
+    data = Transitions(*(np.concatenate(x) for x in zip(*[p[0] for p in parts])))
+    if obs_dim != data.obs.shape[1]:
+        raise SystemExit(f"error: dataset '{name}': observations have {data.obs.shape[1]} dims, env {env.spec.id} has {obs_dim}")
+    refs = [datasets[0].storage.metadata.get(f"ref_{k}_score") for k in ("min", "max")]
+    return data, DatasetInfo("+".join(ids), env.spec, space.low, space.high, *refs, np.concatenate([p[1] for p in parts]))
+
+
+def normalised_score(returns: np.ndarray, info: DatasetInfo) -> np.ndarray | None:
+    """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores."""
+    lo, hi = info.ref_min_score, info.ref_max_score
+    return None if lo is None or hi is None else 100 * (np.asarray(returns) - lo) / (hi - lo)
+
+
+def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
+    idx = jax.random.randint(rng, (batch_size,), 0, data.obs.shape[0])
+    return jax.tree.map(lambda x: x[idx], data)
+# ============================================================ end shared: data ========
+
+
+# ============================================================ shared: results =========
+def check_args(args):
+    """Fail in one line, before anything compiles."""
+    problems = [f"--{k} must be positive (got {getattr(args, k)})" for k in
+                ("num_updates", "eval_interval", "eval_episodes", "eval_workers", "eval_final_episodes", "batch_size")
+                if getattr(args, k) <= 0]
+    if not problems and args.num_updates % args.eval_interval:
+        problems.append(f"--num_updates ({args.num_updates}) must be a multiple of --eval_interval ({args.eval_interval})")
+    try:
+        Path(args.results_dir).mkdir(parents=True, exist_ok=True)
+        (probe := Path(args.results_dir) / f".write-test-{uuid.uuid4().hex}").touch()
+        probe.unlink()
+    except OSError as e:
+        problems.append(f"--results_dir {args.results_dir} is not writable ({e.strerror})")
+    if problems:
+        raise SystemExit("error: " + "; ".join(problems))
+
+
+def write_record(args, info: DatasetInfo, returns, params, wall_time: float, history: list) -> Path:
+    """One self-describing .npz per run, written atomically, never replacing another run's file."""
+    scores = normalised_score(returns, info)
+    run_id = f"{ALGORITHM}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:8]}"
+    meta = {"format": "unifloral-record-v1", "algorithm": ALGORITHM, "dataset": info.dataset_id,
+            "dataset_arg": args.dataset, "group": args.group, "run_id": run_id, "args": asdict(args),
+            "env_id": info.env_spec.id, "normalised": scores is not None, "ref_min_score": info.ref_min_score,
+            "ref_max_score": info.ref_max_score, "num_episodes": len(returns), "mean_return": float(np.mean(returns)),
+            "mean_score": None if scores is None else float(np.mean(scores)), "wall_time_s": wall_time,
+            "history": history}
+    arrays = {"returns": np.asarray(returns), **({} if scores is None else {"scores": scores}),
+              **{f"params/{k}": np.asarray(v) for k, v in flatten_dict(jax.device_get(params), sep="/").items()}}
+    tmp, final = Path(args.results_dir) / f".{run_id}.tmp", Path(args.results_dir) / f"{run_id}.npz"
+    with open(tmp, "wb") as f:
+        np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.link(tmp, final)  # fails rather than overwrite an existing record
+    os.unlink(tmp)
+    return final
+
+
+def make_logger(args):
+    """(log(metrics, step), finish(summary)); both do nothing unless --wandb True."""
+    if not args.wandb:
+        return (lambda metrics, step: None), (lambda summary: None)
+    import wandb
+    run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, group=args.group,
+                     mode=args.wandb_mode, config={"algorithm": ALGORITHM, **asdict(args)})
+    return (lambda metrics, step: run.log(metrics, step=step)), (lambda summary: (run.summary.update(summary), run.finish()))
+# ============================================================ end shared: results =====
+
+
+# ============================================================ shared: training loop ===
+ALGORITHM = Path(__file__).stem
+
+
+def main(args):
+    check_args(args)
+    data, info = load_dataset(args.dataset)
+    obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]
+    obs_mean = data.obs.mean(0) if args.normalize_obs else np.zeros(obs_dim, np.float32)
+    obs_std = data.obs.std(0) + 1e-3 if args.normalize_obs else np.ones(obs_dim, np.float32)
+    data = jax.device_put(data._replace(obs=(data.obs - obs_mean) / obs_std, next_obs=(data.next_obs - obs_mean) / obs_std))
+    print(f"[{ALGORITHM}] {info.dataset_id}: {len(data.obs)} transitions, {len(info.episode_returns)} episodes, "
+          f"eval env {info.env_spec.id}, scores {'normalised' if info.ref_min_score is not None else 'UNNORMALISED (no ref scores)'}")
+    log, finish_log = make_logger(args)
+    rng_init, rng_train = jax.random.split(jax.random.PRNGKey(args.seed))
+    state, act = create_state(args, obs_dim, action_dim, rng_init), make_act(args, action_dim)
+
+    @jax.jit
+    def train_chunk(state, data, rng):  # eval_interval updates in one compiled call; data is an argument, not a constant
+        return jax.lax.scan(make_train_step(args, data), state, jax.random.split(rng, args.eval_interval))
+
+    start, train_time, history, num_chunks = time.time(), 0.0, [], args.num_updates // args.eval_interval
+    for chunk in range(1, num_chunks + 1):
+        t0 = time.time()
+        state, metrics = jax.block_until_ready(train_chunk(state, data, jax.random.fold_in(rng_train, chunk)))
+        train_time += time.time() - t0
+        returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_episodes, args.eval_workers, args.seed * 100_003 + chunk)
+        scores, done = normalised_score(returns, info), chunk * args.eval_interval
+        score_msg = f"score {scores.mean():6.1f}" if scores is not None else "score unnormalised"
+        print(f"[{ALGORITHM}] {done}/{args.num_updates} updates | {score_msg} | return {returns.mean():8.1f} | {done / train_time:7.0f} "
+              f"updates/s | ETA {(time.time() - start) / chunk * (num_chunks - chunk) / 60:5.1f} min", flush=True)
+        history.append({"updates": done, "eval/return": float(returns.mean()),
+                        **({} if scores is None else {"eval/score": float(scores.mean())}),
+                        **{k: float(np.nanmean(v)) for k, v in metrics.items()}})
+        log(history[-1], done)
+    returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_final_episodes, args.eval_workers, args.seed * 100_003)
+    path = write_record(args, info, returns, {"actor": state.actor.params, "obs_mean": obs_mean, "obs_std": obs_std},
+                        time.time() - start, history)
+    scores = normalised_score(returns, info)
+    final = {"final/return": float(returns.mean()), **({} if scores is None else {"final/score": float(scores.mean())})}
+    print(f"[{ALGORITHM}] final: {len(returns)} episodes, " + ", ".join(f"mean {k[6:]} {v:.1f}" for k, v in final.items())
+          + ("" if scores is not None else " (unnormalised)") + f"; record: {path}")
+    finish_log({**final, "record": str(path)})
+    return path
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args, config=(tyro.conf.FlagConversionOff,), use_underscores=True))
+# ============================================================ end shared: training loop

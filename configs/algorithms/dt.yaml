@@ -1,0 +1,33 @@
+# dt: Decision Transformer. NOT part of the paper's sweep (the released code has no DT): the ranges below are
+# what DT users tune (Chen et al., 2021; CORL), the target return as a multiple of the dataset's best episode
+# return, the learning rate and the context length, around the DT paper's fixed settings.
+# Local: python -m evaluation.sweep configs/algorithms/dt.yaml --dataset <id> --runs P --workers W
+# wandb: wandb sweep configs/algorithms/dt.yaml  (then wandb agent <sweep id>; set dataset below)
+program: algorithms/dt.py
+method: random
+name: dt
+metric: {name: eval/score, goal: maximize}
+parameters:
+  dataset: {value: hopper-medium}
+  num_updates: {value: 100000}
+  eval_interval: {value: 2500}
+  eval_final_episodes: {value: 1000}
+  batch_size: {value: 64}
+  normalize_obs: {value: true}
+  embed_dim: {value: 128}
+  num_layers: {value: 3}
+  num_heads: {value: 1}
+  dropout: {value: 0.1}
+  warmup_updates: {value: 10000}
+  reward_scale: {value: 0.001}
+  target_multiple:
+    values: [1.0, 1.25, 1.5, 2.0]
+  lr:
+    values: [0.0001, 0.0003, 0.0006]
+  context_len:
+    values: [10, 20, 30]
+  seed:
+    values: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29,
+      30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50, 51, 52, 53, 54, 55, 56, 57, 58,
+      59, 60, 61, 62, 63, 64, 65, 66, 67, 68, 69, 70, 71, 72, 73, 74, 75, 76, 77, 78, 79, 80, 81, 82, 83, 84, 85, 86, 87,
+      88, 89, 90, 91, 92, 93, 94, 95, 96, 97, 98, 99]

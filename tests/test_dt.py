@@ -1,0 +1,120 @@
+"""Decision Transformer: the causal mask, returns-to-go and windows, per-worker contexts, learning, conditioning."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import _built, episode_mean_return, load_method
+from evaluation.records import load_record
+
+dt = load_method("dt")
+SMALL = dict(context_len=8, embed_dim=32, num_layers=1, warmup_updates=100)
+FAST = dict(eval_interval=500, eval_episodes=2, eval_workers=5, eval_final_episodes=10, batch_size=32, reward_scale=0.01)
+
+
+def random_context(k, batch=3, obs_dim=4, action_dim=2, seed=0):
+    r = np.random.default_rng(seed)
+    return [jnp.asarray(r.normal(size=(batch, k)), jnp.float32), jnp.asarray(r.normal(size=(batch, k, obs_dim)), jnp.float32),
+            jnp.asarray(r.uniform(-1, 1, (batch, k, action_dim)), jnp.float32), jnp.tile(jnp.arange(k), (batch, 1)),
+            jnp.ones((batch, k), bool)]
+
+
+def test_a_later_token_never_changes_an_earlier_prediction():
+    args = dt.Args(**SMALL)
+    model, inputs = dt.make_model(args, 2), random_context(args.context_len)
+    params = model.init(jax.random.PRNGKey(0), *inputs)
+    base = np.asarray(model.apply(params, *inputs))
+    for t in range(args.context_len):
+        for field in range(3):  # the return-to-go, state or action of step t
+            changed = list(inputs)
+            changed[field] = changed[field].at[:, t].add(1.0)
+            out = np.asarray(model.apply(params, *changed))
+            np.testing.assert_allclose(out[:, :t], base[:, :t], atol=1e-6)
+            first_seen = t if field < 2 else t + 1  # a_t follows s_t, so it reaches step t + 1 first
+            if first_seen < args.context_len:
+                assert not np.allclose(out[:, first_seen], base[:, first_seen]), (t, field)
+
+
+def test_padding_is_never_attended_to():
+    args = dt.Args(**SMALL)
+    model, inputs = dt.make_model(args, 2), random_context(args.context_len)
+    inputs[4] = inputs[4].at[:, :3].set(False)  # the first three steps are from before the episode
+    params = model.init(jax.random.PRNGKey(0), *inputs)
+    base = np.asarray(model.apply(params, *inputs))
+    changed = [x.at[:, :3].add(5.0) if i < 3 else x for i, x in enumerate(inputs)]
+    np.testing.assert_allclose(np.asarray(model.apply(params, *changed))[:, 3:], base[:, 3:], atol=1e-6)
+
+
+def toy_episodes():
+    """Two episodes, rewards [1, 2, 3] and [10, 20]; obs[:, 0] holds the episode number (1 or 2)."""
+    reward = jnp.array([1.0, 2.0, 3.0, 10.0, 20.0])
+    timestep = jnp.array([0.0, 1.0, 2.0, 0.0, 1.0])
+    episode = jnp.array([1.0, 1.0, 1.0, 2.0, 2.0])
+    obs = jnp.stack([episode, timestep], -1)
+    zeros = jnp.zeros((5, 1))
+    return dt.Transitions(obs, zeros, reward, obs, jnp.zeros(5), zeros, timestep)
+
+
+def test_returns_to_go_and_windows_stay_inside_their_episode():
+    data = toy_episodes()
+    rtg = dt.returns_to_go(data.reward, data.timestep)
+    np.testing.assert_allclose(rtg, [6.0, 5.0, 3.0, 30.0, 20.0])  # by hand, per episode
+    w_rtg, obs, _, timestep, valid = dt.sample_windows(data, rtg, 400, 4, jax.random.PRNGKey(0))
+    w_rtg, obs, timestep, valid = map(np.asarray, (w_rtg, obs, timestep, valid))
+    assert valid[:, -1].all() and set(np.unique(obs[:, -1, 1])) == {0.0, 1.0, 2.0}  # every end step was drawn
+    for b in range(len(obs)):
+        episode, end_t = obs[b, -1, 0], int(obs[b, -1, 1])
+        assert valid[b].sum() == min(end_t + 1, 4)  # left-padded at the episode's start
+        assert (obs[b, valid[b], 0] == episode).all()  # never a step of another episode
+        np.testing.assert_array_equal(timestep[b, valid[b]], np.arange(end_t + 1)[-4:])
+        assert (obs[b, ~valid[b]] == 0).all() and (w_rtg[b, ~valid[b]] == 0).all()
+        np.testing.assert_allclose(w_rtg[b, valid[b]], np.asarray(rtg)[(np.asarray(data.obs[:, 0]) == episode)][:end_t + 1][-4:])
+
+
+def test_each_worker_keeps_its_own_context(pendulum_random):
+    """Two workers, episodes of different lengths: each context counts its own steps and restarts with its own episode."""
+    _, info = dt.load_dataset(pendulum_random)
+    seen, rng = [], np.random.default_rng(0)
+
+    def predict(params, rtg, obs, action, timestep, valid):
+        seen.append((np.array(rtg), np.array(timestep), np.array(valid), np.array(action)))
+        return rng.uniform(-1, 1, (len(rtg), 1))
+
+    policy = dt.ContextPolicy(predict, context_len=4, reward_scale=0.01, target_return=50.0, target_multiple=None)
+    returns = dt.evaluate(policy, None, np.zeros(4, np.float32), np.ones(4, np.float32), info, 6, 2, seed=3)
+    assert len(returns) == 6
+    last_t = np.array([t[:, -1] for _, t, _, _ in seen])  # (calls, workers)
+    starts = [np.flatnonzero(last_t[:, i] == 0) for i in range(2)]
+    assert all(len(s) >= 3 for s in starts) and not np.array_equal(starts[0], starts[1])  # separate episode clocks
+    for c, (rtg, timestep, valid, action) in enumerate(seen):
+        for i in range(2):
+            t = timestep[i, -1]
+            if c > 0:
+                assert t == (0 if c in starts[i] else last_t[c - 1, i] + 1)
+            assert valid[i].sum() == min(t + 1, 4)
+            np.testing.assert_array_equal(timestep[i, valid[i]], np.arange(t + 1)[-4:])
+            np.testing.assert_allclose(rtg[i, -1], 0.5 - 0.01 * t, atol=1e-6)  # reward 1 a step, scaled by 0.01
+            assert (action[i, -1] == 0).all()  # the newest step's action is not taken yet
+    # Reward 1 a step, 0 on the step that topples the pole: each worker's first return is its first episode's length - 1.
+    assert (returns[0], returns[3]) == (starts[0][1] - 1, starts[1][1] - 1)
+
+
+def test_dt_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path):
+    args = dt.Args(dataset=pendulum_expert, num_updates=1500, results_dir=str(tmp_path), **SMALL, **FAST)
+    rec = load_record(dt.main(args))
+    assert rec.returns.mean() >= 0.9 * episode_mean_return(pendulum_expert), rec.returns
+
+
+def test_a_higher_target_return_gives_a_higher_return(pendulum_expert_and_weak, tmp_path):
+    """Conditioned on the expert's return it balances; on the weak controller's, it imitates the weak controller."""
+    args = dt.Args(dataset=pendulum_expert_and_weak, num_updates=2000, results_dir=str(tmp_path), **SMALL, **FAST)
+    rec = load_record(dt.main(args))
+    _, info = dt.load_dataset(pendulum_expert_and_weak)
+    weak = float(np.mean([ep["rewards"].sum() for ep in _built[pendulum_expert_and_weak] if ep["rewards"].sum() < 150]))
+    mean_return = {}
+    for target in (weak, 200.0):
+        policy = dt.make_act(dt.Args(**SMALL, **FAST, target_return=target), 1)
+        mean_return[target] = dt.evaluate(policy, rec.params["actor"], rec.params["obs_mean"], rec.params["obs_std"],
+                                          info, 20, 10, seed=1).mean()
+    assert mean_return[200.0] > mean_return[weak] + 30, mean_return
