@@ -140,6 +140,66 @@ def plot_curves(rows_by_dataset, out_dir: Path):
     return paths
 
 
+def plot_summary(rows_by_dataset, out_dir: Path) -> Path:
+    """The paper's main figure: one panel per dataset, one curve and band per method, log-scaled pulls, one legend."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    datasets = sorted(rows_by_dataset)
+    cols = min(3, len(datasets))
+    rows = -(-len(datasets) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    labels = sorted({g.label for entries in rows_by_dataset.values() for g, *_ in entries})
+    colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
+    for ax, dataset in zip(axes.flat, datasets):
+        for group, mean, low, high in rows_by_dataset[dataset]:
+            pulls = np.arange(1, len(mean) + 1)
+            ax.plot(pulls, mean, color=colours[group.label], label=group.label)
+            ax.fill_between(pulls, low, high, color=colours[group.label], alpha=0.25)
+        ax.set_xscale("log")
+        ax.set_title(dataset, fontsize=9)
+        ax.set_xlabel("online evaluations (pulls)")
+        ax.set_ylabel(rows_by_dataset[dataset][0][0].units)
+    for ax in list(axes.flat)[len(datasets):]:
+        ax.axis("off")
+    handles = [plt.Line2D([], [], color=colours[label]) for label in labels]
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), frameon=False)
+    fig.tight_layout(rect=(0, 0.06 + 0.02 * (len(labels) > 6), 1, 1))
+    path = out_dir / "summary.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100)) -> Path:
+    """summary.md: score after 1, 10 and 100 pulls per method (rows) and dataset (columns), with its interval;
+    the best mean of each column in bold."""
+    datasets = sorted(rows_by_dataset)
+    labels = sorted({g.label for entries in rows_by_dataset.values() for g, *_ in entries})
+    columns = [(d, p) for d in datasets for p in pulls if p <= len(rows_by_dataset[d][0][1])]
+    cells = {}
+    for d, p in columns:
+        for group, mean, low, high in rows_by_dataset[d]:
+            cells[group.label, d, p] = (mean[p - 1], low[p - 1], high[p - 1])
+    lines = ["| method | " + " | ".join(f"{d} @ {p}" for d, p in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    best = {c: max(cells[label, *c][0] for label in labels if (label, *c) in cells) for c in columns}
+    for label in labels:
+        row = []
+        for c in columns:
+            if (label, *c) not in cells:
+                row.append("")
+                continue
+            m, lo, hi = cells[label, *c]
+            text = f"{m:.1f} [{lo:.1f}, {hi:.1f}]"
+            row.append(f"**{text}**" if m == best[c] else text)
+        lines.append(f"| {label} | " + " | ".join(row) + " |")
+    path = out_dir / "summary.md"
+    path.write_text("Score of the policy the UCB bandit picks after N pulls (mean [95% CI]); best per column in bold.\n\n"
+                    + "\n".join(lines) + "\n")
+    return path
+
+
 def plot_ranked_policies(group: Group, out_dir: Path):
     """Each policy's mean, +-1 std band, min and max, sorted by mean: shows the distractors."""
     import matplotlib
@@ -196,14 +256,15 @@ def run(args: BanditArgs):
         writer = csv.writer(f)
         writer.writerow(["algorithm", "group", "dataset", "pulls", "mean", "ci_low", "ci_high", "units"])
         writer.writerows(rows)
-    plots = plot_curves(by_dataset, out_dir) if args.plots else []
+    plots = (plot_curves(by_dataset, out_dir) + [plot_summary(by_dataset, out_dir)]) if args.plots else []
+    summary = write_summary_table(by_dataset, out_dir)
     print(f"UCB tuning budget: {args.repeats} repeats, K={args.policies}, alpha={args.ucb_alpha}, "
           f"{int(args.confidence * 100)}% bootstrap CI")
     for g, n, entries in table:
         print(f"\n{g.label} on {g.dataset} ({n} policies; {g.units})")
         print("  " + "  ".join(f"{'N=' + str(p):>20}" for p, *_ in entries))
         print("  " + "  ".join(f"{m:7.1f} [{lo:5.1f},{hi:5.1f}]" for _, m, lo, hi in entries))
-    print(f"\nCSV: {csv_path}" + "".join(f"\nplot: {p}" for p in plots))
+    print(f"\nCSV: {csv_path}\ntable: {summary}" + "".join(f"\nplot: {p}" for p in plots))
     return csv_path
 
 

@@ -235,3 +235,22 @@ def test_bandit_cli_takes_boolean_values(tmp_path):
     out = subprocess.run([sys.executable, "-m", "evaluation.bandit", "--results_dir", str(tmp_path), "--plots", "False"],
                          capture_output=True, text=True, cwd=REPO)
     assert out.returncode != 0 and "no result records" in out.stderr, out.stderr
+
+
+def test_summary_figure_and_table_for_two_methods_on_two_datasets(tmp_path):
+    bc = load_method("bc")
+    for algorithm, dataset, base in [("td3_bc", "ns/a-v0", 50), ("bc", "ns/a-v0", 30), ("td3_bc", "ns/b-v0", 10),
+                                     ("bc", "ns/b-v0", 20)]:
+        for k in range(3):
+            write_record(bc, tmp_path, algorithm, dataset, [base + k, base + k + 1.0])
+    bandit.run(bandit.BanditArgs(results_dir=str(tmp_path), repeats=50, bootstrap=50, max_pulls=100))
+    out = tmp_path / "bandit"
+    assert (out / "summary.png").stat().st_size > 10_000
+    lines = (out / "summary.md").read_text().splitlines()
+    header = [c.strip() for c in next(ln for ln in lines if ln.startswith("| method")).split("|")[2:-1]]
+    assert header == [f"ns/{d}-v0 @ {p}" for d in "ab" for p in (1, 10, 100)]
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]]
+            for ln in lines if ln.startswith("| ") and not ln.startswith("| method")}
+    assert set(rows) == {"bc", "td3_bc"} and all(len(r) == 6 and all("[" in c for c in r) for r in rows.values())
+    assert all(c.startswith("**") for c in rows["td3_bc"][:3] + rows["bc"][3:])  # the better method, bold
+    assert not any(c.startswith("**") for c in rows["bc"][:3] + rows["td3_bc"][3:])
