@@ -26,6 +26,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import tyro
@@ -47,6 +48,13 @@ class SweepArgs:
     sweep_seed: int = 0  # seeds the sampling of configurations and run seeds
     set: tuple[str, ...] = ()  # fixed overrides KEY=VALUE for every run, e.g. num_updates=5000
     group: str | None = None  # sweep group written into every record (the bandit compares one group); default: the config's stem
+    executor: Literal["subprocess", "local", "slurm"] = "subprocess"  # here, W at a time; or a submitit job array
+    slurm_partition: str | None = None  # --executor slurm: the partition to submit to
+    slurm_time: int = 240  # --executor slurm/local: minutes per run before it is killed
+    slurm_gpus: int = 0  # GPUs per run
+    slurm_cpus: int = 4  # CPU cores per run
+    slurm_mem_gb: int = 16  # memory per run
+    wait: bool | None = None  # wait for submitted jobs to finish (default: yes for local, no for slurm)
 
 
 class ConfigError(SystemExit):
@@ -160,6 +168,42 @@ def execute(program: Path, assignments: dict, results_dir: Path, log: Path) -> i
                               stdout=f, stderr=subprocess.STDOUT, cwd=REPO).returncode
 
 
+def submit(args: SweepArgs, program: Path, algorithm: str, todo: list, results_dir: Path, skipped: int) -> dict:
+    """The runs as one submitit job array (SLURM, or local processes); each task runs one method file into the shared
+    results directory, which is safe: records are written atomically under unique names."""
+    import submitit
+
+    if args.executor == "slurm" and not args.slurm_partition:
+        raise ConfigError("error: --executor slurm needs --slurm_partition")
+    results_dir = results_dir.resolve()
+    logs = [results_dir / "logs" / f"{algorithm}-{key}.log" for key, _ in todo]
+    if not todo:
+        print("[sweep] nothing to submit")
+        return {"done": 0, "skipped": skipped, "failed": [], "jobs": []}
+    executor = submitit.AutoExecutor(folder=results_dir / "submitit" / "%j", cluster=args.executor)
+    executor.update_parameters(timeout_min=args.slurm_time, name=f"{algorithm}-sweep", cpus_per_task=args.slurm_cpus,
+                               gpus_per_node=args.slurm_gpus, mem_gb=args.slurm_mem_gb)
+    if args.executor == "slurm":
+        executor.update_parameters(slurm_partition=args.slurm_partition, slurm_array_parallelism=args.workers)
+    jobs = executor.map_array(execute, [program] * len(todo), [a for _, a in todo], [results_dir] * len(todo), logs)
+    print(f"[sweep] submitted {len(jobs)} runs to {args.executor}: job ids {', '.join(j.job_id for j in jobs)}; "
+          f"logs in {results_dir / 'logs'}; rerun this command to skip the finished ones", flush=True)
+    if not (args.wait if args.wait is not None else args.executor == "local"):
+        return {"done": 0, "skipped": skipped, "failed": [], "jobs": [j.job_id for j in jobs]}
+    done, failed = 0, []
+    for job, log in zip(jobs, logs):
+        try:
+            ok = job.result() == 0
+        except Exception as e:  # the job itself died (time limit, node failure, ...)
+            ok = False
+            print(f"[sweep] job {job.job_id} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+        done += ok
+        if not ok:
+            failed.append(log)
+    print(f"[sweep] summary: {done} done, {skipped} skipped, {len(failed)} failed" + "".join(f"\n  failed: {p}" for p in failed))
+    return {"done": done, "skipped": skipped, "failed": [str(p) for p in failed], "jobs": [j.job_id for j in jobs]}
+
+
 def sweep(args: SweepArgs) -> dict:
     if args.runs <= 0 or args.workers <= 0:
         raise ConfigError("error: --runs and --workers must be positive")
@@ -184,6 +228,8 @@ def sweep(args: SweepArgs) -> dict:
             todo.append((key, assignments))
     print(f"[sweep] {algorithm}: {args.runs} runs sampled, {skipped} already have records, {len(todo)} to run "
           f"({args.workers} at a time) -> {results_dir}", flush=True)
+    if args.executor != "subprocess":
+        return submit(args, program, algorithm, todo, results_dir, skipped)
     done, failed, start = 0, [], time.time()
     with cf.ThreadPoolExecutor(args.workers) as pool:
         futures = {pool.submit(execute, program, a, results_dir, results_dir / "logs" / f"{algorithm}-{k}.log"): (k, a)

@@ -254,3 +254,19 @@ def test_summary_figure_and_table_for_two_methods_on_two_datasets(tmp_path):
     assert set(rows) == {"bc", "td3_bc"} and all(len(r) == 6 and all("[" in c for c in r) for r in rows.values())
     assert all(c.startswith("**") for c in rows["td3_bc"][:3] + rows["bc"][3:])  # the better method, bold
     assert not any(c.startswith("**") for c in rows["bc"][:3] + rows["td3_bc"][3:])
+
+
+def test_sweep_through_submitits_local_executor_and_rerun_submits_nothing(sweep_config, tmp_path):
+    path, _ = sweep_config
+    results = tmp_path / "cluster"
+    first = sweep(SweepArgs(config=str(path), runs=2, results_dir=str(results), executor="local"))
+    assert first["done"] == 2 and not first["failed"] and len(first["jobs"]) == 2
+    assert len(list(iter_records(results))) == 2
+    again = sweep(SweepArgs(config=str(path), runs=2, results_dir=str(results), executor="local"))
+    assert again == {"done": 0, "skipped": 2, "failed": [], "jobs": []}
+
+
+def test_slurm_needs_a_partition(sweep_config, tmp_path):
+    path, _ = sweep_config
+    with pytest.raises(ConfigError, match="--slurm_partition"):
+        sweep(SweepArgs(config=str(path), runs=1, results_dir=str(tmp_path / "r"), executor="slurm"))
