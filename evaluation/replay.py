@@ -120,8 +120,11 @@ def frame_recorder(path: str, episodes: int, fps: int):
 
 def record_video(method, act, rec, info, path: str, episodes: int, seed: int, size, fps: int) -> list[int]:
     """Worker 0's first `episodes` episodes (same resets as in the evaluation) through the method's own evaluate."""
+    import warnings
+
     import gymnasium as gym
 
+    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")  # imageio starts ffmpeg; JAX only warns
     try:
         recorder = frame_recorder(path, episodes, fps)
     except ImportError:
