@@ -44,8 +44,8 @@ class Args:
     wandb_entity: str | None = None  # wandb entity (user or team)
     wandb_mode: Literal["online", "offline", "disabled"] = "online"  # offline and disabled need no network
     # --- Optimisation ---
-    lr: float = 3e-4  # Adam learning rate (critic and entropy coefficient)
-    actor_lr: float = 3e-5  # Adam learning rate of the actor
+    lr: float = 3e-4  # Adam learning rate
+    actor_lr: float = 3e-5  # Adam learning rate of the actor (lr: critic and entropy coefficient)
     batch_size: int = 256  # transitions per update
     gamma: float = 0.99  # discount factor
     polyak_step: float = 0.005  # target network update rate (tau)
@@ -148,9 +148,8 @@ def cql_actions(state: State, batch, rng, num_samples: int):
     random_action = jax.random.uniform(rng_rand, (n, batch_size, action_dim), minval=-1, maxval=1)
     pi_action, pi_log_prob = sample_action(state.actor.apply_fn, state.actor.params,
                                            jnp.concatenate([batch.obs, batch.next_obs]), rng_pi, n)  # (n, 2 * batch, ...)
-    actions = jnp.concatenate([random_action, pi_action[:, :batch_size], pi_action[:, batch_size:]])
-    log_density = jnp.concatenate([jnp.full((n, batch_size), action_dim * jnp.log(0.5)), pi_log_prob[:, :batch_size],
-                                   pi_log_prob[:, batch_size:]])
+    actions = jnp.concatenate([random_action, *jnp.split(pi_action, 2, axis=1)])  # uniform, pi(s), pi(s')
+    log_density = jnp.concatenate([jnp.full((n, batch_size), action_dim * jnp.log(0.5)), *jnp.split(pi_log_prob, 2, axis=1)])
     return jax.lax.stop_gradient(actions), jax.lax.stop_gradient(log_density)
 
 

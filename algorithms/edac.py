@@ -138,17 +138,13 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
 
 
 def critic_action_gradients(apply_fn, params, obs, action, num_critics):
-    """dQ_i(s_b, a_b)/da for every critic i and sample b, (N, batch, action_dim), in one backward pass:
-    critic i sees its own copy a_i of the actions, so d(sum of all Q)/d a_i is critic i's gradient."""
+    """dQ_i(s, a)/da per critic, (N, batch, |A|), in one backward pass: critic i gets its own copy a_i of the actions."""
     actions = jnp.broadcast_to(action, (num_critics, *action.shape))
     return jax.grad(lambda a: apply_fn(params, obs, a).sum())(actions)
 
 
 def ensemble_diversity(grads):
-    """EDAC eq. 4: sum over critic pairs i != j of <g_i, g_j> / (N - 1), batch mean.
-
-    grads: (N, batch, action_dim); unit-normalised first, as in the authors' code.
-    """
+    """EDAC eq. 4: sum over pairs i != j of <g_i, g_j> / (N - 1), batch mean; g unit-normalised as the authors do."""
     g = grads / (jnp.linalg.norm(grads, axis=-1, keepdims=True) + 1e-6)
     sum_all = (g.sum(0) ** 2).sum(-1)  # sum_ij <g_i, g_j> = |sum_i g_i|^2
     return ((sum_all - (g ** 2).sum((0, 2))) / (g.shape[0] - 1)).mean()

@@ -165,10 +165,12 @@ def test_method_files_import_third_party_packages_only():
                 assert top not in local or top in sys.stdlib_module_names, (f.name, line)
 
 
-def test_td3_bc_diff_against_bc_stays_small():
-    out = subprocess.run(["diff", REPO / "algorithms/bc.py", REPO / "algorithms/td3_bc.py"], capture_output=True, text=True)
+@pytest.mark.parametrize("parent, child, released", [("bc", "td3_bc", 142), ("td3_bc", "rebrac", 84), ("td3_bc", "iql", 196),
+                                                     ("sac_n", "edac", 27), ("sac_n", "cql", 44)])
+def test_a_child_method_adds_no_more_lines_than_in_the_released_code(parent, child, released):
+    out = subprocess.run(["diff", REPO / f"algorithms/{parent}.py", REPO / f"algorithms/{child}.py"], capture_output=True, text=True)
     changed = [line for line in out.stdout.splitlines() if line[:1] in "<>"]
-    assert len(changed) < 142, len(changed)  # the released code needed 142
+    assert len(changed) <= released, len(changed)
 
 
 def test_wandb_offline_logs_a_real_run_without_network(pendulum_unnormalised, tmp_path, monkeypatch):
