@@ -104,6 +104,9 @@ def test_dt_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path):
     args = dt.Args(dataset=pendulum_expert, num_updates=1500, results_dir=str(tmp_path), **SMALL, **FAST)
     rec = load_record(dt.main(args))
     assert rec.returns.mean() >= 0.9 * episode_mean_return(pendulum_expert), rec.returns
+    # Like any method's record, it replays through the method file to the same returns.
+    from evaluation.replay import ReplayArgs, replay
+    np.testing.assert_array_equal(replay(ReplayArgs(record=str(rec.path)))["returns"], rec.returns)
 
 
 def test_a_higher_target_return_gives_a_higher_return(pendulum_expert_and_weak, tmp_path):
