@@ -4,7 +4,7 @@
 """
 
 # ============================================================ shared: imports =========
-import contextlib, difflib, json, os, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
+import contextlib, difflib, json, os, shutil, signal, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -18,6 +18,7 @@ import minari
 import numpy as np
 import optax
 import tyro
+from flax import serialization
 from flax.training.train_state import TrainState
 from flax.traverse_util import flatten_dict
 
@@ -37,6 +38,9 @@ class Args:
     eval_final_episodes: int = 1000  # episodes of the final policy saved in the result record
     results_dir: str = "results"  # directory for result records (one file per run)
     group: str | None = None  # sweep group, saved in the record (the bandit compares one group's policies); also the wandb group
+    checkpoint_interval_s: float = 600.0  # save the full training state at the first evaluation after this many seconds (0: each)
+    resume: bool = False  # continue the newest unfinished run in results_dir with these arguments, if there is one
+    resume_id: str | None = None  # continue this unfinished run (the id an interrupted run prints)
     normalize_obs: bool = True  # standardise observations with dataset mean and std
     # --- Logging ---
     wandb: bool = False  # log to Weights & Biases
@@ -312,7 +316,7 @@ def evaluate(act, actor_params, obs_mean, obs_std, info: DatasetInfo, num_episod
     returns, running, t = [[] for _ in range(n)], np.zeros(n), 0
     while any(len(r) < q for r, q in zip(returns, quota)):
         keys = np.asarray(jax.random.split(jax.random.fold_in(rng, t), 1024)) if t % 1024 == 0 else keys  # ~0.1 ms a split
-        action = np.asarray(act(actor_params, (flatten_obs(obs) - obs_mean) / obs_std, keys[t % 1024]))
+        action = np.clip(np.nan_to_num(np.asarray(act(actor_params, (flatten_obs(obs) - obs_mean) / obs_std, keys[t % 1024]))), -1, 1)
         t += 1
         obs, reward, terminated, truncated, _ = envs.step(info.action_low + (action + 1) * (info.action_high - info.action_low) / 2)
         running += reward
@@ -343,16 +347,16 @@ def check_args(args):
         raise SystemExit("error: " + "; ".join(problems))
 
 
-def write_record(args, info: DatasetInfo, returns, params, wall_time: float, history: list) -> Path:
+def write_record(args, info: DatasetInfo, returns, params, wall_time: float, history: list, run_id: str,
+                 diverged_at: int | None) -> Path:
     """One self-describing .npz per run, written atomically, never replacing another run's file."""
     scores = normalised_score(returns, info)
-    run_id = f"{ALGORITHM}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:8]}"
     meta = {"format": "unifloral-record-v1", "algorithm": ALGORITHM, "dataset": info.dataset_id,
             "dataset_arg": args.dataset, "group": args.group, "run_id": run_id, "args": asdict(args),
             "env_id": info.env_spec.id, "normalised": scores is not None, "ref_min_score": info.ref_min_score,
             "ref_max_score": info.ref_max_score, "num_episodes": len(returns), "mean_return": float(np.mean(returns)),
             "mean_score": None if scores is None else float(np.mean(scores)), "wall_time_s": wall_time,
-            "history": history}
+            "history": history, "diverged": diverged_at is not None, "diverged_at": diverged_at}
     arrays = {"returns": np.asarray(returns), **({} if scores is None else {"scores": scores}),
               **{f"params/{k}": np.asarray(v) for k, v in flatten_dict(jax.device_get(params), sep="/").items()}}
     tmp, final = Path(args.results_dir) / f".{run_id}.tmp", Path(args.results_dir) / f"{run_id}.npz"
@@ -373,6 +377,63 @@ def make_logger(args):
     run = wandb.init(project=args.wandb_project, entity=args.wandb_entity, group=args.group,
                      mode=args.wandb_mode, config={"algorithm": ALGORITHM, **asdict(args)})
     return (lambda metrics, step: run.log(metrics, step=step)), (lambda summary: (run.summary.update(summary), run.finish()))
+
+
+RESUME_ARGS = ("resume", "resume_id", "checkpoint_interval_s")  # may differ between a run and its continuation
+
+
+def run_args(args) -> dict:
+    return {k: v for k, v in json.loads(json.dumps(asdict(args), default=list)).items() if k not in RESUME_ARGS}
+
+
+def checkpoint_path(args, run_id: str) -> Path:
+    return Path(args.results_dir) / ".inprogress" / run_id / "checkpoint.msgpack"
+
+
+def save_checkpoint(args, run_id: str, state, meta: dict):
+    """The full training state and the run so far, atomically: temporary file, fsync, then rename over the last one."""
+    path = checkpoint_path(args, run_id)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = serialization.msgpack_serialize({"meta": json.dumps({"algorithm": ALGORITHM, "args": run_args(args), **meta}),
+                                            "state": serialization.to_state_dict(jax.device_get(state))})
+    with open(path.with_suffix(".tmp"), "wb") as f:
+        f.write(blob)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(path.with_suffix(".tmp"), path)
+
+
+def load_checkpoint(args, run_id: str, template):
+    """(state, meta) of an unfinished run, refused in one line when corrupt or made with other arguments."""
+    path = checkpoint_path(args, run_id)
+    try:
+        raw = serialization.msgpack_restore(path.read_bytes())
+        meta, state = json.loads(raw["meta"]), serialization.from_state_dict(template, raw["state"])
+    except Exception as e:  # missing, truncated, or not a checkpoint of this method
+        raise SystemExit(f"error: checkpoint {path} is missing or unreadable ({type(e).__name__}: {str(e)[:120]}); "
+                         f"start a new run without --resume_id")
+    theirs, mine = meta["args"], run_args(args)
+    if diff := [f"{k}={theirs.get(k)!r}" for k in sorted(theirs.keys() | mine.keys()) if theirs.get(k) != mine.get(k)]:
+        raise SystemExit(f"error: run {run_id} was started with other arguments ({', '.join(diff[:4])}); "
+                         f"resume it with those, or start a new run")
+    return jax.device_put(state), meta
+
+
+def restore_signals(handlers: dict):
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler)
+
+
+def resumable_run(args) -> str | None:
+    """--resume_id, or with --resume True the newest unfinished run of this method with the same arguments."""
+    if args.resume_id or not args.resume:
+        return args.resume_id
+    for path in sorted(Path(args.results_dir).glob(".inprogress/*/checkpoint.msgpack"), key=os.path.getmtime, reverse=True):
+        with contextlib.suppress(Exception):
+            meta = json.loads(serialization.msgpack_restore(path.read_bytes())["meta"])
+            if meta["algorithm"] == ALGORITHM and meta["args"] == run_args(args):
+                return path.parent.name
+    return None
 # ============================================================ end shared: results =====
 
 
@@ -392,28 +453,53 @@ def main(args):
     log, finish_log = make_logger(args)
     rng_init, rng_train = jax.random.split(jax.random.PRNGKey(args.seed))
     state, act = create_state(args, obs_dim, action_dim, rng_init), make_act(args, action_dim)
+    run_id, first, history, elapsed = resumable_run(args), 1, [], 0.0
+    if run_id:
+        state, meta = load_checkpoint(args, run_id, state)
+        first, history, elapsed = meta["chunk"] + 1, meta["history"], meta["elapsed_s"]
+        print(f"[{ALGORITHM}] resuming run {run_id} after update {meta['chunk'] * args.eval_interval}", flush=True)
+    run_id = run_id or f"{ALGORITHM}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:8]}"
 
     @jax.jit
     def train_chunk(state, data, rng):  # eval_interval updates in one compiled call; data is an argument, not a constant
         return jax.lax.scan(make_train_step(args, data), state, jax.random.split(rng, args.eval_interval))
 
-    start, train_time, history, num_chunks = time.time(), 0.0, [], args.num_updates // args.eval_interval
-    for chunk in range(1, num_chunks + 1):
-        t0 = time.time()
+    start, train_time, num_chunks, saved, diverged_at = time.time(), 0.0, args.num_updates // args.eval_interval, time.time(), None
+    stop = []  # SIGINT / SIGTERM: checkpoint at the end of the chunk being trained, then exit
+    handlers = {s: signal.signal(s, lambda sig, _: stop.append(sig)) for s in (signal.SIGINT, signal.SIGTERM)}
+    for chunk in range(first, num_chunks + 1):
+        t0, last_finite = time.time(), state
         state, metrics = jax.block_until_ready(train_chunk(state, data, jax.random.fold_in(rng_train, chunk)))
         train_time += time.time() - t0
+        if bad := [k for k, v in metrics.items() if not np.isfinite(v).all()] or \
+                [k for k, v in flatten_dict(serialization.to_state_dict(state)).items() if not np.isfinite(v).all()]:
+            nonfinite = [np.argmax(~np.isfinite(metrics[k])) for k in bad if k in metrics] or [args.eval_interval - 1]
+            diverged_at, state = (chunk - 1) * args.eval_interval + int(min(nonfinite)) + 1, last_finite
+            print(f"[{ALGORITHM}] diverged: {bad[0]} is not finite at update {diverged_at}; evaluating the last finite "
+                  f"parameters (update {(chunk - 1) * args.eval_interval})", flush=True)
+            break
         returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_episodes, args.eval_workers, args.seed * 100_003 + chunk)
         scores, done = normalised_score(returns, info), chunk * args.eval_interval
         score_msg = f"score {scores.mean():6.1f}" if scores is not None else "score unnormalised"
-        print(f"[{ALGORITHM}] {done}/{args.num_updates} updates | {score_msg} | return {returns.mean():8.1f} | {done / train_time:7.0f} "
-              f"updates/s | ETA {(time.time() - start) / chunk * (num_chunks - chunk) / 60:5.1f} min", flush=True)
+        rate = (chunk - first + 1) * args.eval_interval / train_time
+        print(f"[{ALGORITHM}] {done}/{args.num_updates} updates | {score_msg} | return {returns.mean():8.1f} | {rate:7.0f} "
+              f"updates/s | ETA {(time.time() - start) / (chunk - first + 1) * (num_chunks - chunk) / 60:5.1f} min", flush=True)
         history.append({"updates": done, "eval/return": float(returns.mean()),
                         **({} if scores is None else {"eval/score": float(scores.mean())}),
                         **{k: float(np.nanmean(v)) for k, v in metrics.items()}})
         log(history[-1], done)
+        if stop or time.time() - saved >= args.checkpoint_interval_s:
+            save_checkpoint(args, run_id, state, {"chunk": chunk, "history": history, "elapsed_s": elapsed + time.time() - start})
+            saved = time.time()
+        if stop:
+            restore_signals(handlers)
+            raise SystemExit(f"[{ALGORITHM}] interrupted after update {done}; checkpoint saved. Continue with the same "
+                             f"arguments plus --resume_id {run_id} (or --resume True)")
+    restore_signals(handlers)
     returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_final_episodes, args.eval_workers, args.seed * 100_003)
     path = write_record(args, info, returns, {"actor": state.actor.params, "obs_mean": obs_mean, "obs_std": obs_std},
-                        time.time() - start, history)
+                        elapsed + time.time() - start, history, run_id, diverged_at)
+    shutil.rmtree(checkpoint_path(args, run_id).parent, ignore_errors=True)  # the record is written: nothing to resume
     scores = normalised_score(returns, info)
     final = {"final/return": float(returns.mean()), **({} if scores is None else {"final/score": float(scores.mean())})}
     print(f"[{ALGORITHM}] final: {len(returns)} episodes, " + ", ".join(f"mean {k[6:]} {v:.1f}" for k, v in final.items())

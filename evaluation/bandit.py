@@ -48,6 +48,7 @@ class Group:
     def __init__(self, algorithm, dataset, group, records):
         self.algorithm, self.dataset, self.group = algorithm, dataset, group
         self.label = algorithm if group in (None, algorithm) else f"{algorithm} [{group}]"
+        self.diverged = sum(bool(r.meta.get("diverged")) for r in records)
         args = [r.meta["args"] for r in records]
         self.varying = sorted(k for k in set().union(*args) if len({json.dumps(a.get(k)) for a in args}) > 1)
         self.normalised = all(r.meta["normalised"] for r in records)
@@ -236,7 +237,8 @@ def run(args: BanditArgs):
     groups = load_groups(args.results_dir)
     print(f"[bandit] {len(groups)} group(s) under {args.results_dir} (algorithm, dataset, sweep group):")
     for g in groups:
-        print(f"  {g.label} on {g.dataset}: {len(g.counts)} policies; arguments that vary: {', '.join(g.varying) or 'none'}")
+        print(f"  {g.label} on {g.dataset}: {len(g.counts)} policies ({g.diverged} diverged, included); "
+              f"arguments that vary: {', '.join(g.varying) or 'none'}")
     for g in groups:
         if len(g.counts) < args.policies:
             print(f"warning: {g.label} on {g.dataset}: only {len(g.counts)} policies (< K={args.policies}); "

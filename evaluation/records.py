@@ -4,7 +4,8 @@ A record holds
   meta     JSON: format, algorithm, dataset (Minari id), dataset_arg, group (sweep group or None),
            run_id, args (all flags),
            env_id, normalised, ref_min_score, ref_max_score, num_episodes, mean_return,
-           mean_score, wall_time_s, history (one entry per evaluation during training)
+           mean_score, wall_time_s, history (one entry per evaluation during training),
+           diverged, diverged_at (the update where training became non-finite, or None)
   returns  per-episode undiscounted returns of the final policy (float64)
   scores   per-episode normalised scores, 100 * (return - ref_min) / (ref_max - ref_min);
            absent when the dataset has no reference scores (meta["normalised"] is False)

@@ -21,6 +21,7 @@ import dataclasses
 import hashlib
 import io
 import json
+import os
 import subprocess
 import sys
 import time
@@ -149,7 +150,7 @@ def canonical(args_obj) -> dict:
 
 def check_group(results_dir: Path, algorithm: str, group: str, planned: dict, swept: set):
     """One group, one method: its records share every argument except the seed and the swept ones."""
-    ignore = {"seed", "results_dir", *swept}
+    ignore = {"seed", "results_dir", "resume", "resume_id", "checkpoint_interval_s", *swept}
     mine = {k: v for k, v in planned.items() if k not in ignore}
     for rec in iter_records(results_dir) if results_dir.exists() else ():
         theirs = {k: v for k, v in rec.meta["args"].items() if k not in ignore}
@@ -161,10 +162,19 @@ def check_group(results_dir: Path, algorithm: str, group: str, planned: dict, sw
                               f"{mine['dataset']} with other fixed arguments ({shown}); pass --group NAME for a new group")
 
 
+# Started in place of the method file: it asks the kernel for SIGTERM when the runner dies (kill -9 included; Linux's
+# PR_SET_PDEATHSIG, kept across exec), then becomes the method. A run answers SIGTERM with a checkpoint and exits, so
+# a rerun of the runner resumes it instead of racing an orphan that would write a second record.
+WITH_PARENT = ("import ctypes, os, signal, sys; getattr(ctypes.CDLL(None), 'prctl', lambda *a: 0)(1, signal.SIGTERM); "
+               "os.getppid() == int(sys.argv[1]) or sys.exit('the sweep runner is gone'); "
+               "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])")
+
+
 def execute(program: Path, assignments: dict, results_dir: Path, log: Path) -> int:
     argv = [x for k, v in assignments.items() for x in (f"--{k}", *cli_value(v).split(" "))]
     with open(log, "w") as f:
-        return subprocess.run([sys.executable, str(program), *argv, "--results_dir", str(results_dir)],
+        return subprocess.run([sys.executable, "-c", WITH_PARENT, str(os.getpid()), str(program), *argv,
+                               "--results_dir", str(results_dir), "--resume", "True"],
                               stdout=f, stderr=subprocess.STDOUT, cwd=REPO).returncode
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 _ROOT = tempfile.mkdtemp(prefix="unifloral-minari-")
@@ -119,3 +120,16 @@ def dict_obs_dataset(request):
     did = make_fixture(f"unifloral-test/{request.param}/random-v0", env_id, [random_policy], [40],
                        seed=7, env_kwargs=kwargs)
     return did, env_id, kwargs, _built[did]
+
+
+@pytest.fixture
+def sweep_config(tmp_path, pendulum_expert):
+    """A two-parameter BC sweep over the expert fixture with tiny budgets (seconds a run)."""
+    cfg = {"program": "algorithms/bc.py", "method": "random", "parameters": {
+        "dataset": {"value": pendulum_expert}, "num_updates": {"value": 200}, "eval_interval": {"value": 100},
+        "eval_episodes": {"value": 1}, "eval_workers": {"value": 2}, "eval_final_episodes": {"value": 3},
+        "batch_size": {"value": 16}, "hidden_dims": {"value": [8]}, "normalize_obs": {"values": [True, False]},
+        "lr": {"values": [1e-3, 3e-4]}, "seed": {"values": list(range(10))}}}
+    path = tmp_path / "bc.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path, cfg

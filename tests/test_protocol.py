@@ -107,7 +107,8 @@ def write_record(bc, tmp_path, algorithm, dataset, returns):
     info = bc.DatasetInfo(dataset, gym.spec("InvertedPendulum-v5"), np.array([-3.0]), np.array([3.0]), 0.0, 100.0,
                           np.array([10]))
     args = bc.Args(results_dir=str(tmp_path))
-    return bc.write_record(args, info, np.asarray(returns, float), {"actor": {"w": np.zeros(2)}}, 1.0, [])
+    return bc.write_record(args, info, np.asarray(returns, float), {"actor": {"w": np.zeros(2)}}, 1.0, [],
+                           f"{algorithm}-{np.random.randint(1 << 30)}", None)
 
 
 def test_grouping_reads_content_and_skips_foreign_or_truncated_files(tmp_path, capsys):
@@ -128,18 +129,6 @@ def test_grouping_reads_content_and_skips_foreign_or_truncated_files(tmp_path, c
     assert "N=1" in out and "N=20" in out and "normalised score" in out
     assert len(csv_path.read_text().splitlines()) == 1 + 3 * 20
     assert len(list(csv_path.parent.glob("tuning-*.png"))) == 2 and len(list(csv_path.parent.glob("policies-*.png"))) == 3
-
-
-@pytest.fixture
-def sweep_config(tmp_path, pendulum_expert):
-    cfg = {"program": "algorithms/bc.py", "method": "random", "parameters": {
-        "dataset": {"value": pendulum_expert}, "num_updates": {"value": 200}, "eval_interval": {"value": 100},
-        "eval_episodes": {"value": 1}, "eval_workers": {"value": 2}, "eval_final_episodes": {"value": 3},
-        "batch_size": {"value": 16}, "hidden_dims": {"value": [8]}, "normalize_obs": {"values": [True, False]},
-        "lr": {"values": [1e-3, 3e-4]}, "seed": {"values": list(range(10))}}}
-    path = tmp_path / "bc.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path, cfg
 
 
 def test_sweep_runs_resumes_and_survives_a_failing_run(sweep_config, tmp_path):

@@ -1,0 +1,139 @@
+"""Long runs survive: a killed run resumes bit-identically, SIGTERM checkpoints, divergence is recorded, seeds repeat."""
+
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import REPO, load_method
+from evaluation import bandit
+from evaluation.records import iter_records, load_record
+from evaluation.sweep import SweepArgs, sweep
+
+td3_bc = load_method("td3_bc")
+RUN = dict(num_updates=1200, eval_interval=100, eval_episodes=2, eval_workers=2, eval_final_episodes=6, batch_size=32,
+           hidden_dims=(32, 32))
+
+
+def argv(**kw):
+    out = []
+    for k, v in kw.items():
+        out += [f"--{k}", *map(str, v)] if isinstance(v, tuple) else [f"--{k}", str(v)]
+    return out
+
+
+def checkpoints(results):
+    return list(Path(results).glob(".inprogress/*/checkpoint.msgpack"))
+
+
+def same_params(a, b):
+    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_a_killed_run_resumes_and_finishes_bit_identically(pendulum_mixed, tmp_path):
+    killed = tmp_path / "killed"
+    run = [sys.executable, str(REPO / "algorithms/td3_bc.py"),
+           *argv(dataset=pendulum_mixed, results_dir=killed, checkpoint_interval_s=0, **RUN)]
+    proc = subprocess.Popen(run, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 180
+    while not checkpoints(killed) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert checkpoints(killed) and not list(killed.glob("*.npz")), "the run should die between its checkpoints and its end"
+    resumed = load_record(td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(killed), resume=True, **RUN)))
+    straight = load_record(td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "straight"), **RUN)))
+    assert same_params(resumed.params, straight.params)
+    np.testing.assert_array_equal(resumed.returns, straight.returns)
+    assert resumed.meta["history"] == straight.meta["history"] and len(resumed.meta["history"]) == 12
+    assert not checkpoints(killed)  # a finished run deletes its in-progress checkpoint
+
+
+def test_sigterm_saves_a_checkpoint_and_names_the_resume_command(pendulum_mixed, tmp_path):
+    run = [sys.executable, "-u", str(REPO / "algorithms/td3_bc.py"), *argv(dataset=pendulum_mixed, results_dir=tmp_path, **RUN)]
+    proc = subprocess.Popen(run, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:  # the first evaluation: training (and its signal handling) has started
+        if "100/1200 updates" in line:
+            break
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0 and "checkpoint saved" in err, err
+    run_id = re.search(r"--resume_id (\S+)", err).group(1)
+    assert [p.parent.name for p in checkpoints(tmp_path)] == [run_id]
+    rec = load_record(td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), resume_id=run_id, **RUN)))
+    assert rec.meta["run_id"] == run_id and rec.meta["history"][-1]["updates"] == 1200 and not checkpoints(tmp_path)
+
+
+def test_resume_refuses_other_arguments_and_corrupt_checkpoints(pendulum_mixed, tmp_path):
+    proc = subprocess.Popen([sys.executable, str(REPO / "algorithms/td3_bc.py"),
+                             *argv(dataset=pendulum_mixed, results_dir=tmp_path, checkpoint_interval_s=0, **RUN)],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while not checkpoints(tmp_path) and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    run_id = checkpoints(tmp_path)[0].parent.name
+    with pytest.raises(SystemExit, match=r"started with other arguments \(lr=0.0003\)") as e:
+        td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), resume_id=run_id, **{**RUN, "lr": 1e-3}))
+    assert "\n" not in str(e.value)
+    path = checkpoints(tmp_path)[0]
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(SystemExit, match="is missing or unreadable"):
+        td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), resume_id=run_id, **RUN))
+
+
+def test_a_diverging_run_stops_and_records_its_last_finite_policy(pendulum_mixed, tmp_path, capsys):
+    args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), lr=1e4, **RUN)
+    rec = load_record(td3_bc.main(args))
+    out = capsys.readouterr().out
+    assert rec.meta["diverged"] and 1 <= rec.meta["diverged_at"] <= 1200 and "diverged:" in out
+    assert np.isfinite(rec.returns).all() and len(rec.returns) == 6
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(rec.params))
+    groups = bandit.load_groups(tmp_path)
+    assert groups[0].diverged == 1
+    bandit.run(bandit.BanditArgs(results_dir=str(tmp_path), repeats=10, bootstrap=10, max_pulls=5, plots=False))
+    assert "1 diverged" in capsys.readouterr().out
+
+
+TINY = dict(num_updates=100, eval_interval=50, eval_episodes=2, eval_workers=2, eval_final_episodes=3, batch_size=16)
+SIZES = {"dt": dict(context_len=4, embed_dim=16, num_layers=1, warmup_updates=10), "sac_n": dict(num_critics=2),
+         "edac": dict(num_critics=2), "cql": dict(num_critics=2, cql_num_samples=2)}
+
+
+@pytest.mark.parametrize("method", ["bc", "td3_bc", "rebrac", "iql", "sac_n", "edac", "cql", "dt"])
+def test_the_same_seed_gives_the_same_numbers(method, pendulum_mixed, tmp_path):
+    module = load_method(method)
+    size = SIZES.get(method, {}) if method == "dt" else {"hidden_dims": (16, 16), **SIZES.get(method, {})}
+    run = lambda seed, where: load_record(module.main(module.Args(dataset=pendulum_mixed, seed=seed, results_dir=str(tmp_path / where),
+                                                                  **TINY, **size)))
+    a, b, c = run(0, "a"), run(0, "b"), run(1, "c")
+    assert same_params(a.params, b.params) and np.array_equal(a.returns, b.returns)
+    assert a.meta["history"] == b.meta["history"]
+    assert not same_params(a.params, c.params)
+
+
+def test_sweep_rerun_after_killing_the_runner_loses_and_duplicates_nothing(sweep_config, tmp_path):
+    path, _ = sweep_config
+    results = tmp_path / "r"
+    runner = subprocess.Popen([sys.executable, "-m", "evaluation.sweep", str(path), "--runs", "3", "--workers", "1",
+                               "--results_dir", str(results), "--set", "num_updates=3000"],
+                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 180
+    in_flight = lambda: [log for log in results.glob("logs/*.log") if "100/3000 updates" in log.read_text()]
+    while (len(list(results.glob("*.npz"))) < 1 or len(in_flight()) < 2) and time.time() < deadline:
+        time.sleep(0.05)  # one run finished, the next one training
+    runner.kill()  # kill -9: its running method process gets SIGTERM (it dies with its parent) and stops
+    runner.wait()
+    time.sleep(3)
+    before = {r.meta["run_id"] for r in iter_records(results)}
+    assert len(before) == 1 and len(checkpoints(results)) == 1  # the run in flight stopped and saved its state
+    summary = sweep(SweepArgs(config=str(path), runs=3, workers=1, results_dir=str(results), set=("num_updates=3000",)))
+    records = list(iter_records(results))
+    assert len(records) == 3 and before <= {r.meta["run_id"] for r in records}
+    assert len({r.meta["args"]["seed"] for r in records}) == 3 and summary["skipped"] == len(before)
