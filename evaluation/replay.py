@@ -147,7 +147,9 @@ def replay(args: ReplayArgs) -> dict:
     if args.video:
         os.environ["MUJOCO_GL"] = os.environ["PYOPENGL_PLATFORM"] = pick_gl_backend()  # before MuJoCo is imported
     rec, method, run_args, info = load_policy(args.record)
-    episodes = args.episodes or rec.meta["num_episodes"]
+    episodes = rec.meta["num_episodes"] if args.episodes is None else args.episodes
+    if episodes <= 0 or args.video_episodes <= 0 or (args.workers is not None and args.workers <= 0):
+        raise SystemExit("error: --episodes, --video_episodes and --workers must be positive")
     seed = final_evaluation_seed(run_args) if args.seed is None else args.seed
     act = method.make_act(run_args, len(info.action_low))
     returns = method.evaluate(act, rec.params["actor"], rec.params["obs_mean"], rec.params["obs_std"], info, episodes,
