@@ -12,6 +12,8 @@ def load_method(name_or_path):
     path = Path(name_or_path) if str(name_or_path).endswith(".py") else ALGORITHMS / f"{name_or_path}.py"
     if not path.exists():
         raise SystemExit(f"error: no method file {path}")
+    if str(path.resolve().parent) not in sys.path:  # as when run as a script: mopo.py imports dynamics.py beside it
+        sys.path.insert(0, str(path.resolve().parent))
     spec = importlib.util.spec_from_file_location(f"method_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # tyro and inspect look classes up through their module
