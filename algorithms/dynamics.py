@@ -102,11 +102,11 @@ class WorldModel:
     def terminated(self, next_obs):
         return terminated(json.loads(self.termination), next_obs)
 
-
-def disagreement(delta_means):
-    """MOReL's discrepancy: the largest distance between two elites' predicted state changes for the same input,
-    (elites, batch, obs_dim) -> (batch,)."""
-    return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).max((0, 1))
+    @staticmethod
+    def disagreement(delta_means):
+        """MOReL's discrepancy: the largest distance between two elites' predicted state changes for the same input,
+        (elites, batch, obs_dim) -> (batch,)."""
+        return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).max((0, 1))
 
 
 # ---------------------------------------------------------------- termination rules
@@ -205,7 +205,7 @@ def dataset_statistics(model: WorldModel, data, chunk: int = 8192):
     """(mean disagreement over the dataset, its smallest reward): what MOReL's thresholds are relative to."""
     @jax.jit
     def chunk_disagreement(obs, action):
-        return disagreement(model.predict(obs, action)[0][..., :-1]).sum()
+        return model.disagreement(model.predict(obs, action)[0][..., :-1]).sum()
 
     total = sum(float(chunk_disagreement(data.obs[i:i + chunk], data.action[i:i + chunk])) for i in range(0, len(data.obs), chunk))
     return total / len(data.obs), float(data.reward.min())

@@ -1,5 +1,4 @@
-"""MOPO (Yu et al., 2020): SAC-N on real data mixed with short world-model rollouts whose reward is penalised by the
-model's uncertainty. The world model is trained first, once per dataset, by dynamics.py.
+"""MOPO (Yu et al., 2020): SAC-N on real data and on world-model rollouts whose reward is penalised by uncertainty.
 
     python algorithms/dynamics.py --dataset hopper-medium && python algorithms/mopo.py --dataset hopper-medium
 """
@@ -171,8 +170,8 @@ def rollout(args, state: State, data, rng) -> State:
         elite = jax.random.randint(rng_elite, (len(obs),), 0, len(mean)), jnp.arange(len(obs))
         sample = (mean + std * jax.random.normal(rng_noise, mean.shape))[elite]
         next_obs, done = obs + sample[:, :-1], state.model.terminated(obs + sample[:, :-1])
-        # The unified paper's MOPO penalty: the elites' standard deviation of the predicted state change (its norm).
-        reward = sample[:, -1] - args.penalty_coef * jnp.linalg.norm(mean[..., :-1].std(0), axis=-1)
+        penalty = args.penalty_coef * jnp.linalg.norm(mean[..., :-1].std(0), axis=-1)  # the elites' std of the state change
+        reward = sample[:, -1] - penalty  # MOPO's penalised reward (eq. 5), with the unified paper's uncertainty
         new = Transitions(obs, action, reward, next_obs, done.astype(jnp.float32), action, timestep)
         return (next_obs, timestep + 1, alive & ~done), (new, alive)
 
