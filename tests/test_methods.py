@@ -131,8 +131,10 @@ def test_shared_blocks_are_identical_in_every_method_file():
     assert set(reference) == {"imports", "data", "evaluation", "results", "training loop"}
     for f in files[1:]:
         blocks = extract_blocks(f.read_text())
-        # DT evaluates with a per-worker context of past steps, so only its evaluation is its own.
-        assert set(blocks) == set(reference) - ({"evaluation"} if f.stem == "dt" else set()), f.name
+        # DT evaluates with a per-worker context of past steps, so only its evaluation is its own; dynamics.py trains
+        # the world model (no policy), so it shares only the imports and the data.
+        expected = {"dt": set(reference) - {"evaluation"}, "dynamics": {"imports", "data"}}.get(f.stem, set(reference))
+        assert set(blocks) == expected, f.name
         for name in blocks:
             assert blocks[name] == reference[name], f"shared block '{name}' differs in {f.name}"
 
@@ -140,7 +142,7 @@ def test_shared_blocks_are_identical_in_every_method_file():
 def test_the_method_comes_first_and_the_shared_blocks_stay_short():
     """Docstring, imports, Args, the method (networks ... make_act), then the shared plumbing: under 350 lines (259
     before resuming from checkpoints and handling divergence moved into it)."""
-    for f in method_files():
+    for f in [f for f in method_files() if f.stem != "dynamics"]:
         text = f.read_text()
         order = [text.index(s) for s in ("# ===", "class Args", "def create_state", "def make_train_step",
                                          "def make_act", "# ============================================================ shared: data")]
@@ -158,16 +160,19 @@ def test_every_method_file_loads_data_through_its_own_block(method, pendulum_exp
 
 
 def test_method_files_import_third_party_packages_only():
-    local = {p.stem for p in REPO.iterdir()} | {"dataset_builder", "evaluation", "tests"}
+    """The one exception: the model-based files import the world model from dynamics.py."""
+    local = {p.stem for p in REPO.iterdir()} | {p.stem for p in (REPO / "algorithms").iterdir()} | {"dataset_builder", "tests"}
     for f in method_files():
         for line in f.read_text().splitlines():
             if line.startswith(("import ", "from ")):
                 top = line.split()[1].split(".")[0]
-                assert top not in local or top in sys.stdlib_module_names, (f.name, line)
+                allowed = top == "dynamics" and f.stem in ("mopo", "morel", "combo", "unifloral")
+                assert top not in local or top in sys.stdlib_module_names or allowed, (f.name, line)
 
 
 @pytest.mark.parametrize("parent, child, released", [("bc", "td3_bc", 142), ("td3_bc", "rebrac", 84), ("td3_bc", "iql", 196),
-                                                     ("sac_n", "edac", 27), ("sac_n", "cql", 44)])
+                                                     ("sac_n", "edac", 27), ("sac_n", "cql", 44),
+                                                     ("sac_n", "mopo", 84), ("mopo", "morel", 15), ("mopo", "combo", 54)])
 def test_a_child_method_adds_no_more_lines_than_in_the_released_code(parent, child, released):
     out = subprocess.run(["diff", REPO / f"algorithms/{parent}.py", REPO / f"algorithms/{child}.py"], capture_output=True, text=True)
     changed = [line for line in out.stdout.splitlines() if line[:1] in "<>"]

@@ -1,0 +1,237 @@
+"""The world model (dynamics.py) and the model-based methods that load it: MOPO, MOReL, COMBO."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import REPO, episode_mean_return, load_method
+from evaluation.records import load_record
+
+dyn, mopo, morel, combo = (load_method(m) for m in ("dynamics", "mopo", "morel", "combo"))
+SMALL_MODEL = dict(num_layers=3, layer_size=64, batch_size=64)
+FAST = dict(eval_interval=1000, eval_episodes=3, eval_workers=5, eval_final_episodes=10, batch_size=64,
+            hidden_dims=(64, 64), num_critics=5, rollout_batch_size=500, rollout_interval=250)
+
+
+@pytest.fixture(scope="module")
+def pendulum_model(pendulum_random, tmp_path_factory):
+    """(results_dir, checkpoint): a small ensemble trained on the random InvertedPendulum fixture (seconds)."""
+    results = tmp_path_factory.mktemp("model-based")
+    return results, dyn.main(dyn.Args(dataset=pendulum_random, results_dir=str(results), num_epochs=60, patience=10, **SMALL_MODEL))
+
+
+def linear_system(n=4000, seed=0):
+    system, rng = np.random.default_rng(0), np.random.default_rng(seed)  # one system; the seed draws its inputs
+    A, B = 0.9 * np.linalg.qr(system.normal(size=(3, 3)))[0], system.normal(size=(3, 2))
+    obs, action = rng.normal(size=(n, 3)), rng.uniform(-1, 1, (n, 2))
+    next_obs = obs @ A.T + action @ B.T
+    reward = obs @ np.array([1.0, -0.5, 0.2]) + action @ np.array([0.3, 0.1])
+    f = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    return dyn.Transitions(f(obs), f(action), f(reward), f(next_obs), np.zeros(n, np.float32), f(action), np.zeros(n, np.float32))
+
+
+def test_dynamics_learns_a_linear_system():
+    """s' = As + Ba, r = c.s + d.a: the holdout error (normalised units, where predicting the mean change scores
+    1.0) falls below 1%, and the elites predict the true change and reward in data units."""
+    data = linear_system()
+    args = dyn.Args(num_epochs=80, patience=80, **{**SMALL_MODEL, "num_layers": 2, "batch_size": 128})
+    params, norm, errors, elites, _ = dyn.train(args, data)
+    assert errors[elites].max() < 0.01, errors
+    model = dyn.WorldModel(jax.tree.map(lambda p: p[elites], params), *(jnp.asarray(norm[k]) for k in norm), jnp.zeros(()),
+                           jnp.zeros(()), dyn.Member(4, 2, 64, "swish"), "")
+    test = linear_system(500, seed=1)
+    mean, std = model.predict(test.obs, test.action)
+    truth = np.concatenate([test.next_obs - test.obs, test.reward[:, None]], 1)
+    assert np.mean((np.asarray(mean) - truth) ** 2) < 0.01 * np.mean((truth - truth.mean(0)) ** 2)
+    assert mean.shape == std.shape == (5, 500, 4) and (np.asarray(std) > 0).all()
+
+
+def test_dynamics_beats_predicting_no_change_on_hopper(hopper_random, tmp_path):
+    path = dyn.main(dyn.Args(dataset=hopper_random, results_dir=str(tmp_path), num_epochs=30, **SMALL_MODEL))
+    model = dyn.load_world_model(str(path), str(tmp_path), hopper_random, 11, 3)
+    env, rng, rows = gym.make("Hopper-v5"), np.random.default_rng(5), []
+    obs, _ = env.reset(seed=123)  # fresh transitions, not the training data
+    for _ in range(500):
+        action = rng.uniform(-1, 1, 3)
+        next_obs, reward, term, trunc, _ = env.step(action)
+        rows.append((obs, action, next_obs))
+        obs = env.reset()[0] if term or trunc else next_obs
+    o, a, n = (np.asarray(x, np.float32) for x in zip(*rows))
+    predicted = np.asarray(model.predict(o, a)[0][..., :-1]).mean(0)
+    assert np.mean((predicted - (n - o)) ** 2) < 0.5 * np.mean((n - o) ** 2)
+
+
+def test_checkpoint_round_trip_and_refusals(pendulum_model, pendulum_random, pendulum_expert, tmp_path):
+    results, path = pendulum_model
+    header, _ = dyn.read_header(path)
+    assert header["dataset_id"] == pendulum_random and header["termination"]["name"] == "inverted_pendulum"
+    assert len(header["elites"]) == 5 and len(header["holdout_errors"]) == 7 and header["mean_disagreement"] > 0
+    model = dyn.load_world_model(None, str(results), pendulum_random, 4, 1)  # the default: newest for the dataset
+    assert jax.tree.leaves(model.params)[0].shape[0] == 5
+    data, _ = dyn.load_dataset(pendulum_random)
+    mean, _ = model.predict(data.obs[:50], data.action[:50])
+    assert np.abs(np.asarray(mean[..., :-1]).mean(0) - (data.next_obs[:50] - data.obs[:50])).mean() < 0.05
+
+    def refused(match, *args):
+        with pytest.raises(SystemExit, match=match) as e:
+            dyn.load_world_model(*args)
+        assert "\n" not in str(e.value)
+
+    refused("trained for another dataset: dataset_id", str(path), str(results), pendulum_expert, 4, 1)
+    refused("obs_dim 4", str(path), str(results), pendulum_random, 5, 1)
+    refused("no dynamics checkpoint for .* train one with: python algorithms/dynamics.py", None, str(tmp_path), pendulum_random, 4, 1)
+    raw = path.read_bytes()
+    for name, blob in [("truncated", raw[:-100]), ("flipped", raw[:-10] + bytes([raw[-10] ^ 1]) + raw[-9:])]:
+        (tmp_path / name).write_bytes(blob)
+        refused("corrupt or truncated", str(tmp_path / name), str(results), pendulum_random, 4, 1)
+    (tmp_path / "other").write_bytes(b"PK\x03\x04 not a checkpoint")
+    refused("is not a unifloral dynamics checkpoint", str(tmp_path / "other"), str(results), pendulum_random, 4, 1)
+    first, rest = raw[len(dyn.MAGIC):].split(b"\n", 1)
+    (tmp_path / "newer").write_bytes(dyn.MAGIC + json.dumps({**json.loads(first), "format": 99}).encode() + b"\n" + rest)
+    refused("format 99, newer", str(tmp_path / "newer"), str(results), pendulum_random, 4, 1)
+
+
+def test_checkpoint_is_never_overwritten_unless_asked(pendulum_random, tmp_path):
+    target = tmp_path / "model.dynamics"
+    target.write_bytes(b"precious")
+    args = dyn.Args(dataset=pendulum_random, checkpoint=str(target), num_epochs=1, **SMALL_MODEL)
+    with pytest.raises(SystemExit, match="exists"):
+        dyn.main(args)
+    assert target.read_bytes() == b"precious"
+    dyn.main(dyn.Args(**{**vars(args), "overwrite": True}))
+    assert dyn.read_header(target)[0]["epochs"] == 1
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "Ant-v5", "HalfCheetah-v5", "InvertedPendulum-v5"])
+def test_termination_rule_agrees_with_the_environment(env_id):
+    """Random actions, with resets, in the real environment: the rule's verdict on each next observation equals the
+    environment's own `terminated` on every transition (and the environments that can terminate do)."""
+    env = gym.make(env_id)
+    rule, rng = dyn.termination_rule(env.spec), np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    verdicts, truth = [], []
+    for _ in range(2000):
+        obs, _, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+        verdicts.append(bool(dyn.terminated(rule, obs.astype(np.float32)[None])[0]))
+        truth.append(term)
+        if term or trunc:
+            obs, _ = env.reset()
+    assert verdicts == truth
+    assert any(truth) == (env_id != "HalfCheetah-v5")
+
+
+def test_environment_without_a_rule_is_refused():
+    with pytest.raises(SystemExit, match="no termination rule for environment 'Pusher-v5'.*supported: Hopper-v5"):
+        dyn.termination_rule(gym.spec("Pusher-v5"))
+
+
+def model_state(module, pendulum_model, pendulum_random, **overrides):
+    results, path = pendulum_model
+    args = module.Args(dataset=pendulum_random, dynamics=str(path), **{**FAST, **overrides})
+    data, _ = module.load_dataset(pendulum_random)
+    return args, jax.device_put(data), module.create_state(args, 4, 1, jax.random.PRNGKey(0))
+
+
+def stored(state, slot):
+    return jax.tree.map(lambda x: np.asarray(x[slot, :int(state.buffer_sizes[slot])]), state.buffer)
+
+
+def test_model_buffer_is_a_fifo_of_the_newest_rollout_batches(pendulum_model, pendulum_random):
+    args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=16, rollout_length=3,
+                                    model_retain_epochs=3)
+    rollout = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))
+    batches = []
+    for k in range(5):  # five rollout batches into three slots
+        state = rollout(state._replace(actor=state.actor.replace(step=k * args.rollout_interval)), jax.random.PRNGKey(k))
+        batches.append(stored(state, k % 3))
+    for k in (2, 3, 4):  # exactly the newest three remain, each in the slot it was written to
+        np.testing.assert_array_equal(stored(state, k % 3).obs, batches[k].obs)
+    rows = lambda t: np.concatenate([t.obs, t.action, t.next_obs], 1)  # noqa: E731 (a transition's identity)
+    kept = np.concatenate([rows(b) for b in batches[2:]])
+    assert not any((kept == row).all(1).any() for row in rows(batches[0]))  # the oldest batch is gone
+    sample = rows(jax.tree.map(np.asarray, mopo.sample_model_batch(state, 2000, jax.random.PRNGKey(9))))
+    assert all((kept == row).all(1).any() for row in sample)  # draws only stored transitions
+    assert len({tuple(r) for r in sample}) == len({tuple(r) for r in kept})  # ... and every one of them
+
+
+def test_no_stored_transition_follows_a_predicted_terminal(pendulum_model, pendulum_random):
+    """An untrained policy topples the modelled pole within a few steps. Every stored transition must start from a
+    non-terminal state (a step after a terminal would start from one), and some must end in one."""
+    args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=400, rollout_length=10)
+    state = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(state, jax.random.PRNGKey(1))
+    kept, rule = stored(state, 0), json.loads(state.model.termination)
+    assert kept.done.sum() > 50 and len(kept.obs) < 400 * 10
+    assert not np.asarray(dyn.terminated(rule, kept.obs)).any()
+    np.testing.assert_array_equal(kept.done, np.asarray(dyn.terminated(rule, kept.next_obs), np.float32))
+
+
+def test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise(pendulum_model, pendulum_random):
+    _, data, state = model_state(morel, pendulum_model, pendulum_random)
+    model = state.model
+    obs, action = data.obs[:100], data.action[:100]
+    assert (np.asarray(model.disagreement(model.predict(obs, action)[0][..., :-1])) > 0).all()
+    clones = model.replace(params=jax.tree.map(lambda p: jnp.broadcast_to(p[:1], p.shape), model.params))
+    np.testing.assert_array_equal(np.asarray(clones.disagreement(clones.predict(obs, action)[0][..., :-1])), 0.0)
+    by_hand = max(np.linalg.norm(m1 - m2) for m1 in np.asarray(model.predict(obs[:1], action[:1])[0][:, 0, :-1])
+                  for m2 in np.asarray(model.predict(obs[:1], action[:1])[0][:, 0, :-1]))
+    np.testing.assert_allclose(model.disagreement(model.predict(obs[:1], action[:1])[0][..., :-1])[0], by_hand, rtol=1e-5)
+
+
+def test_morel_halts_unknown_transitions_with_the_penalty_reward(pendulum_model, pendulum_random):
+    """Threshold 0: every transition is unknown (the elites always disagree a little): each rollout halts at its first
+    step with the dataset's smallest reward plus the offset."""
+    args, data, state = model_state(morel, pendulum_model, pendulum_random, threshold_coef=0.0, term_penalty_offset=-50.0)
+    state = jax.jit(lambda s, k: morel.rollout(args, s, data, k))(state, jax.random.PRNGKey(2))
+    kept = stored(state, 0)
+    assert len(kept.obs) == args.rollout_batch_size and kept.done.all()
+    np.testing.assert_allclose(kept.reward, float(data.reward.min()) - 50.0)
+
+
+def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random):
+    results, _ = pendulum_model
+    rec = load_record(mopo.main(mopo.Args(dataset=pendulum_random, num_updates=3000, results_dir=str(results), **FAST)))
+    assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
+
+
+@pytest.mark.parametrize("module", [morel, combo], ids=["morel", "combo"])
+def test_morel_and_combo_run_end_to_end(module, pendulum_model, pendulum_random):
+    results, _ = pendulum_model
+    extra = {"cql_num_samples": 4} if module is combo else {}
+    rec = load_record(module.main(module.Args(dataset=pendulum_random, num_updates=1000, results_dir=str(results), **FAST, **extra)))
+    assert rec.meta["algorithm"] == module.ALGORITHM and len(rec.returns) == 10 and np.isfinite(rec.returns).all()
+
+
+def test_missing_checkpoint_names_the_command_that_trains_one(pendulum_random, tmp_path):
+    out = subprocess.run([sys.executable, str(REPO / "algorithms/mopo.py"), "--dataset", pendulum_random,
+                          "--results_dir", str(tmp_path)], capture_output=True, text=True)
+    last = out.stderr.strip().splitlines()[-1]
+    assert out.returncode == 1 and last.startswith("error: no dynamics checkpoint") and "algorithms/dynamics.py" in last
+
+
+def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_random, tmp_path):
+    """The world model and the rollout buffer travel in the checkpoint: a run stopped by SIGTERM after its first
+    checkpoint and resumed gives the record of a run never stopped (rollouts every 250 updates, chunks of 250)."""
+    _, path = pendulum_model
+    run = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=1500, eval_interval=250, eval_final_episodes=4)
+    flags = [x for k, v in run.items() for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))]
+    stopped = tmp_path / "stopped"
+    proc = subprocess.Popen([sys.executable, str(REPO / "algorithms/mopo.py"), *flags, "--results_dir", str(stopped),
+                             "--checkpoint_interval_s", "0"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not list(stopped.glob(".inprogress/*/checkpoint.msgpack")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait() == 1 and "--resume_id" in proc.stderr.read() and not list(stopped.glob("*.npz"))
+    resumed = load_record(mopo.main(mopo.Args(**run, results_dir=str(stopped), resume=True)))
+    straight = load_record(mopo.main(mopo.Args(**run, results_dir=str(tmp_path / "straight"))))
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(straight.params)))
+    np.testing.assert_array_equal(resumed.returns, straight.returns)
+    assert resumed.meta["history"] == straight.meta["history"]
