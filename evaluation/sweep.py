@@ -56,6 +56,7 @@ class SweepArgs:
     slurm_cpus: int = 4  # CPU cores per run
     slurm_mem_gb: int = 16  # memory per run
     wait: bool | None = None  # wait for submitted jobs to finish (default: yes for local, no for slurm)
+    dynamics_config: str = "configs/dynamics.yaml"  # model-based methods: settings of the world model trained if missing
 
 
 class ConfigError(SystemExit):
@@ -214,6 +215,32 @@ def submit(args: SweepArgs, program: Path, algorithm: str, todo: list, results_d
     return {"done": done, "skipped": skipped, "failed": [str(p) for p in failed], "jobs": [j.job_id for j in jobs]}
 
 
+def ensure_dynamics(args: SweepArgs, dataset: str, results_dir: Path) -> str:
+    """A model-based sweep uses one world model per dataset: the newest checkpoint for it under <results_dir>/dynamics/,
+    trained first (here, before any run starts; settings from --dynamics_config) when there is none."""
+    dyn = load_method("dynamics")
+    with contextlib.suppress(SystemExit):
+        path = dyn.newest_checkpoint(str(results_dir), dyn.resolve_dataset_id(dataset))
+        print(f"[sweep] world model for {dataset}: {path}", flush=True)
+        return str(path)
+    try:
+        cfg = yaml.safe_load(Path(args.dynamics_config).read_text()) or {}
+        settings = {k: v["value"] for k, v in (cfg.get("parameters") or {}).items() if k not in ("dataset", "results_dir")}
+    except (OSError, yaml.YAMLError, TypeError, KeyError) as e:
+        raise ConfigError(f"error: cannot read --dynamics_config {args.dynamics_config} ({type(e).__name__}: {e}); "
+                          f"its parameters need a 'value' each")
+    log = results_dir / "logs" / f"dynamics-{dyn.resolve_dataset_id(dataset).replace('/', '__')}.log"
+    argv = [x for k, v in {"dataset": dataset, **settings, "results_dir": str(results_dir)}.items()
+            for x in (f"--{k}", *cli_value(v).split(" "))]
+    print(f"[sweep] no world model for {dataset} in {results_dir / 'dynamics'}: training one first "
+          f"(python algorithms/dynamics.py {' '.join(argv)}); log: {log}", flush=True)
+    with open(log, "w") as f:
+        if subprocess.run([sys.executable, str(REPO / "algorithms/dynamics.py"), *argv], stdout=f,
+                          stderr=subprocess.STDOUT, cwd=REPO).returncode:
+            raise ConfigError(f"error: training the world model for {dataset} failed; see {log}")
+    return ensure_dynamics(args, dataset, results_dir)
+
+
 def sweep(args: SweepArgs) -> dict:
     if args.runs <= 0 or args.workers <= 0:
         raise ConfigError("error: --runs and --workers must be positive")
@@ -224,6 +251,12 @@ def sweep(args: SweepArgs) -> dict:
     keys = set(fixed) | set(swept)
     results_dir = Path(args.results_dir)
     algorithm = program.stem
+    if "dynamics" in {f.name for f in dataclasses.fields(Args)} and "dynamics" not in swept and fixed.get("dynamics") is None:
+        if "dataset" not in fixed:
+            raise ConfigError(f"error: {args.config}: a model-based sweep needs one fixed dataset (its world model's)")
+        (results_dir / "logs").mkdir(parents=True, exist_ok=True)
+        fixed["dynamics"] = ensure_dynamics(args, fixed["dataset"], results_dir)
+        keys.add("dynamics")
     runs = sample_runs(fixed, swept, args.runs, args.sweep_seed)
     check_group(results_dir, algorithm, fixed["group"], canonical(parse_method_args(Args, runs[0])), set(swept))
     (results_dir / "logs").mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,6 @@
 """The world model (dynamics.py) and the model-based methods that load it: MOPO, MOReL, COMBO."""
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -11,9 +12,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import yaml
 
 from conftest import REPO, episode_mean_return, load_method
-from evaluation.records import load_record
+from evaluation.records import iter_records, load_record
+from evaluation.sweep import SweepArgs, sweep
 
 dyn, mopo, morel, combo = (load_method(m) for m in ("dynamics", "mopo", "morel", "combo"))
 SMALL_MODEL = dict(num_layers=3, layer_size=64, batch_size=64)
@@ -235,3 +238,32 @@ def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_rand
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(straight.params)))
     np.testing.assert_array_equal(resumed.returns, straight.returns)
     assert resumed.meta["history"] == straight.meta["history"]
+
+
+def test_dynamics_config_parses_with_its_args():
+    cfg = yaml.safe_load((REPO / "configs/dynamics.yaml").read_text())
+    assert cfg["program"] == "algorithms/dynamics.py"
+    args = dyn.Args(**{k: v["value"] for k, v in cfg["parameters"].items()})
+    assert (args.num_members, args.num_elites, args.num_layers, args.layer_size, args.holdout_ratio) == (7, 5, 4, 200, 0.2)
+
+
+def test_a_model_based_sweep_trains_one_world_model_first_and_shares_it(pendulum_random, tmp_path, capsys):
+    tiny_model = {"program": "algorithms/dynamics.py", "method": "grid",
+                  "parameters": {k: {"value": v} for k, v in {**SMALL_MODEL, "num_epochs": 5, "layer_size": 16}.items()}}
+    (tmp_path / "dynamics.yaml").write_text(yaml.safe_dump(tiny_model))
+    run = {"dataset": pendulum_random, "num_updates": 200, "eval_interval": 100, "eval_episodes": 1, "eval_workers": 2,
+           "eval_final_episodes": 2, "batch_size": 16, "hidden_dims": [16], "num_critics": 2, "rollout_interval": 100,
+           "rollout_batch_size": 50}
+    cfg = {"program": "algorithms/mopo.py", "method": "random", "parameters": {
+        **{k: {"value": v} for k, v in run.items()}, "penalty_coef": {"values": [0.5, 1.0]}, "seed": {"values": [0, 1, 2]}}}
+    (tmp_path / "mopo.yaml").write_text(yaml.safe_dump(cfg))
+    results = tmp_path / "results"
+    sweep_args = SweepArgs(config=str(tmp_path / "mopo.yaml"), runs=1, results_dir=str(results),
+                           dynamics_config=str(tmp_path / "dynamics.yaml"))
+    assert sweep(sweep_args)["done"] == 1
+    assert "no world model for" in capsys.readouterr().out
+    assert sweep(dataclasses.replace(sweep_args, runs=2))["done"] == 1  # the second run: the same model, no retraining
+    out = capsys.readouterr().out
+    assert "world model for" in out and "training one first" not in out
+    models = list((results / "dynamics").glob("*.dynamics"))
+    assert len(models) == 1 and {r.meta["args"]["dynamics"] for r in iter_records(results)} == {str(models[0])}

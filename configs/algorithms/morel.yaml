@@ -1,0 +1,33 @@
+# morel: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
+# Local: python -m evaluation.sweep configs/algorithms/morel.yaml --dataset <id> --runs P --workers W
+#   (uses the newest world model for the dataset in <results_dir>/dynamics/, training one first if there is none)
+# wandb: wandb sweep configs/algorithms/morel.yaml  (train the world model first; set dataset below)
+program: algorithms/morel.py
+method: random
+name: morel
+metric: {name: eval/score, goal: maximize}
+parameters:
+  dataset: {value: hopper-medium}
+  num_updates: {value: 3000000}
+  eval_interval: {value: 2500}
+  eval_final_episodes: {value: 1000}
+  gamma: {value: 0.99}
+  polyak_step: {value: 0.005}
+  lr: {value: 0.0001}
+  batch_size: {value: 256}
+  normalize_obs: {value: false}
+  num_critics: {value: 10}
+  rollout_interval: {value: 1000}
+  rollout_batch_size: {value: 50000}
+  rollout_length: {value: 5}
+  model_retain_epochs: {value: 5}
+  real_ratio: {value: 0.01}
+  threshold_coef:
+    values: [0.0, 5.0, 10.0, 15.0, 20.0, 25.0]
+  term_penalty_offset:
+    values: [-30.0, -50.0, -100.0, -200.0]
+  seed:
+    values: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29,
+      30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50, 51, 52, 53, 54, 55, 56, 57, 58,
+      59, 60, 61, 62, 63, 64, 65, 66, 67, 68, 69, 70, 71, 72, 73, 74, 75, 76, 77, 78, 79, 80, 81, 82, 83, 84, 85, 86, 87,
+      88, 89, 90, 91, 92, 93, 94, 95, 96, 97, 98, 99]

@@ -1,0 +1,18 @@
+# dynamics: the world model that mopo, morel and combo load (../shared/reference/hyperparameters.md, Dynamics row).
+# One model per dataset; nothing is swept. Train it: python algorithms/dynamics.py --dataset <id>
+# The sweep runner trains one with these settings when a model-based sweep finds none (evaluation.sweep --dynamics_config).
+program: algorithms/dynamics.py
+method: grid
+name: dynamics
+parameters:
+  dataset: {value: hopper-medium}
+  num_members: {value: 7}
+  num_elites: {value: 5}
+  num_layers: {value: 4}
+  layer_size: {value: 200}
+  lr: {value: 0.001}
+  weight_decay: {value: 2.5e-05}
+  batch_size: {value: 256}
+  logvar_bound_coef: {value: 0.01}
+  holdout_ratio: {value: 0.2}
+  num_epochs: {value: 400}
