@@ -145,8 +145,12 @@ class State(NamedTuple):
 
 
 def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
-    if args.normalize_obs:
-        raise SystemExit("error: --normalize_obs True is not supported here: the world model steps raw observations")
+    bad = [f"--{k} must be positive" for k in ("rollout_interval", "rollout_batch_size", "rollout_length",
+                                                "model_retain_epochs") if getattr(args, k) <= 0]
+    bad += ["--real_ratio must be in [0, 1)"] if not 0 <= args.real_ratio < 1 else []
+    bad += ["--normalize_obs True is not supported (the world model steps raw observations)"] if args.normalize_obs else []
+    if bad:
+        raise SystemExit("error: " + "; ".join(bad))
     model = load_world_model(args.dynamics, args.results_dir, args.dataset, obs_dim, action_dim)
     shapes = ((obs_dim,), (action_dim,), (), (obs_dim,), (), (action_dim,), ())  # the fields of Transitions
     buffer = Transitions(*(jnp.zeros((args.model_retain_epochs, args.rollout_batch_size * args.rollout_length, *s)) for s in shapes))

@@ -267,3 +267,14 @@ def test_a_model_based_sweep_trains_one_world_model_first_and_shares_it(pendulum
     assert "world model for" in out and "training one first" not in out
     models = list((results / "dynamics").glob("*.dynamics"))
     assert len(models) == 1 and {r.meta["args"]["dynamics"] for r in iter_records(results)} == {str(models[0])}
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (dict(rollout_length=0), "--rollout_length must be positive"),
+    (dict(real_ratio=1.0), r"--real_ratio must be in \[0, 1\)"),
+    (dict(normalize_obs=True), "--normalize_obs True is not supported"),
+])
+def test_bad_model_based_settings_fail_in_one_line(overrides, message, pendulum_model, pendulum_random):
+    with pytest.raises(SystemExit, match=message) as e:
+        model_state(mopo, pendulum_model, pendulum_random, **overrides)
+    assert "\n" not in str(e.value)
