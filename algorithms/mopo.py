@@ -175,7 +175,7 @@ def rollout(args, state: State, data, rng) -> State:
         sample = (mean + std * jax.random.normal(rng_noise, mean.shape))[elite]
         next_obs, done = obs + sample[:, :-1], state.model.terminated(obs + sample[:, :-1])
         penalty = args.penalty_coef * jnp.linalg.norm(mean[..., :-1].std(0), axis=-1)  # the elites' std of the state change
-        reward = sample[:, -1] - penalty  # MOPO's penalised reward (eq. 5), with the unified paper's uncertainty
+        reward = sample[:, -1] - penalty  # MOPO's penalised reward r - eta * u(s, a), u as the unified paper defines it
         new = Transitions(obs, action, reward, next_obs, done.astype(jnp.float32), action, timestep)
         return (next_obs, timestep + 1, alive & ~done), (new, alive)
 
