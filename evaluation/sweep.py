@@ -225,7 +225,8 @@ def ensure_dynamics(args: SweepArgs, dataset: str, results_dir: Path) -> str:
         return str(path)
     try:
         cfg = yaml.safe_load(Path(args.dynamics_config).read_text()) or {}
-        settings = {k: v["value"] for k, v in (cfg.get("parameters") or {}).items() if k not in ("dataset", "results_dir")}
+        settings = {k: v["value"] for k, v in (cfg.get("parameters") or {}).items()
+                    if k not in ("dataset", "results_dir", "checkpoint", "overwrite")}  # where it goes is the sweep's
     except (OSError, yaml.YAMLError, TypeError, KeyError) as e:
         raise ConfigError(f"error: cannot read --dynamics_config {args.dynamics_config} ({type(e).__name__}: {e}); "
                           f"its parameters need a 'value' each")
@@ -238,7 +239,7 @@ def ensure_dynamics(args: SweepArgs, dataset: str, results_dir: Path) -> str:
         if subprocess.run([sys.executable, str(REPO / "algorithms/dynamics.py"), *argv], stdout=f,
                           stderr=subprocess.STDOUT, cwd=REPO).returncode:
             raise ConfigError(f"error: training the world model for {dataset} failed; see {log}")
-    return ensure_dynamics(args, dataset, results_dir)
+    return str(dyn.newest_checkpoint(str(results_dir), dyn.resolve_dataset_id(dataset)))
 
 
 def sweep(args: SweepArgs) -> dict:

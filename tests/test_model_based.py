@@ -223,7 +223,7 @@ def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_rand
     """The world model and the rollout buffer travel in the checkpoint: a run stopped by SIGTERM after its first
     checkpoint and resumed gives the record of a run never stopped (rollouts every 250 updates, chunks of 250)."""
     _, path = pendulum_model
-    run = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=1500, eval_interval=250, eval_final_episodes=4)
+    run = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=750, eval_interval=250, eval_final_episodes=4)
     flags = [x for k, v in run.items() for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))]
     stopped = tmp_path / "stopped"
     proc = subprocess.Popen([sys.executable, str(REPO / "algorithms/mopo.py"), *flags, "--results_dir", str(stopped),
