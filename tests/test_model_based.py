@@ -200,8 +200,13 @@ def test_morel_halts_unknown_transitions_with_the_penalty_reward(pendulum_model,
 
 def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random):
     results, _ = pendulum_model
-    rec = load_record(mopo.main(mopo.Args(dataset=pendulum_random, num_updates=3000, results_dir=str(results), **FAST)))
+    args = mopo.Args(dataset=pendulum_random, num_updates=3000, results_dir=str(results), **FAST)
+    rec = load_record(mopo.main(args))
     assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
+    _, info = mopo.load_dataset(pendulum_random)  # the record alone (no world model) reproduces its evaluation
+    again = mopo.evaluate(mopo.make_act(args, 1), rec.params["actor"], rec.params["obs_mean"], rec.params["obs_std"], info,
+                          10, args.eval_workers, args.seed * 100_003)
+    np.testing.assert_array_equal(again, rec.returns)
 
 
 @pytest.mark.parametrize("module", [morel, combo], ids=["morel", "combo"])
