@@ -94,7 +94,7 @@ def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnorm
     assert rec.meta["normalised"] is False and rec.scores is None and rec.meta["mean_score"] is None
 
 
-@pytest.mark.parametrize("method", ["bc", "td3_bc", "dt"])
+@pytest.mark.parametrize("method", ["bc", "td3_bc", "dt", "dynamics", "mopo"])
 def test_help_lists_every_field_and_bad_flags_fail(method):
     module = load_method(method)
     script = str(REPO / "algorithms" / f"{method}.py")
