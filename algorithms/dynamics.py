@@ -285,9 +285,12 @@ def read_header(path: Path) -> tuple[dict, bytes]:
     except OSError as e:
         raise SystemExit(f"error: dynamics checkpoint {path} cannot be read ({e.strerror})") from None
     first, _, rest = raw.removeprefix(MAGIC).partition(b"\n")
+    required = {"format", "dataset_id", "obs_dim", "action_dim", "termination", "num_members", "elites", "member",
+                "mean_disagreement", "min_reward", "payload_bytes", "payload_sha256"}
     try:
         assert raw.startswith(MAGIC)
         header = json.loads(first)
+        assert isinstance(header, dict) and required <= set(header)
     except (AssertionError, ValueError):
         raise SystemExit(f"error: {path} is not a unifloral dynamics checkpoint (train one with "
                          f"python algorithms/dynamics.py)") from None

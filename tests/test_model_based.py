@@ -97,6 +97,8 @@ def test_checkpoint_round_trip_and_refusals(pendulum_model, pendulum_random, pen
         refused("corrupt or truncated", str(tmp_path / name), str(results), pendulum_random, 4, 1)
     (tmp_path / "other").write_bytes(b"PK\x03\x04 not a checkpoint")
     refused("is not a unifloral dynamics checkpoint", str(tmp_path / "other"), str(results), pendulum_random, 4, 1)
+    (tmp_path / "headless").write_bytes(dyn.MAGIC + b'{"format": 1}\n' + b"payload")
+    refused("is not a unifloral dynamics checkpoint", str(tmp_path / "headless"), str(results), pendulum_random, 4, 1)
     first, rest = raw[len(dyn.MAGIC):].split(b"\n", 1)
     (tmp_path / "newer").write_bytes(dyn.MAGIC + json.dumps({**json.loads(first), "format": 99}).encode() + b"\n" + rest)
     refused("format 99, newer", str(tmp_path / "newer"), str(results), pendulum_random, 4, 1)
