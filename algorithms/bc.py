@@ -72,13 +72,15 @@ class State(NamedTuple):
 
 def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     actor = Actor(action_dim, args.hidden_dims)
-    params = actor.init(rng, jnp.zeros((1, obs_dim)))
+    rng_actor, _ = jax.random.split(rng)  # every method's first key initialises its actor (unifloral.py reproduces each)
+    params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))
     return State(TrainState.create(apply_fn=actor.apply, params=params, tx=optax.adam(args.lr, eps=1e-5)))
 
 
 def make_train_step(args, data):
     def train_step(state: State, rng):
-        batch = sample_batch(data, args.batch_size, rng)
+        rng_batch, _ = jax.random.split(rng)  # every method's first key samples its batch
+        batch = sample_batch(data, args.batch_size, rng_batch)
 
         def actor_loss(params):
             return ((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()

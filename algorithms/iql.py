@@ -157,22 +157,23 @@ def make_train_step(args, data):
 
         def actor_loss(params):
             mean, log_std = state.actor.apply_fn(params, batch.obs)
-            log_prob = (-0.5 * ((batch.action - mean) / jnp.exp(log_std)) ** 2 - log_std).sum(-1)  # + const
+            log_prob = (-0.5 * ((batch.action - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
             return -(weights * log_prob).mean()
 
         loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
         return state._replace(actor=state.actor.apply_gradients(grads=grads)), loss
 
     def train_step(state: State, rng):
-        batch = sample_batch(data, args.batch_size, rng)
-        # As the released code: Polyak the target critic first; then the value, critic and actor steps all read the
-        # networks from before this update (eq. 5's Q from the target critic, eq. 6's V(s') and eq. 7's advantage).
-        state = state._replace(critic_target=optax.incremental_update(state.critic.params, state.critic_target, args.polyak_step))
+        rng_batch, _ = jax.random.split(rng)  # every method's first key samples its batch
+        batch = sample_batch(data, args.batch_size, rng_batch)
+        # The value, critic and actor steps all read the networks from before this update (eq. 5's Q from the target
+        # critic, eq. 6's V(s') and eq. 7's advantage); the target critic is Polyak-averaged last.
         # Eq. 6: in-sample target through V(s'), never querying out-of-distribution actions.
         target = batch.reward + args.gamma * (1 - batch.done) * state.value.apply_fn(state.value.params, batch.next_obs)
         state, value_loss, advantage = update_value(state, batch)
         state, critic_loss = update_critic(state, batch, target)
         state, actor_loss = update_actor(state, batch, advantage)
+        state = state._replace(critic_target=optax.incremental_update(state.critic.params, state.critic_target, args.polyak_step))
         return state, {"critic_loss": critic_loss, "actor_loss": actor_loss, "value_loss": value_loss}
 
     return train_step

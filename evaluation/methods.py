@@ -19,3 +19,33 @@ def load_method(name_or_path):
     sys.modules[spec.name] = module  # tyro and inspect look classes up through their module
     spec.loader.exec_module(module)
     return module
+
+
+CONFIGS = ALGORITHMS.parent / "configs"
+UNIFLORAL_NAMES = {"td3_alpha": "actor_q_coef", "beta": "awr_temperature", "expectile": "value_expectile",
+                   "exp_adv_clip": "awr_exp_adv_clip", "eta": "diversity_coef"}  # standalone name -> unifloral switch
+
+
+def unifloral_config_args(name: str, **values):
+    """unifloral.py's Args from configs/unifloral/<name>.yaml's fixed settings plus `values` (for the swept ones)."""
+    import yaml
+    spec = yaml.safe_load((CONFIGS / "unifloral" / f"{name}.yaml").read_text())["parameters"]
+    fixed = {k: tuple(s["value"]) if isinstance(s["value"], list) else s["value"] for k, s in spec.items() if "value" in s}
+    return load_method("unifloral").Args(**{**fixed, **values})
+
+
+def unifloral_args(name: str, standalone):
+    """The config `name` carrying a standalone run's method settings (its Args from `lr` on), in unifloral's names:
+    the unified run that reproduces that standalone run."""
+    import dataclasses
+    fields = [f.name for f in dataclasses.fields(standalone)]
+    values = {"num_updates": standalone.num_updates}
+    for field in fields[fields.index("lr"):]:
+        v = getattr(standalone, field)
+        if field == "hidden_dims":
+            values.update(actor_hidden_dims=v, critic_hidden_dims=v)
+        elif field == "lr":
+            values.update(lr=v, actor_lr=v)
+        else:
+            values[UNIFLORAL_NAMES.get(field, field)] = v
+    return unifloral_config_args(name, **values)

@@ -252,7 +252,9 @@ def sweep(args: SweepArgs) -> dict:
     keys = set(fixed) | set(swept)
     results_dir = Path(args.results_dir)
     algorithm = program.stem
-    if "dynamics" in {f.name for f in dataclasses.fields(Args)} and "dynamics" not in swept and fixed.get("dynamics") is None:
+    names = {f.name for f in dataclasses.fields(Args)}
+    model_based = fixed.get("model_based", "model_based" not in names) is True  # unifloral.py: only with --model_based True
+    if "dynamics" in names and model_based and "dynamics" not in swept and fixed.get("dynamics") is None:
         if "dataset" not in fixed:
             raise ConfigError(f"error: {args.config}: a model-based sweep needs one fixed dataset (its world model's)")
         (results_dir / "logs").mkdir(parents=True, exist_ok=True)

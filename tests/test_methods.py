@@ -94,7 +94,7 @@ def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnorm
     assert rec.meta["normalised"] is False and rec.scores is None and rec.meta["mean_score"] is None
 
 
-@pytest.mark.parametrize("method", ["bc", "td3_bc", "dt", "dynamics", "mopo"])
+@pytest.mark.parametrize("method", ["bc", "td3_bc", "dt", "dynamics", "mopo", "unifloral"])
 def test_help_lists_every_field_and_bad_flags_fail(method):
     module = load_method(method)
     script = str(REPO / "algorithms" / f"{method}.py")
@@ -172,7 +172,8 @@ def test_method_files_import_third_party_packages_only():
 
 @pytest.mark.parametrize("parent, child, released", [("bc", "td3_bc", 142), ("td3_bc", "rebrac", 84), ("td3_bc", "iql", 196),
                                                      ("sac_n", "edac", 27), ("sac_n", "cql", 44),
-                                                     ("sac_n", "mopo", 84), ("mopo", "morel", 15), ("mopo", "combo", 54)])
+                                                     ("sac_n", "mopo", 84), ("mopo", "morel", 15), ("mopo", "combo", 54),
+                                                     ("rebrac", "unifloral", 562)])
 def test_a_child_method_adds_no_more_lines_than_in_the_released_code(parent, child, released):
     out = subprocess.run(["diff", REPO / f"algorithms/{parent}.py", REPO / f"algorithms/{child}.py"], capture_output=True, text=True)
     changed = [line for line in out.stdout.splitlines() if line[:1] in "<>"]
