@@ -142,9 +142,11 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
 
 
 def critic_action_gradients(apply_fn, params, obs, action, num_critics):
-    """dQ_i(s, a)/da per critic, (N, batch, |A|), in one backward pass: critic i gets its own copy a_i of the actions."""
+    """Q_i(s, a), (N, batch), and dQ_i(s, a)/da, (N, batch, |A|), from one forward and one backward pass: critic i gets
+    its own copy a_i of the actions, so the pullback of ones gives every critic's action-gradient at once."""
     actions = jnp.broadcast_to(action, (num_critics, *action.shape))
-    return jax.grad(lambda a: apply_fn(params, obs, a).sum())(actions)
+    q, pullback = jax.vjp(lambda a: apply_fn(params, obs, a), actions)
+    return q, pullback(jnp.ones_like(q))[0]
 
 
 def ensemble_diversity(grads):
@@ -165,9 +167,8 @@ def make_train_step(args, data):
         target = batch.reward + args.gamma * (1 - batch.done) * next_q
 
         def critic_loss(params):
-            grads = critic_action_gradients(state.critic.apply_fn, params, batch.obs, batch.action, args.num_critics)
-            bellman = ((state.critic.apply_fn(params, batch.obs, batch.action) - target) ** 2).mean(1).sum()
-            return bellman + args.eta * ensemble_diversity(grads)
+            q, grads = critic_action_gradients(state.critic.apply_fn, params, batch.obs, batch.action, args.num_critics)
+            return ((q - target) ** 2).mean(1).sum() + args.eta * ensemble_diversity(grads)  # Bellman error + eq. 4
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)
         critic = state.critic.apply_gradients(grads=grads)

@@ -127,9 +127,11 @@ def make_train_step(args, data):
         return state._replace(critic=state.critic.apply_gradients(grads=grads)), loss
 
     def update_actor(state: State, batch: Transitions):
+        first_critic = jax.tree.map(lambda p: p[:1], state.critic.params)  # the actor reads critic 0: evaluate only it
+
         def actor_loss(params):
             action = state.actor.apply_fn(params, batch.obs)
-            q = state.critic.apply_fn(state.critic.params, batch.obs, action)[0]  # first critic only
+            q = Ensemble(args.hidden_dims, num=1).apply(first_critic, batch.obs, action)[0]
             lmbda = jax.lax.stop_gradient(args.td3_alpha / (jnp.abs(q).mean() + 1e-7))  # eq. 3
             return -lmbda * q.mean() + ((action - batch.action) ** 2).mean()
 

@@ -325,9 +325,11 @@ def awr_weights(advantage, beta, clip):
 
 
 def critic_action_gradients(apply_fn, params, obs, action, num_critics):
-    """dQ_i(s, a)/da per critic, (N, batch, |A|), in one backward pass: critic i gets its own copy a_i of the actions."""
+    """Q_i(s, a), (N, batch), and dQ_i(s, a)/da, (N, batch, |A|), from one forward and one backward pass: critic i gets
+    its own copy a_i of the actions, so the pullback of ones gives every critic's action-gradient at once."""
     actions = jnp.broadcast_to(action, (num_critics, *action.shape))
-    return jax.grad(lambda a: apply_fn(params, obs, a).sum())(actions)
+    q, pullback = jax.vjp(lambda a: apply_fn(params, obs, a), actions)
+    return q, pullback(jnp.ones_like(q))[0]
 
 
 def ensemble_diversity(grads):
@@ -337,8 +339,13 @@ def ensemble_diversity(grads):
     return ((sum_all - (g ** 2).sum((0, 2))) / (g.shape[0] - 1)).mean()
 
 
-def aggregate(args, q):
-    return {"min": lambda: q.min(0), "mean": lambda: q.mean(0), "first": lambda: q[0]}[args.aggregate_q]()
+def policy_q(args, params, obs, action):
+    """min_n, mean_n or q_0 at the policy's action; "first" evaluates critic 0 only (the others would be wasted work)."""
+    if args.aggregate_q == "first":
+        first = jax.tree.map(lambda p: p[:1], params)
+        return Ensemble(args.critic_hidden_dims, args.critic_ln, args.init, 1).apply(first, obs, action)[0]
+    q = Ensemble(args.critic_hidden_dims, args.critic_ln, args.init, args.num_critics).apply(params, obs, action)
+    return q.min(0) if args.aggregate_q == "min" else q.mean(0)
 
 
 def rollout(args, state: State, data, rng) -> State:
@@ -403,11 +410,10 @@ def make_train_step(args, data):
         target = batch.reward + h["gamma"] * (1 - batch.done) * next_v
 
         def critic_loss(params):
-            bellman = ((state.critic.apply_fn(params, batch.obs, batch.action) - target) ** 2).mean(1).sum()
             if args.diversity_coef == 0:
-                return bellman
-            grads = critic_action_gradients(state.critic.apply_fn, params, batch.obs, batch.action, args.num_critics)
-            return bellman + h["diversity_coef"] * ensemble_diversity(grads)
+                return ((state.critic.apply_fn(params, batch.obs, batch.action) - target) ** 2).mean(1).sum()
+            q, grads = critic_action_gradients(state.critic.apply_fn, params, batch.obs, batch.action, args.num_critics)
+            return ((q - target) ** 2).mean(1).sum() + h["diversity_coef"] * ensemble_diversity(grads)  # Bellman + EDAC eq. 4
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)
         return state._replace(critic=state.critic.apply_gradients(grads=grads)), loss
@@ -435,8 +441,7 @@ def make_train_step(args, data):
                 weight = awr_weights(advantage, h["awr_temperature"], h["awr_exp_adv_clip"]) if args.use_awr else 1.0
                 loss += h["actor_bc_coef"] * weight * bc_distance(args, out, action, batch.action)
             if args.actor_q_coef != 0:
-                q = aggregate(args, state.critic.apply_fn(state.critic_target if args.q_target_in_actor else state.critic.params,
-                                                          batch.obs, action))
+                q = policy_q(args, state.critic_target if args.q_target_in_actor else state.critic.params, batch.obs, action)
                 scale = jax.lax.stop_gradient(1 / (jnp.abs(q).mean() + 1e-7)) if args.normalize_q else 1.0
                 loss -= h["actor_q_coef"] * scale * q
             if args.entropy_loss:

@@ -197,4 +197,6 @@ def test_throughput_benchmark_runs_any_method_file(method, pendulum_random, caps
     figures = throughput.run(throughput.Bench(method=method, dataset=pendulum_random, chunk_updates=20, chunks=1,
                                               eval_episodes=2, eval_workers=2), ["--batch_size", "16", "--hidden_dims", "8"])
     assert figures["updates_per_s"] > 0 and figures["env_steps_per_s"] > 0 and figures["compile_s"] > 0
+    assert figures["flops_per_update"] > 0 and figures["matmul_peak_flops"] > 0
+    assert figures["critic_steps_per_s"] == (0 if method == "bc" else figures["updates_per_s"])
     assert "updates/s" in capsys.readouterr().out
