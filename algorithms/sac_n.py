@@ -5,7 +5,7 @@
 
 # ============================================================ shared: imports =========
 import contextlib, difflib, json, os, shutil, signal, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Literal, NamedTuple
 
@@ -41,6 +41,7 @@ class Args:
     checkpoint_interval_s: float = 600.0  # save the full training state at the first evaluation after this many seconds (0: each)
     resume: bool = False  # continue the newest unfinished run in results_dir with these arguments, if there is one
     resume_id: str | None = None  # continue this unfinished run (the id an interrupted run prints)
+    num_policies: int = 1  # N policies in one compiled program: seed + i each, and the i-th of any comma-listed float
     normalize_obs: bool = False  # standardise observations with dataset mean and std
     # --- Logging ---
     wandb: bool = False  # log to Weights & Biases
@@ -346,7 +347,7 @@ def evaluate(act, actor_params, obs_mean, obs_std, info: DatasetInfo, num_episod
 def check_args(args):
     """Fail in one line, before anything compiles."""
     problems = [f"--{k} must be positive (got {getattr(args, k)})" for k in
-                ("num_updates", "eval_interval", "eval_episodes", "eval_workers", "eval_final_episodes", "batch_size")
+                ("num_updates", "eval_interval", "eval_episodes", "eval_workers", "eval_final_episodes", "batch_size", "num_policies")
                 if getattr(args, k) <= 0]
     if not problems and args.num_updates % args.eval_interval:
         problems.append(f"--num_updates ({args.num_updates}) must be a multiple of --eval_interval ({args.eval_interval})")
@@ -395,19 +396,21 @@ def make_logger(args):
 RESUME_ARGS = ("resume", "resume_id", "checkpoint_interval_s")  # may differ between a run and its continuation
 
 
-def run_args(args) -> dict:
-    return {k: v for k, v in json.loads(json.dumps(asdict(args), default=list)).items() if k not in RESUME_ARGS}
+def run_args(args, varied: dict) -> dict:
+    """What a continuation must repeat: the arguments (less RESUME_ARGS) and the packed policies' listed values."""
+    return {**{k: v for k, v in json.loads(json.dumps(asdict(args), default=list)).items() if k not in RESUME_ARGS},
+            **({"listed": json.loads(json.dumps(varied))} if varied else {})}
 
 
 def checkpoint_path(args, run_id: str) -> Path:
     return Path(args.results_dir) / ".inprogress" / run_id / "checkpoint.msgpack"
 
 
-def save_checkpoint(args, run_id: str, state, meta: dict):
+def save_checkpoint(args, varied: dict, run_id: str, state, meta: dict):
     """The full training state and the run so far, atomically: temporary file, fsync, then rename over the last one."""
     path = checkpoint_path(args, run_id)
     path.parent.mkdir(parents=True, exist_ok=True)
-    blob = serialization.msgpack_serialize({"meta": json.dumps({"algorithm": ALGORITHM, "args": run_args(args), **meta}),
+    blob = serialization.msgpack_serialize({"meta": json.dumps({"algorithm": ALGORITHM, "args": run_args(args, varied), **meta}),
                                             "state": serialization.to_state_dict(jax.device_get(state))})
     with open(path.with_suffix(".tmp"), "wb") as f:
         f.write(blob)
@@ -416,7 +419,7 @@ def save_checkpoint(args, run_id: str, state, meta: dict):
     os.replace(path.with_suffix(".tmp"), path)
 
 
-def load_checkpoint(args, run_id: str, template):
+def load_checkpoint(args, varied: dict, run_id: str, template):
     """(state, meta) of an unfinished run, refused in one line when corrupt or made with other arguments."""
     path = checkpoint_path(args, run_id)
     try:
@@ -425,7 +428,7 @@ def load_checkpoint(args, run_id: str, template):
     except Exception as e:  # missing, truncated, or not a checkpoint of this method
         raise SystemExit(f"error: checkpoint {path} is missing or unreadable ({type(e).__name__}: {str(e)[:120]}); "
                          f"start a new run without --resume_id")
-    theirs, mine = meta["args"], run_args(args)
+    theirs, mine = meta["args"], run_args(args, varied)
     if diff := [f"{k}={theirs.get(k)!r}" for k in sorted(theirs.keys() | mine.keys()) if theirs.get(k) != mine.get(k)]:
         raise SystemExit(f"error: run {run_id} was started with other arguments ({', '.join(diff[:4])}); "
                          f"resume it with those, or start a new run")
@@ -437,14 +440,14 @@ def restore_signals(handlers: dict):
         signal.signal(sig, handler)
 
 
-def resumable_run(args) -> str | None:
+def resumable_run(args, varied: dict) -> str | None:
     """--resume_id, or with --resume True the newest unfinished run of this method with the same arguments."""
     if args.resume_id or not args.resume:
         return args.resume_id
     for path in sorted(Path(args.results_dir).glob(".inprogress/*/checkpoint.msgpack"), key=os.path.getmtime, reverse=True):
         with contextlib.suppress(Exception):
             meta = json.loads(serialization.msgpack_restore(path.read_bytes())["meta"])
-            if meta["algorithm"] == ALGORITHM and meta["args"] == run_args(args):
+            if meta["algorithm"] == ALGORITHM and meta["args"] == run_args(args, varied):
                 return path.parent.name
     return None
 # ============================================================ end shared: results =====
@@ -454,73 +457,121 @@ def resumable_run(args) -> str | None:
 ALGORITHM = Path(__file__).stem
 
 
-def main(args):
+def listed_values(argv: list[str]) -> tuple[list[str], dict]:
+    """Comma lists out of the command line (--td3_alpha 1.0,2.5,4.0: one value per packed policy; the first stays for
+    the CLI). Only float settings and the seed can differ between the policies of one program."""
+    types, argv, varied = {f.name: f.type for f in fields(Args)}, list(argv), {}
+    for j, (flag, value) in enumerate(zip(argv[:-1], argv[1:])):
+        name = flag[2:]
+        if flag.startswith("--") and "," in value and (types.get(name) is float or name == "seed"):
+            varied[name], argv[j + 1] = [types[name](v) for v in value.split(",")], value.split(",")[0]
+        elif flag.startswith("--") and "," in value and types.get(name) in (int, bool):
+            raise SystemExit(f"error: --{name} cannot differ between the policies of one program (it sets array shapes "
+                             f"or the program's structure); run them as separate programs")
+    return argv, varied
+
+
+def policy_args(args, varied: dict) -> list:
+    """Each packed policy's Args, as its own single run would have them: seed + i (or the listed seed) and the i-th
+    value of every listed setting."""
+    n, bad = args.num_policies, [k for k in varied if "lr" in k.split("_")]
+    if bad or any(len(v) != n for v in varied.values()):
+        raise SystemExit(f"error: --{bad[0]} cannot differ between packed policies (learning rates are built into the "
+                         f"optimiser)" if bad else f"error: --num_policies {n}: every listed setting needs {n} values "
+                         f"({', '.join(f'--{k} has {len(v)}' for k, v in varied.items())})")
+    return [replace(args, num_policies=1, **{"seed": args.seed + i, **{k: v[i] for k, v in varied.items()}}) for i in range(n)]
+
+
+def main(args, varied: dict | None = None):
+    """Train, evaluate and write the record. With --num_policies N: N policies in one compiled program (vmapped), each
+    writing the record of its own single run; `varied` maps settings to their N values. Returns the record path(s)."""
     check_args(args)
+    runs, varied = policy_args(args, varied or {}), varied or {}
     data, info = load_dataset(args.dataset)
     obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]
     obs_mean = data.obs.mean(0) if args.normalize_obs else np.zeros(obs_dim, np.float32)
     obs_std = data.obs.std(0) + 1e-3 if args.normalize_obs else np.ones(obs_dim, np.float32)
     data = jax.device_put(data._replace(obs=(data.obs - obs_mean) / obs_std, next_obs=(data.next_obs - obs_mean) / obs_std))
     print(f"[{ALGORITHM}] {info.dataset_id}: {len(data.obs)} transitions, {len(info.episode_returns)} episodes, "
-          f"eval env {info.env_spec.id}, scores {'normalised' if info.ref_min_score is not None else 'UNNORMALISED (no ref scores)'}")
-    log, finish_log = make_logger(args)
-    rng_init, rng_train = jax.random.split(jax.random.PRNGKey(args.seed))
-    state, act = create_state(args, obs_dim, action_dim, rng_init), make_act(args, action_dim)
-    run_id, first, history, elapsed = resumable_run(args), 1, [], 0.0
+          f"eval env {info.env_spec.id}, scores {'normalised' if info.ref_min_score is not None else 'UNNORMALISED (no ref scores)'}"
+          + (f"; {len(runs)} policies in one program ({', '.join(f'{k} {v}' for k, v in varied.items())})" if len(runs) > 1 else ""))
+    loggers, keys = [make_logger(a) for a in runs], [jax.random.split(jax.random.PRNGKey(a.seed)) for a in runs]
+    states, acts = [create_state(a, obs_dim, action_dim, k[0]) for a, k in zip(runs, keys)], [make_act(a, action_dim) for a in runs]
+    packed, rng_train = len(runs) > 1, jnp.stack([k[1] for k in keys])
+    state = jax.tree.unflatten(jax.tree.structure(states[0]), [jnp.stack(x) for x in zip(*map(jax.tree.leaves, states))]) \
+        if packed else states[0]  # a leading policy axis; static parts (optimisers, modules) are the same for all
+    policy = (lambda tree, i: jax.tree.map(lambda x: x[i], tree)) if packed else (lambda tree, i: tree)
+    traced = {k: jnp.asarray(v, jnp.float32) for k, v in varied.items() if k != "seed"}
+    run_id, first, histories, elapsed, diverged = resumable_run(args, varied), 1, [[] for _ in runs], 0.0, [None] * len(runs)
     if run_id:
-        state, meta = load_checkpoint(args, run_id, state)
-        first, history, elapsed = meta["chunk"] + 1, meta["history"], meta["elapsed_s"]
+        state, meta = load_checkpoint(args, varied, run_id, state)
+        first, histories, elapsed, diverged = meta["chunk"] + 1, meta["history"], meta["elapsed_s"], meta["diverged"]
         print(f"[{ALGORITHM}] resuming run {run_id} after update {meta['chunk'] * args.eval_interval}", flush=True)
     run_id = run_id or f"{ALGORITHM}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:8]}"
+    run_ids = [run_id] + [f"{run_id}-{i}" for i in range(1, len(runs))]
 
     @jax.jit
-    def train_chunk(state, data, rng):  # eval_interval updates in one compiled call; data is an argument, not a constant
-        return jax.lax.scan(make_train_step(args, data), state, jax.random.split(rng, args.eval_interval))
+    def train_chunk(state, data, rng, traced):  # eval_interval updates in one compiled call; data is an argument, not a constant
+        def train(state, rng, traced):  # listed settings are traced values: one program serves every policy's
+            return jax.lax.scan(make_train_step(replace(args, **traced), data), state, jax.random.split(rng, args.eval_interval))
+        return jax.vmap(train)(state, rng, traced) if packed else train(state, rng[0], traced)
 
-    start, train_time, num_chunks, saved, diverged_at = time.time(), 0.0, args.num_updates // args.eval_interval, time.time(), None
+    start, train_time, num_chunks, saved = time.time(), 0.0, args.num_updates // args.eval_interval, time.time()
     stop = []  # SIGINT / SIGTERM: checkpoint at the end of the chunk being trained, then exit
     handlers = {s: signal.signal(s, lambda sig, _: stop.append(sig)) for s in (signal.SIGINT, signal.SIGTERM)}
     for chunk in range(first, num_chunks + 1):
         t0, last_finite = time.time(), state
-        state, metrics = jax.block_until_ready(train_chunk(state, data, jax.random.fold_in(rng_train, chunk)))
+        state, metrics = jax.block_until_ready(train_chunk(state, data, jax.vmap(jax.random.fold_in, (0, None))(rng_train, chunk), traced))
         train_time += time.time() - t0
-        if bad := [k for k, v in metrics.items() if not np.isfinite(v).all()] or \
-                [k for k, v in flatten_dict(serialization.to_state_dict(state)).items() if not np.isfinite(v).all()]:
-            nonfinite = [np.argmax(~np.isfinite(metrics[k])) for k in bad if k in metrics] or [args.eval_interval - 1]
-            diverged_at, state = (chunk - 1) * args.eval_interval + int(min(nonfinite)) + 1, last_finite
-            print(f"[{ALGORITHM}] diverged: {bad[0]} is not finite at update {diverged_at}; evaluating the last finite "
-                  f"parameters (update {(chunk - 1) * args.eval_interval})", flush=True)
+        for i in [i for i, d in enumerate(diverged) if d is None]:
+            m, tag = policy(metrics, i), f" policy {i} (seed {runs[i].seed})" if packed else ""
+            if bad := [k for k, v in m.items() if not np.isfinite(v).all()] or \
+                    [k for k, v in flatten_dict(serialization.to_state_dict(policy(state, i))).items() if not np.isfinite(v).all()]:
+                nonfinite = [np.argmax(~np.isfinite(m[k])) for k in bad if k in m] or [args.eval_interval - 1]
+                diverged[i] = (chunk - 1) * args.eval_interval + int(min(nonfinite)) + 1
+                print(f"[{ALGORITHM}]{tag} diverged: {bad[0]} is not finite at update {diverged[i]}; evaluating the last finite "
+                      f"parameters (update {(chunk - 1) * args.eval_interval})", flush=True)
+        if frozen := [i for i, d in enumerate(diverged) if d is not None]:  # a diverged policy keeps its last finite state
+            state = jax.tree.map(lambda x, y: x.at[np.array(frozen)].set(y[np.array(frozen)]), state, last_finite) if packed else last_finite
+        if len(frozen) == len(runs):
             break
-        returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_episodes, args.eval_workers, args.seed * 100_003 + chunk)
-        scores, done = normalised_score(returns, info), chunk * args.eval_interval
-        score_msg = f"score {scores.mean():6.1f}" if scores is not None else "score unnormalised"
-        rate = (chunk - first + 1) * args.eval_interval / train_time
-        print(f"[{ALGORITHM}] {done}/{args.num_updates} updates | {score_msg} | return {returns.mean():8.1f} | {rate:7.0f} "
-              f"updates/s | ETA {(time.time() - start) / (chunk - first + 1) * (num_chunks - chunk) / 60:5.1f} min", flush=True)
-        history.append({"updates": done, "eval/return": float(returns.mean()),
-                        **({} if scores is None else {"eval/score": float(scores.mean())}),
-                        **{k: float(np.nanmean(v)) for k, v in metrics.items()}})
-        log(history[-1], done)
+        for i in [i for i, d in enumerate(diverged) if d is None]:
+            returns = evaluate(acts[i], policy(state, i).actor.params, obs_mean, obs_std, info, args.eval_episodes, args.eval_workers,
+                               runs[i].seed * 100_003 + chunk)
+            scores, done, tag = normalised_score(returns, info), chunk * args.eval_interval, f" policy {i}" if packed else ""
+            score_msg = f"score {scores.mean():6.1f}" if scores is not None else "score unnormalised"
+            rate = (chunk - first + 1) * args.eval_interval / train_time
+            print(f"[{ALGORITHM}]{tag} {done}/{args.num_updates} updates | {score_msg} | return {returns.mean():8.1f} | {rate:7.0f} "
+                  f"updates/s | ETA {(time.time() - start) / (chunk - first + 1) * (num_chunks - chunk) / 60:5.1f} min", flush=True)
+            histories[i].append({"updates": done, "eval/return": float(returns.mean()),
+                                 **({} if scores is None else {"eval/score": float(scores.mean())}),
+                                 **{k: float(np.nanmean(v)) for k, v in policy(metrics, i).items()}})
+            loggers[i][0](histories[i][-1], done)
         if stop or time.time() - saved >= args.checkpoint_interval_s:
-            save_checkpoint(args, run_id, state, {"chunk": chunk, "history": history, "elapsed_s": elapsed + time.time() - start})
+            save_checkpoint(args, varied, run_id, state, {"chunk": chunk, "history": histories, "elapsed_s": elapsed + time.time() - start,
+                                                          "diverged": diverged})
             saved = time.time()
         if stop:
             restore_signals(handlers)
-            raise SystemExit(f"[{ALGORITHM}] interrupted after update {done}; checkpoint saved. Continue with the same "
-                             f"arguments plus --resume_id {run_id} (or --resume True)")
+            raise SystemExit(f"[{ALGORITHM}] interrupted after update {chunk * args.eval_interval}; checkpoint saved. Continue with "
+                             f"the same arguments plus --resume_id {run_id} (or --resume True)")
     restore_signals(handlers)
-    returns = evaluate(act, state.actor.params, obs_mean, obs_std, info, args.eval_final_episodes, args.eval_workers, args.seed * 100_003)
-    path = write_record(args, info, returns, {"actor": state.actor.params, "obs_mean": obs_mean, "obs_std": obs_std},
-                        elapsed + time.time() - start, history, run_id, diverged_at)
-    shutil.rmtree(checkpoint_path(args, run_id).parent, ignore_errors=True)  # the record is written: nothing to resume
-    scores = normalised_score(returns, info)
-    final = {"final/return": float(returns.mean()), **({} if scores is None else {"final/score": float(scores.mean())})}
-    print(f"[{ALGORITHM}] final: {len(returns)} episodes, " + ", ".join(f"mean {k[6:]} {v:.1f}" for k, v in final.items())
-          + ("" if scores is not None else " (unnormalised)") + f"; record: {path}")
-    finish_log({**final, "record": str(path)})
-    return path
+    paths = []
+    for i, run in enumerate(runs):
+        params = policy(state, i).actor.params
+        returns = evaluate(acts[i], params, obs_mean, obs_std, info, args.eval_final_episodes, args.eval_workers, run.seed * 100_003)
+        paths.append(write_record(run, info, returns, {"actor": params, "obs_mean": obs_mean, "obs_std": obs_std},
+                                  elapsed + time.time() - start, histories[i], run_ids[i], diverged[i]))
+        scores = normalised_score(returns, info)
+        final = {"final/return": float(returns.mean()), **({} if scores is None else {"final/score": float(scores.mean())})}
+        print(f"[{ALGORITHM}]{f' policy {i}' if packed else ''} final: {len(returns)} episodes, " + ", ".join(
+            f"mean {k[6:]} {v:.1f}" for k, v in final.items()) + ("" if scores is not None else " (unnormalised)") + f"; record: {paths[-1]}")
+        loggers[i][1]({**final, "record": str(paths[-1])})
+    shutil.rmtree(checkpoint_path(args, run_id).parent, ignore_errors=True)  # the records are written: nothing to resume
+    return paths if packed else paths[0]
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args, config=(tyro.conf.FlagConversionOff,), use_underscores=True))
+    argv, varied = listed_values(sys.argv[1:])
+    main(tyro.cli(Args, args=argv, config=(tyro.conf.FlagConversionOff,), use_underscores=True), varied)
 # ============================================================ end shared: training loop

@@ -57,6 +57,7 @@ class SweepArgs:
     slurm_mem_gb: int = 16  # memory per run
     wait: bool | None = None  # wait for submitted jobs to finish (default: yes for local, no for slurm)
     dynamics_config: str = "configs/dynamics.yaml"  # model-based methods: settings of the world model trained if missing
+    pack: int = 1  # up to this many runs share one program (--num_policies) when only their seeds and floats differ
 
 
 class ConfigError(SystemExit):
@@ -179,6 +180,27 @@ def execute(program: Path, assignments: dict, results_dir: Path, log: Path) -> i
                               stdout=f, stderr=subprocess.STDOUT, cwd=REPO).returncode
 
 
+def pack_runs(todo: list, pack: int, Args) -> list:
+    """Jobs of up to `pack` runs: (log key, the job's assignments, its runs). Runs share a job when every setting but
+    the seed and the swept floats (learning rates aside: they are built into the optimiser) is the same; those become
+    comma lists, one value per policy (the method's --num_policies)."""
+    if pack <= 1 or "num_policies" not in {f.name for f in dataclasses.fields(Args)}:
+        return [(key, a, [(key, a)]) for key, a in todo]
+    types = {f.name: f.type for f in dataclasses.fields(Args)}
+    listed = lambda k: k == "seed" or (types.get(k) is float and "lr" not in k.split("_"))  # noqa: E731
+    groups: dict = {}
+    for key, a in todo:
+        groups.setdefault(json.dumps({k: v for k, v in a.items() if not listed(k)}, sort_keys=True, default=list), []).append((key, a))
+    jobs = []
+    for members in groups.values():
+        for i in range(0, len(members), pack):
+            part = members[i:i + pack]
+            first = part[0][1]
+            merged = {k: (",".join(str(m[1][k]) for m in part) if listed(k) and len(part) > 1 else v) for k, v in first.items()}
+            jobs.append((part[0][0] if len(part) == 1 else f"pack-{part[0][0]}", {**merged, **({"num_policies": len(part)} if len(part) > 1 else {})}, part))
+    return jobs
+
+
 def submit(args: SweepArgs, program: Path, algorithm: str, todo: list, results_dir: Path, skipped: int) -> dict:
     """The runs as one submitit job array (SLURM, or local processes); each task runs one method file into the shared
     results directory, which is safe: records are written atomically under unique names."""
@@ -272,26 +294,27 @@ def sweep(args: SweepArgs) -> dict:
             skipped += 1
         else:
             todo.append((key, assignments))
+    jobs = pack_runs(todo, args.pack, Args)
     print(f"[sweep] {algorithm}: {args.runs} runs sampled, {skipped} already have records, {len(todo)} to run "
-          f"({args.workers} at a time) -> {results_dir}", flush=True)
+          f"({len(jobs)} programs, {args.workers} at a time) -> {results_dir}", flush=True)
     if args.executor != "subprocess":
-        return submit(args, program, algorithm, todo, results_dir, skipped)
+        return submit(args, program, algorithm, [(k, a) for k, a, _ in jobs], results_dir, skipped)
     done, failed, start = 0, [], time.time()
     with cf.ThreadPoolExecutor(args.workers) as pool:
-        futures = {pool.submit(execute, program, a, results_dir, results_dir / "logs" / f"{algorithm}-{k}.log"): (k, a)
-                   for k, a in todo}
+        futures = {pool.submit(execute, program, a, results_dir, results_dir / "logs" / f"{algorithm}-{k}.log"): (k, runs)
+                   for k, a, runs in jobs}
         for fut in cf.as_completed(futures):
-            key, assignments = futures[fut]
-            log = results_dir / "logs" / f"{algorithm}-{key}.log"
+            job, runs = futures[fut]
+            log = results_dir / "logs" / f"{algorithm}-{job}.log"
             if fut.result() == 0:
-                done += 1
+                done += len(runs)
             else:
-                failed.append(log)
-                print(f"[sweep] FAILED run {key} (seed {assignments['seed']}): see {log}", flush=True)
+                failed += [log] * len(runs)
+                for key, assignments in runs:  # a packed program's failure is every one of its runs'
+                    print(f"[sweep] FAILED run {key} (seed {assignments['seed']}): see {log}", flush=True)
             finished = done + len(failed)
             rate = (time.time() - start) / finished
-            running = min(args.workers, len(todo) - finished)
-            print(f"[sweep] {finished}/{len(todo)} finished ({len(failed)} failed), {running} running, "
+            print(f"[sweep] {finished}/{len(todo)} finished ({len(failed)} failed), "
                   f"ETA {rate * (len(todo) - finished) / 60:.1f} min", flush=True)
     print(f"[sweep] summary: {done} done, {skipped} skipped, {len(failed)} failed" +
           "".join(f"\n  failed: {p}" for p in failed))

@@ -140,14 +140,14 @@ def test_shared_blocks_are_identical_in_every_method_file():
 
 
 def test_the_method_comes_first_and_the_shared_blocks_stay_short():
-    """Docstring, imports, Args, the method (networks ... make_act), then the shared plumbing: under 350 lines (259
-    before resuming from checkpoints and handling divergence moved into it)."""
+    """Docstring, imports, Args, the method (networks ... make_act), then the shared plumbing: under 400 lines (259
+    before resuming from checkpoints and handling divergence moved into it, 342 before packed policies)."""
     for f in [f for f in method_files() if f.stem != "dynamics"]:
         text = f.read_text()
         order = [text.index(s) for s in ("# ===", "class Args", "def create_state", "def make_train_step",
                                          "def make_act", "# ============================================================ shared: data")]
         assert order == sorted(order), f.name
-        assert sum(block.count("\n") + 1 for block in extract_blocks(text).values()) < 350, f.name
+        assert sum(block.count("\n") + 1 for block in extract_blocks(text).values()) < 400, f.name
 
 
 @pytest.mark.parametrize("method", [f.stem for f in method_files()])

@@ -1,0 +1,61 @@
+"""Many policies in one compiled program (--num_policies, the sweep's --pack): each writes its single run's record."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from flax.traverse_util import flatten_dict
+
+from conftest import load_method
+from evaluation.records import iter_records, load_record
+from evaluation.sweep import SweepArgs, sweep
+
+td3_bc = load_method("td3_bc")
+TINY = dict(num_updates=400, eval_interval=200, eval_episodes=2, eval_workers=2, eval_final_episodes=4, batch_size=32,
+            hidden_dims=(16,))
+
+
+def test_two_policies_in_one_program_are_two_separate_runs(pendulum_mixed, tmp_path):
+    """Seeds 5 and 6 (seed + i) and TD3-BC's alpha listed per policy. Each record has the arguments, history layout,
+    evaluation returns and parameters (float tolerance: the vmapped program may round sums differently) of the run
+    started alone with that seed and value."""
+    args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "packed"), seed=5, num_policies=2, **TINY)
+    packed = td3_bc.main(args, {"td3_alpha": [1.0, 4.0]})
+    alone = [td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "alone"), seed=5 + i, td3_alpha=a, **TINY))
+             for i, a in enumerate((1.0, 4.0))]
+    assert len(packed) == 2 and len({p.name for p in packed}) == 2
+    for p, q in zip(packed, alone):
+        ours, theirs = load_record(p), load_record(q)
+        assert {**ours.meta["args"], "results_dir": None} == {**theirs.meta["args"], "results_dir": None}
+        assert ours.meta["args"]["num_policies"] == 1 and ours.meta.keys() == theirs.meta.keys()
+        assert [h.keys() for h in ours.meta["history"]] == [h.keys() for h in theirs.meta["history"]]
+        np.testing.assert_array_equal(ours.returns, theirs.returns)
+        a, b = flatten_dict(ours.params["actor"]), flatten_dict(theirs.params["actor"])
+        for k in b:
+            np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-5 * np.abs(b[k]).max())
+
+
+def test_listed_settings_are_floats_or_the_seed_and_one_value_per_policy():
+    argv, varied = td3_bc.listed_values(["--td3_alpha", "1.0,2.5", "--seed", "3,9", "--batch_size", "64"])
+    assert argv == ["--td3_alpha", "1.0", "--seed", "3", "--batch_size", "64"] and varied == {"td3_alpha": [1.0, 2.5], "seed": [3, 9]}
+    runs = td3_bc.policy_args(td3_bc.Args(num_policies=2), varied)
+    assert [(r.seed, r.td3_alpha, r.num_policies) for r in runs] == [(3, 1.0, 1), (9, 2.5, 1)]
+    with pytest.raises(SystemExit, match="--batch_size cannot differ between the policies of one program"):
+        td3_bc.listed_values(["--batch_size", "64,128"])
+    with pytest.raises(SystemExit, match="--lr cannot differ between packed policies"):
+        td3_bc.policy_args(td3_bc.Args(num_policies=2), {"lr": [1e-3, 3e-4]})
+    with pytest.raises(SystemExit, match="--num_policies 3: every listed setting needs 3 values"):
+        td3_bc.policy_args(td3_bc.Args(num_policies=3), {"td3_alpha": [1.0, 2.5]})
+
+
+def test_a_packed_sweep_writes_the_records_an_unpacked_one_would(sweep_config, tmp_path):
+    """The fixture's BC sweep swept lr and normalize_obs, neither packable: runs share a program only with their
+    equals. Rerun unpacked, the same sweep finds every run's record and skips it."""
+    path, _ = sweep_config
+    results = tmp_path / "results"
+    packed = sweep(SweepArgs(config=str(path), runs=6, results_dir=str(results), pack=4))
+    assert packed["done"] == 6 and not packed["failed"]
+    assert any(p.name.startswith("bc-pack-") for p in (results / "logs").iterdir())
+    again = sweep(dataclasses.replace(SweepArgs(config=str(path), runs=6, results_dir=str(results)), pack=1))
+    assert again == {"done": 0, "skipped": 6, "failed": []}
+    assert len(list(iter_records(results))) == 6
