@@ -5,7 +5,7 @@ to predict each action from the tokens before it; at evaluation it is conditione
 """
 
 # ============================================================ shared: imports =========
-import contextlib, difflib, json, os, shutil, signal, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
+import contextlib, difflib, functools, json, os, shutil, signal, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -36,6 +36,7 @@ class Args:
     eval_interval: int = 2500  # updates between evaluations (one compiled lax.scan each)
     eval_episodes: int = 10  # episodes per intermediate evaluation
     eval_workers: int = 20  # parallel evaluation environments, each with its own context
+    eval_backend: Literal["auto", "sync", "async"] = "auto"  # evaluation environments here or in subprocesses (auto: async with more than 2 cores)
     eval_final_episodes: int = 1000  # episodes of the final policy saved in the result record
     results_dir: str = "results"  # directory for result records (one file per run)
     group: str | None = None  # sweep group, saved in the record (the bandit compares one group's policies); also the wandb group
@@ -216,13 +217,23 @@ def target_return(policy: ContextPolicy, info) -> float:
     return target
 
 
-def evaluate(act: ContextPolicy, actor_params, obs_mean, obs_std, info, num_episodes: int, num_workers: int, seed: int):
+def make_envs(info, n: int, backend: str):
+    """n evaluation environments stepped together: in this process (sync), or one subprocess each (async), started from
+    a fork server so that no worker inherits JAX's threads. auto: async where there are more than 2 cores."""
+    fns = [functools.partial(gym.make, info.env_spec)] * n  # picklable by reference, wherever this file was loaded from
+    if backend == "async" or (backend == "auto" and (os.cpu_count() or 1) > 2):
+        return gym.vector.AsyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, context="forkserver")
+    return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def evaluate(act: ContextPolicy, actor_params, obs_mean, obs_std, info, num_episodes: int, num_workers: int, seed: int,
+             backend: str = "sync"):
     """The shared evaluation's protocol (exactly `num_episodes` episodes in fixed per-worker quotas, seeded resets), with
     a context per worker: its return-to-go starts at the target and falls by each reward received, and a worker whose
     episode ends starts a fresh context with the next one."""
     n, target = min(num_workers, num_episodes), target_return(act, info) * act.reward_scale
     quota = np.full(n, num_episodes // n) + (np.arange(n) < num_episodes % n)
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(info.env_spec)] * n, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs = make_envs(info, n, backend)
     obs, _ = envs.reset(seed=[seed + i for i in range(n)])
     norm = lambda o: ((flatten_obs(o) - obs_mean) / obs_std).astype(np.float32)
     k, action_dim = act.context_len, len(info.action_low)
@@ -520,10 +531,16 @@ def main(args, varied: dict | None = None):
           + (f"; {len(runs)} policies in one program ({', '.join(f'{k} {v}' for k, v in varied.items())})" if len(runs) > 1 else ""))
     loggers, keys = [make_logger(a) for a in runs], [jax.random.split(jax.random.PRNGKey(a.seed)) for a in runs]
     states, acts = [create_state(a, obs_dim, action_dim, k[0]) for a, k in zip(runs, keys)], [make_act(a, action_dim) for a in runs]
-    packed, rng_train = len(runs) > 1, jnp.stack([k[1] for k in keys])
-    state = jax.tree.unflatten(jax.tree.structure(states[0]), [jnp.stack(x) for x in zip(*map(jax.tree.leaves, states))]) \
-        if packed else states[0]  # a leading policy axis; static parts (optimisers, modules) are the same for all
-    policy = (lambda tree, i: jax.tree.map(lambda x: x[i], tree)) if packed else (lambda tree, i: tree)
+    packed, rng_train, treedef = len(runs) > 1, jnp.stack([k[1] for k in keys]), jax.tree.structure(states[0])
+    # A leading policy axis on every leaf but the step counts (the same for all, so a lax.cond on them stays a branch
+    # under vmap); the static parts (optimisers, modules) are the first policy's, the same for all.
+    batched = [str(path[-1]) != ".step" for path, _ in jax.tree_util.tree_flatten_with_path(states[0])[0]]
+    axes, leaves = jax.tree.unflatten(treedef, [0 if b else None for b in batched]), list(zip(*map(jax.tree.leaves, states)))
+    state = jax.tree.unflatten(treedef, [jnp.stack(x) if b else x[0] for b, x in zip(batched, leaves)]) if packed else states[0]
+
+    def policy(tree, i):  # policy i's part of the state or of the metrics
+        mask = batched if jax.tree.structure(tree) == treedef else [True] * len(jax.tree.leaves(tree))
+        return jax.tree.unflatten(jax.tree.structure(tree), [x[i] if b else x for x, b in zip(jax.tree.leaves(tree), mask)]) if packed else tree
     traced = {k: jnp.asarray(v, jnp.float32) for k, v in varied.items() if k != "seed"}
     run_id, first, histories, elapsed, diverged = resumable_run(args, varied), 1, [[] for _ in runs], 0.0, [None] * len(runs)
     if run_id:
@@ -537,7 +554,7 @@ def main(args, varied: dict | None = None):
     def train_chunk(state, data, rng, traced):  # eval_interval updates in one compiled call; data is an argument, not a constant
         def train(state, rng, traced):  # listed settings are traced values: one program serves every policy's
             return jax.lax.scan(make_train_step(replace(args, **traced), data), state, jax.random.split(rng, args.eval_interval))
-        return jax.vmap(train)(state, rng, traced) if packed else train(state, rng[0], traced)
+        return jax.vmap(train, in_axes=(axes, 0, 0), out_axes=(axes, 0))(state, rng, traced) if packed else train(state, rng[0], traced)
 
     start, train_time, num_chunks, saved = time.time(), 0.0, args.num_updates // args.eval_interval, time.time()
     stop = []  # SIGINT / SIGTERM: checkpoint at the end of the chunk being trained, then exit
@@ -555,12 +572,13 @@ def main(args, varied: dict | None = None):
                 print(f"[{ALGORITHM}]{tag} diverged: {bad[0]} is not finite at update {diverged[i]}; evaluating the last finite "
                       f"parameters (update {(chunk - 1) * args.eval_interval})", flush=True)
         if frozen := [i for i, d in enumerate(diverged) if d is not None]:  # a diverged policy keeps its last finite state
-            state = jax.tree.map(lambda x, y: x.at[np.array(frozen)].set(y[np.array(frozen)]), state, last_finite) if packed else last_finite
+            state = jax.tree.unflatten(treedef, [x.at[np.array(frozen)].set(y[np.array(frozen)]) if b else x for x, y, b in zip(
+                jax.tree.leaves(state), jax.tree.leaves(last_finite), batched)]) if packed else last_finite
         if len(frozen) == len(runs):
             break
         for i in [i for i, d in enumerate(diverged) if d is None]:
             returns = evaluate(acts[i], policy(state, i).actor.params, obs_mean, obs_std, info, args.eval_episodes, args.eval_workers,
-                               runs[i].seed * 100_003 + chunk)
+                               runs[i].seed * 100_003 + chunk, args.eval_backend)
             scores, done, tag = normalised_score(returns, info), chunk * args.eval_interval, f" policy {i}" if packed else ""
             score_msg = f"score {scores.mean():6.1f}" if scores is not None else "score unnormalised"
             rate = (chunk - first + 1) * args.eval_interval / train_time
@@ -582,7 +600,8 @@ def main(args, varied: dict | None = None):
     paths = []
     for i, run in enumerate(runs):
         params = policy(state, i).actor.params
-        returns = evaluate(acts[i], params, obs_mean, obs_std, info, args.eval_final_episodes, args.eval_workers, run.seed * 100_003)
+        returns = evaluate(acts[i], params, obs_mean, obs_std, info, args.eval_final_episodes, args.eval_workers, run.seed * 100_003,
+                           args.eval_backend)
         paths.append(write_record(run, info, returns, {"actor": params, "obs_mean": obs_mean, "obs_std": obs_std},
                                   elapsed + time.time() - start, histories[i], run_ids[i], diverged[i]))
         scores = normalised_score(returns, info)

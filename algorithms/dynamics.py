@@ -6,7 +6,7 @@ and the reward as a diagonal Gaussian of (obs, action). MOPO, MOReL and COMBO lo
 """
 
 # ============================================================ shared: imports =========
-import contextlib, difflib, json, os, shutil, signal, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
+import contextlib, difflib, functools, json, os, shutil, signal, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Literal, NamedTuple

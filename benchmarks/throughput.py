@@ -1,4 +1,4 @@
-"""Throughput of a method file: compile time, steady-state updates/s and gradient steps/s, FLOP/s against this machine's
+"""Throughput of a method file: compile time, steady-state updates/s and gradient steps/s, matmul FLOP/s against this machine's
 measured f32 matmul peak, evaluation env-steps/s, peak memory.
 
     python benchmarks/throughput.py --method td3_bc
@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import jax
+import jax.extend as jex
 import jax.numpy as jnp
 import numpy as np
 import tyro
@@ -30,6 +31,7 @@ class Bench:
     chunks: int = 4  # timed calls after the compiling one
     eval_episodes: int = 20  # episodes for the env-steps/s figure
     eval_workers: int = 20  # parallel evaluation environments
+    eval_backends: tuple[str, ...] = ("sync", "async")  # evaluation backends to time (the first gives env_steps_per_s)
 
 
 def run(bench: Bench, method_argv: list[str]):
@@ -38,12 +40,19 @@ def run(bench: Bench, method_argv: list[str]):
     args.dataset = bench.dataset or args.dataset
     data, info = m.load_dataset(args.dataset)
     obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]
-    state = m.create_state(args, obs_dim, action_dim, jax.random.PRNGKey(0))
+    n = args.num_policies  # N policies in one program (vmapped), as the method file packs them
+    states = [m.create_state(a, obs_dim, action_dim, jax.random.PRNGKey(a.seed)) for a in m.policy_args(args, {})]
+    treedef = jax.tree.structure(states[0])  # stacked as the method file packs them: step counts shared, unbatched
+    batched = [str(path[-1]) != ".step" for path, _ in jax.tree_util.tree_flatten_with_path(states[0])[0]]
+    axes = jax.tree.unflatten(treedef, [0 if b else None for b in batched])
+    state = jax.tree.unflatten(treedef, [jnp.stack(x) if b else x[0] for b, x in zip(batched, zip(*map(jax.tree.leaves, states)))]) \
+        if n > 1 else states[0]
     data = jax.device_put(data)
 
     @jax.jit
     def train_chunk(state, data, rng):
-        return jax.lax.scan(m.make_train_step(args, data), state, jax.random.split(rng, bench.chunk_updates))
+        train = lambda s, k: jax.lax.scan(m.make_train_step(args, data), s, jax.random.split(k, bench.chunk_updates))  # noqa: E731
+        return jax.vmap(train, in_axes=(axes, 0), out_axes=(axes, 0))(state, jax.random.split(rng, n)) if n > 1 else train(state, rng)
 
     t0 = time.time()
     compiled = train_chunk.lower(state, data, jax.random.PRNGKey(1)).compile()
@@ -55,27 +64,31 @@ def run(bench: Bench, method_argv: list[str]):
         state, _ = jax.block_until_ready(compiled(state, data, jax.random.PRNGKey(2 + i)))
         times.append(time.time() - t0)
     steady = bench.chunk_updates / np.median(times)
-    flops = update_flops(m, args, state, data)
+    flops = update_flops(m, args, states[0], data)
+    params = jax.tree.map(lambda x: x[0], state.actor.params) if n > 1 else state.actor.params
     peak = matmul_peak_flops()
     critic_steps = getattr(args, "critic_updates_per_step", 1) if getattr(state, "critic", {}) else 0
 
-    steps = 0
-    original_step = gym.vector.SyncVectorEnv.step
-
-    def counting_step(self, actions):
-        nonlocal steps
-        steps += self.num_envs
-        return original_step(self, actions)
-
-    gym.vector.SyncVectorEnv.step = counting_step
     act = m.make_act(args, action_dim)
-    params = state.actor.params
     zeros, ones = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
     m.evaluate(act, params, zeros, ones, info, 2, 2, 0)  # compile the policy
-    steps, t0 = 0, time.time()
-    m.evaluate(act, params, zeros, ones, info, bench.eval_episodes, bench.eval_workers, 0)
-    env_rate = steps / (time.time() - t0)
-    gym.vector.SyncVectorEnv.step = original_step
+    env_rates, steps, originals = {}, [0], {c: c.step for c in (gym.vector.SyncVectorEnv, gym.vector.AsyncVectorEnv)}
+
+    def counting(cls):
+        def step(self, actions):
+            steps[0] += self.num_envs
+            return originals[cls](self, actions)
+        return step
+
+    for cls in originals:
+        cls.step = counting(cls)
+    for backend in bench.eval_backends:  # the same seeded episodes on each backend (subprocess start-up included)
+        steps[0], t0 = 0, time.time()
+        m.evaluate(act, params, zeros, ones, info, bench.eval_episodes, bench.eval_workers, 0, backend)
+        env_rates[backend] = steps[0] / (time.time() - t0)
+    for cls, step in originals.items():
+        cls.step = step
+    env_rate = env_rates[bench.eval_backends[0]]
 
     peak_host = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB on Linux
     device = jax.devices()[0]
@@ -83,26 +96,38 @@ def run(bench: Bench, method_argv: list[str]):
     peak_device = stats.get("peak_bytes_in_use")
     print(f"method {bench.method} | dataset {info.dataset_id} ({len(data.obs)} transitions) | device {device.platform}")
     print(f"  batch {args.batch_size} | compile {compile_time:.1f} s | steady {steady:,.0f} updates/s "
-          f"({1e3 / steady:.2f} ms/update; {1e6 / steady / 60:.1f} min per 1M updates)")
+          f"({1e3 / steady:.2f} ms/update; {1e6 / steady / 60:.1f} min per 1M updates)"
+          + (f" for each of {n} policies in one program: {n * steady:,.1f} policy-updates/s in all" if n > 1 else ""))
     print(f"  gradient steps/s: critic {critic_steps * steady:,.1f}, actor {steady:,.1f} "
           f"({critic_steps} critic and 1 actor step per update)")
     if flops:
-        print(f"  {flops / 1e6:,.2f} MFLOP per update (XLA cost analysis) -> {flops * steady / 1e9:,.2f} GFLOP/s, "
-              f"{flops * steady / peak:.0%} of this machine's f32 matmul peak ({peak / 1e9:,.1f} GFLOP/s, measured now)")
-    print(f"  evaluation {env_rate:,.0f} env-steps/s ({bench.eval_workers} workers)")
+        print(f"  {flops / 1e6:,.2f} matmul MFLOP per update (counted from the jaxpr) -> {n * flops * steady / 1e9:,.2f} GFLOP/s, "
+              f"{n * flops * steady / peak:.0%} of this machine's f32 matmul peak ({peak / 1e9:,.1f} GFLOP/s, measured now)")
+    print(f"  evaluation ({bench.eval_workers} workers): " + ", ".join(f"{b} {r:,.0f} env-steps/s" for b, r in env_rates.items()))
     print(f"  peak memory: host {peak_host:,.0f} MiB" + (f", device {peak_device / 2**20:,.0f} MiB" if peak_device else ""))
     return {"compile_s": compile_time, "updates_per_s": steady, "env_steps_per_s": env_rate, "peak_host_mib": peak_host,
             "critic_steps_per_s": critic_steps * steady, "actor_steps_per_s": steady, "flops_per_update": flops,
+            "num_policies": n, "policy_updates_per_s": n * steady, **{f"env_steps_per_s_{b}": r for b, r in env_rates.items()},
             "matmul_peak_flops": peak}
 
 
-def update_flops(m, args, state, data) -> float | None:
-    """FLOPs of one compiled update, from XLA's cost analysis of a single train step (a loop body is counted once, so
-    the chunk's scan is not used; a model-based update's rollout branch is counted as the compiler reports it)."""
-    rng = jax.random.PRNGKey(0)
-    analysis = jax.jit(m.make_train_step(args, data)).lower(state, rng).compile().cost_analysis()
-    analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
-    return float(analysis["flops"]) if analysis and analysis.get("flops", 0) > 0 else None
+def update_flops(m, args, state, data) -> float:
+    """Matmul FLOPs of one update, counted from its jaxpr: every dot_general, each scan body times its length, a cond
+    at its cheaper branch, so a model-based update leaves out the rollout it runs once every rollout_interval updates.
+    (XLA's cost analysis counts a loop body once: it gives TD3-BC's update with 1, 2 or 4 critic steps the same
+    498.65 MFLOP.)"""
+    def count(jaxpr) -> float:
+        total = 0.0
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                (contract, _), _ = eqn.params["dimension_numbers"]
+                lhs = eqn.invars[0].aval.shape
+                total += 2 * np.prod(eqn.outvars[0].aval.shape) * np.prod([lhs[d] for d in contract])
+            subs = [v for v in eqn.params.values() if isinstance(v, (jex.core.Jaxpr, jex.core.ClosedJaxpr))]
+            branches = [count(b.jaxpr) for b in eqn.params.get("branches", ())]
+            total += min(branches, default=0.0) + sum(count(getattr(j, "jaxpr", j)) for j in subs) * eqn.params.get("length", 1)
+        return total
+    return count(jax.make_jaxpr(m.make_train_step(args, data))(state, jax.random.PRNGKey(0)).jaxpr)
 
 
 def matmul_peak_flops(n: int = 2048, repeats: int = 5) -> float:

@@ -140,14 +140,14 @@ def test_shared_blocks_are_identical_in_every_method_file():
 
 
 def test_the_method_comes_first_and_the_shared_blocks_stay_short():
-    """Docstring, imports, Args, the method (networks ... make_act), then the shared plumbing: under 400 lines (259
-    before resuming from checkpoints and handling divergence moved into it, 342 before packed policies)."""
+    """Docstring, imports, Args, the method (networks ... make_act), then the shared plumbing: under 425 lines (259
+    before resuming from checkpoints and handling divergence moved into it, 342 before packed policies and subprocess evaluation)."""
     for f in [f for f in method_files() if f.stem != "dynamics"]:
         text = f.read_text()
         order = [text.index(s) for s in ("# ===", "class Args", "def create_state", "def make_train_step",
                                          "def make_act", "# ============================================================ shared: data")]
         assert order == sorted(order), f.name
-        assert sum(block.count("\n") + 1 for block in extract_blocks(text).values()) < 400, f.name
+        assert sum(block.count("\n") + 1 for block in extract_blocks(text).values()) < 425, f.name
 
 
 @pytest.mark.parametrize("method", [f.stem for f in method_files()])
@@ -200,3 +200,10 @@ def test_throughput_benchmark_runs_any_method_file(method, pendulum_random, caps
     assert figures["flops_per_update"] > 0 and figures["matmul_peak_flops"] > 0
     assert figures["critic_steps_per_s"] == (0 if method == "bc" else figures["updates_per_s"])
     assert "updates/s" in capsys.readouterr().out
+
+
+def test_async_evaluation_gives_the_synchronous_returns(pendulum_random):
+    """Subprocess workers (gymnasium's AsyncVectorEnv from a fork server) run the same seeded, fixed-quota episodes."""
+    act, params, mean, std, info = untrained_policy(pendulum_random)
+    sync = bc.evaluate(act, params, mean, std, info, 7, 3, seed=11, backend="sync")
+    np.testing.assert_array_equal(bc.evaluate(act, params, mean, std, info, 7, 3, seed=11, backend="async"), sync)
