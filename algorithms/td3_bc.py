@@ -35,7 +35,7 @@ class Args:
     eval_interval: int = 2500  # updates between evaluations (one compiled lax.scan each)
     eval_episodes: int = 10  # episodes per intermediate evaluation
     eval_workers: int = 20  # parallel evaluation environments
-    eval_backend: Literal["auto", "sync", "async"] = "auto"  # evaluation environments here or in subprocesses (auto: async with more than 2 cores)
+    eval_backend: Literal["auto", "sync", "async"] = "auto"  # evaluation environments here or in subprocesses (auto: async for 100+ episodes on 3+ cores)
     eval_final_episodes: int = 1000  # episodes of the final policy saved in the result record
     results_dir: str = "results"  # directory for result records (one file per run)
     group: str | None = None  # sweep group, saved in the record (the bandit compares one group's policies); also the wandb group
@@ -283,11 +283,12 @@ def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
 
 
 # ============================================================ shared: evaluation ======
-def make_envs(info: DatasetInfo, n: int, backend: str):
+def make_envs(info: DatasetInfo, n: int, backend: str, num_episodes: int):
     """n evaluation environments stepped together: in this process (sync), or one subprocess each (async), started from
-    a fork server so that no worker inherits JAX's threads. auto: async where there are more than 2 cores."""
+    a fork server so that no worker inherits JAX's threads. auto: async for evaluations of 100 episodes or more on more
+    than 2 cores (starting the workers costs seconds, paid back only by long evaluations)."""
     fns = [functools.partial(gym.make, info.env_spec)] * n  # picklable by reference, wherever this file was loaded from
-    if backend == "async" or (backend == "auto" and (os.cpu_count() or 1) > 2):
+    if backend == "async" or (backend == "auto" and (os.cpu_count() or 1) > 2 and num_episodes >= 100):
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, context="forkserver")
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
@@ -298,7 +299,7 @@ def evaluate(act, actor_params, obs_mean, obs_std, info: DatasetInfo, num_episod
     The seed fixes the resets and the key stream of act(params, obs, key) (stochastic policies sample with it)."""
     n, rng = min(num_workers, num_episodes), jax.random.PRNGKey(seed)
     quota = np.full(n, num_episodes // n) + (np.arange(n) < num_episodes % n)
-    envs = make_envs(info, n, backend)
+    envs = make_envs(info, n, backend, num_episodes)
     obs, _ = envs.reset(seed=[seed + i for i in range(n)])
     returns, running, t = [[] for _ in range(n)], np.zeros(n), 0
     while any(len(r) < q for r, q in zip(returns, quota)):
