@@ -57,7 +57,7 @@ def main(bench: Bench):
         rows.append((name, *rates))
         print(f"{name:8s} standalone {rates[0]:8.1f} updates/s | unifloral {rates[1]:8.1f} updates/s | "
               f"ratio {rates[1] / rates[0]:.2f}", flush=True)
-    print(f"\n| method | standalone, updates/s | unifloral, updates/s | ratio |\n|---|---|---|---|")
+    print("\n| method | standalone, updates/s | unifloral, updates/s | ratio |\n|---|---|---|---|")
     for name, a, b in rows:
         print(f"| {name} | {a:.1f} | {b:.1f} | {b / a:.2f} |")
     return rows

@@ -1,12 +1,16 @@
 """Many policies in one compiled program (--num_policies, the sweep's --pack): each writes its single run's record."""
 
 import dataclasses
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 from flax.traverse_util import flatten_dict
 
-from conftest import load_method
+from conftest import REPO, load_method
 from evaluation.records import iter_records, load_record
 from evaluation.sweep import SweepArgs, sweep
 
@@ -59,3 +63,29 @@ def test_a_packed_sweep_writes_the_records_an_unpacked_one_would(sweep_config, t
     again = sweep(dataclasses.replace(SweepArgs(config=str(path), runs=6, results_dir=str(results)), pack=1))
     assert again == {"done": 0, "skipped": 6, "failed": []}
     assert len(list(iter_records(results))) == 6
+
+
+def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_mixed, tmp_path):
+    """The pack is killed after its first checkpoint; continued with the same arguments and listed values (the CLI's
+    comma lists), both policies' records equal those of a pack never stopped."""
+    run = dict(TINY, num_updates=1200, eval_interval=100)
+    flags = [x for k, v in run.items() for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, str(REPO / "algorithms/td3_bc.py"), "--dataset", pendulum_mixed, *flags,
+                             "--num_policies", "2", "--td3_alpha", "1.0,4.0", "--results_dir", str(killed),
+                             "--checkpoint_interval_s", "0"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 180
+    while not list(killed.glob(".inprogress/*/checkpoint.msgpack")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert list(killed.glob(".inprogress/*/checkpoint.msgpack")) and not list(killed.glob("*.npz"))
+    listed = {"td3_alpha": [1.0, 4.0]}
+    resumed = td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(killed), resume=True, num_policies=2, **run), listed)
+    straight = td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "straight"), num_policies=2, **run), listed)
+    for p, q in zip(resumed, straight):
+        ours, theirs = load_record(p), load_record(q)
+        np.testing.assert_array_equal(ours.returns, theirs.returns)
+        assert ours.meta["history"] == theirs.meta["history"] and len(ours.meta["history"]) == 12
+        a, b = flatten_dict(ours.params["actor"]), flatten_dict(theirs.params["actor"])
+        assert all(np.array_equal(a[k], b[k]) for k in b)
