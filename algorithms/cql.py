@@ -564,6 +564,11 @@ def main(args, varied: dict | None = None):
             return jax.lax.scan(make_train_step(replace(args, **traced), data), state, jax.random.split(rng, args.eval_interval))
         return jax.vmap(train, in_axes=(axes, 0, 0), out_axes=(axes, 0))(state, rng, traced) if packed else train(state, rng[0], traced)
 
+    try:  # a listed setting the program branches on, or sizes arrays by, cannot be traced: say so before training
+        traced and train_chunk.lower(state, data, jnp.stack([k[1] for k in keys]), traced)
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError, jax.errors.TracerIntegerConversionError):
+        raise SystemExit(f"error: {', '.join(f'--{k}' for k in traced)}: one of these decides the program's structure or an "
+                         f"array's size, so it cannot differ between packed policies; run separate programs") from None
     start, train_time, num_chunks, saved = time.time(), 0.0, args.num_updates // args.eval_interval, time.time()
     stop = []  # SIGINT / SIGTERM: checkpoint at the end of the chunk being trained, then exit
     handlers = {s: signal.signal(s, lambda sig, _: stop.append(sig)) for s in (signal.SIGINT, signal.SIGTERM)}

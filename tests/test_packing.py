@@ -89,3 +89,12 @@ def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_m
         assert ours.meta["history"] == theirs.meta["history"] and len(ours.meta["history"]) == 12
         a, b = flatten_dict(ours.params["actor"]), flatten_dict(theirs.params["actor"])
         assert all(np.array_equal(a[k], b[k]) for k in b)
+
+
+def test_a_listed_float_the_program_branches_on_is_refused_before_training(pendulum_mixed, tmp_path):
+    """unifloral.py compiles a term out when its coefficient is exactly 0, so diversity_coef 0,5 cannot share a program."""
+    uni = load_method("unifloral")
+    args = uni.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), num_policies=2, batch_size=32,
+                    actor_hidden_dims=(16,), critic_hidden_dims=(16,))
+    with pytest.raises(SystemExit, match="--diversity_coef: one of these decides the program's structure"):
+        uni.main(args, {"diversity_coef": [0.0, 5.0]})
