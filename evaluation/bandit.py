@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from evaluation.aggregate import DEFAULT_PULLS, aggregate
 from evaluation.records import iter_records
 
 TABLE_PULLS = (1, 5, 10, 20, 50, 100)
@@ -39,7 +40,8 @@ class BanditArgs:
     confidence: float = 0.95  # bootstrap confidence interval level
     bootstrap: int = 1000  # bootstrap resamples
     seed: int = 0  # seeds subsampling, pulls and bootstrap
-    plots: bool = True  # write PNG plots (tuning curves and ranked policies)
+    plots: bool = True  # write PNG plots (tuning curves, ranked policies, aggregates)
+    aggregate_pulls: tuple[int, ...] = DEFAULT_PULLS  # budgets for the aggregates across datasets (IQM, profiles, ...)
 
 
 class Group:
@@ -173,9 +175,10 @@ def plot_summary(rows_by_dataset, out_dir: Path) -> Path:
     return path
 
 
-def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100)) -> Path:
+def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100), iqm=None) -> Path:
     """summary.md: score after 1, 10 and 100 pulls per method (rows) and dataset (columns), with its interval;
-    the best mean of each column in bold."""
+    the best mean of each column in bold. `iqm` ({pulls: {method: (est, lo, hi)}}) adds one column per budget: the
+    interquartile mean over the datasets every method shares."""
     datasets = sorted(rows_by_dataset)
     labels = sorted({g.label for entries in rows_by_dataset.values() for g, *_ in entries})
     columns = [(d, p) for d in datasets for p in pulls if p <= len(rows_by_dataset[d][0][1])]
@@ -184,6 +187,11 @@ def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100)) -> P
         for group, mean, low, high in rows_by_dataset[d]:
             cells[group.label, d, p] = (mean[p - 1], low[p - 1], high[p - 1])
     lines = ["| method | " + " | ".join(f"{d} @ {p}" for d, p in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for p, by_method in (iqm or {}).items():
+        columns.append(("IQM", p))
+        cells.update({(label, "IQM", p): est for label, est in by_method.items()})
+    lines[0] = "| method | " + " | ".join(f"{d} @ {p}" for d, p in columns) + " |"
+    lines[1] = "|---" * (len(columns) + 1) + "|"
     best = {c: max(cells[label, *c][0] for label in labels if (label, *c) in cells) for c in columns}
     for label in labels:
         row = []
@@ -196,8 +204,9 @@ def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100)) -> P
             row.append(f"**{text}**" if m == best[c] else text)
         lines.append(f"| {label} | " + " | ".join(row) + " |")
     path = out_dir / "summary.md"
-    path.write_text("Score of the policy the UCB bandit picks after N pulls (mean [95% CI]); best per column in bold.\n\n"
-                    + "\n".join(lines) + "\n")
+    note = " IQM: interquartile mean over the shared datasets (rliable, stratified bootstrap)." if iqm else ""
+    path.write_text("Score of the policy the UCB bandit picks after N pulls (mean [95% CI]); best per column in bold."
+                    + note + "\n\n" + "\n".join(lines) + "\n")
     return path
 
 
@@ -227,13 +236,29 @@ def plot_ranked_policies(group: Group, out_dir: Path):
     return path
 
 
+def print_aggregate(agg: dict):
+    """The aggregates across datasets, one line per (method, budget), and the datasets left out."""
+    for note in agg["notes"]:
+        print(f"note: {note}")
+    if not agg["estimates"]:
+        return
+    print(f"\nAcross {len(agg['datasets'])} dataset(s) ({', '.join(agg['datasets'])}); normalised score, "
+          f"rliable stratified bootstrap:")
+    for p, by_method in agg["estimates"].items():
+        for m, by_metric in by_method.items():
+            print(f"  {m} @ {p} pulls: " + "; ".join(f"{name} {e:.1f} [{lo:.1f}, {hi:.1f}]"
+                                                   for name, (e, lo, hi) in by_metric.items()))
+        for (a, b), (e, lo, hi) in agg["improvement"][p].items():
+            print(f"  P({a} > {b}) @ {p} pulls: {e:.2f} [{lo:.2f}, {hi:.2f}]")
+
+
 def run(args: BanditArgs):
     if min(args.repeats, args.policies, args.max_pulls, args.bootstrap) <= 0 or not 0 < args.confidence < 1:
         raise SystemExit("error: --repeats, --policies, --max_pulls, --bootstrap must be positive; 0 < --confidence < 1")
     out_dir = Path(args.out_dir or Path(args.results_dir) / "bandit")
     out_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
-    rows, by_dataset, table = [], defaultdict(list), []
+    rows, by_dataset, table, curves_by_key, normalised = [], defaultdict(list), [], {}, {}
     groups = load_groups(args.results_dir)
     print(f"[bandit] {len(groups)} group(s) under {args.results_dir} (algorithm, dataset, sweep group):")
     for g in groups:
@@ -245,6 +270,7 @@ def run(args: BanditArgs):
                   f"every bandit run uses all of them", file=sys.stderr)
         curves, _, _ = ucb_curves(g.episodes, g.counts, g.true_means, args.policies, args.max_pulls, args.ucb_alpha,
                             args.repeats, rng)
+        curves_by_key[g.label, g.dataset], normalised[g.label, g.dataset] = curves, g.normalised
         mean = curves.mean(0)
         low, high = bootstrap_ci(curves, args.confidence, args.bootstrap, rng)
         by_dataset[g.dataset].append((g, mean, low, high))
@@ -259,14 +285,19 @@ def run(args: BanditArgs):
         writer.writerow(["algorithm", "group", "dataset", "pulls", "mean", "ci_low", "ci_high", "units"])
         writer.writerows(rows)
     plots = (plot_curves(by_dataset, out_dir) + [plot_summary(by_dataset, out_dir)]) if args.plots else []
-    summary = write_summary_table(by_dataset, out_dir)
+    budgets = sorted({p for p in args.aggregate_pulls if 0 < p <= args.max_pulls})
+    agg = aggregate(curves_by_key, normalised, budgets, out_dir, args.bootstrap, args.confidence, args.seed, args.plots)
+    iqm = {p: {m: est["IQM"] for m, est in by_method.items()} for p, by_method in agg["estimates"].items()}
+    summary = write_summary_table(by_dataset, out_dir, iqm=iqm)
     print(f"UCB tuning budget: {args.repeats} repeats, K={args.policies}, alpha={args.ucb_alpha}, "
           f"{int(args.confidence * 100)}% bootstrap CI")
     for g, n, entries in table:
         print(f"\n{g.label} on {g.dataset} ({n} policies; {g.units})")
         print("  " + "  ".join(f"{'N=' + str(p):>20}" for p, *_ in entries))
         print("  " + "  ".join(f"{m:7.1f} [{lo:5.1f},{hi:5.1f}]" for _, m, lo, hi in entries))
-    print(f"\nCSV: {csv_path}\ntable: {summary}" + "".join(f"\nplot: {p}" for p in plots))
+    print_aggregate(agg)
+    print(f"\nCSV: {csv_path}\ntable: {summary}" + "".join(f"\nplot: {p}" for p in plots)
+          + "".join(f"\naggregate: {p}" for p in agg["paths"]))
     return csv_path
 
 

@@ -237,12 +237,12 @@ def test_summary_figure_and_table_for_two_methods_on_two_datasets(tmp_path):
     assert (out / "summary.png").stat().st_size > 10_000
     lines = (out / "summary.md").read_text().splitlines()
     header = [c.strip() for c in next(ln for ln in lines if ln.startswith("| method")).split("|")[2:-1]]
-    assert header == [f"ns/{d}-v0 @ {p}" for d in "ab" for p in (1, 10, 100)]
+    assert header == [f"ns/{d}-v0 @ {p}" for d in "ab" for p in (1, 10, 100)] + [f"IQM @ {p}" for p in (1, 10, 100)]
     rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]]
             for ln in lines if ln.startswith("| ") and not ln.startswith("| method")}
-    assert set(rows) == {"bc", "td3_bc"} and all(len(r) == 6 and all("[" in c for c in r) for r in rows.values())
-    assert all(c.startswith("**") for c in rows["td3_bc"][:3] + rows["bc"][3:])  # the better method, bold
-    assert not any(c.startswith("**") for c in rows["bc"][:3] + rows["td3_bc"][3:])
+    assert set(rows) == {"bc", "td3_bc"} and all(len(r) == 9 and all("[" in c for c in r) for r in rows.values())
+    assert all(c.startswith("**") for c in rows["td3_bc"][:3] + rows["bc"][3:6])  # the better method, bold
+    assert not any(c.startswith("**") for c in rows["bc"][:3] + rows["td3_bc"][3:6])
 
 
 def test_sweep_through_submitits_local_executor_and_rerun_submits_nothing(sweep_config, tmp_path):
