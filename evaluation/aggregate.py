@@ -96,6 +96,12 @@ def improvement_estimates(matrices: dict, reps: int, confidence: float, seed: in
     return {tuple(k.split("\t")): (float(point[k]), *map(float, np.ravel(interval[k]))) for k in pairs}
 
 
+def interval_widths(est: np.ndarray) -> np.ndarray:
+    """Error-bar lengths below and above each estimate (rows: estimate, low, high). A percentile interval need not
+    contain its point estimate (a median of few distinct scores, say): the bar then starts at the estimate."""
+    return np.maximum(np.stack([est[:, 0] - est[:, 1], est[:, 2] - est[:, 0]]), 0)
+
+
 def plot_intervals(estimates: dict, out_dir: Path) -> Path:
     """aggregate.png: one panel per metric, methods as rows, one colour per budget (estimate and interval)."""
     import matplotlib
@@ -110,7 +116,7 @@ def plot_intervals(estimates: dict, out_dir: Path) -> Path:
         for j, p in enumerate(budgets):
             y = np.arange(len(methods)) + (j - (len(budgets) - 1) / 2) * 0.8 / len(budgets)
             est = np.array([estimates[p][m][name] for m in methods])
-            ax.errorbar(est[:, 0], y, xerr=[est[:, 0] - est[:, 1], est[:, 2] - est[:, 0]], fmt="o", capsize=3,
+            ax.errorbar(est[:, 0], y, xerr=interval_widths(est), fmt="o", capsize=3,
                         color=f"C{j}", label=f"{p} pull{'s' * (p > 1)}")
         ax.set_yticks(np.arange(len(methods)), methods if ax is axes[0, 0] else [""] * len(methods))
         ax.set_title(name + (" (lower is better)" if name == "optimality gap" else ""), fontsize=10)
@@ -163,7 +169,7 @@ def plot_improvement(improvement: dict, out_dir: Path) -> Path:
     for j, p in enumerate(budgets):
         y = np.arange(len(pairs)) + (j - (len(budgets) - 1) / 2) * 0.8 / len(budgets)
         est = np.array([improvement[p][pair] for pair in pairs])
-        ax.errorbar(est[:, 0], y, xerr=[est[:, 0] - est[:, 1], est[:, 2] - est[:, 0]], fmt="o", capsize=3,
+        ax.errorbar(est[:, 0], y, xerr=interval_widths(est), fmt="o", capsize=3,
                     color=f"C{j}", label=f"{p} pull{'s' * (p > 1)}")
     ax.axvline(0.5, color="grey", lw=0.8, ls="--")
     ax.set_yticks(np.arange(len(pairs)), [f"P({a} > {b})" for a, b in pairs])
