@@ -186,12 +186,10 @@ def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100), iqm=
     for d, p in columns:
         for group, mean, low, high in rows_by_dataset[d]:
             cells[group.label, d, p] = (mean[p - 1], low[p - 1], high[p - 1])
-    lines = ["| method | " + " | ".join(f"{d} @ {p}" for d, p in columns) + " |", "|---" * (len(columns) + 1) + "|"]
     for p, by_method in (iqm or {}).items():
         columns.append(("IQM", p))
         cells.update({(label, "IQM", p): est for label, est in by_method.items()})
-    lines[0] = "| method | " + " | ".join(f"{d} @ {p}" for d, p in columns) + " |"
-    lines[1] = "|---" * (len(columns) + 1) + "|"
+    lines = ["| method | " + " | ".join(f"{d} @ {p}" for d, p in columns) + " |", "|---" * (len(columns) + 1) + "|"]
     best = {c: max(cells[label, *c][0] for label in labels if (label, *c) in cells) for c in columns}
     for label in labels:
         row = []
