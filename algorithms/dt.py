@@ -65,25 +65,35 @@ class Args:
     max_timestep: int = 1000  # entries of the learned timestep embedding; later steps share the last one
     reward_scale: float = 0.001  # returns-to-go are multiplied by this (the DT paper's 1/1000 for locomotion)
     target_return: float | None = None  # evaluation target (unscaled); default: the DT paper's for Hopper 3600,
-    # HalfCheetah 12000, Walker2d 5000, else the dataset's best episode return
+    # HalfCheetah 6000, Walker2d 5000, else the dataset's best episode return
     target_multiple: float | None = None  # instead: the target as this multiple of the dataset's best episode return
 
 
-DT_TARGET_RETURNS = {"Hopper": 3600.0, "HalfCheetah": 12000.0, "Walker2d": 5000.0}  # by exact environment name
+# By exact environment name: the targets of the DT paper's D4RL table (its appendix A). The original code evaluates
+# two targets per environment (Hopper 3600 and 1800, HalfCheetah 12000 and 6000, Walker2d 5000 and 2500; CORL the
+# same): pass the other as --target_return.
+DT_TARGET_RETURNS = {"Hopper": 3600.0, "HalfCheetah": 6000.0, "Walker2d": 5000.0}
+INIT = nn.initializers.normal(0.02)  # GPT-2's (and CORL's) initialisation of every linear and embedding weight
 
 
 class Block(nn.Module):
-    """GPT-2 block: pre-LayerNorm masked self-attention and a GELU MLP, each added to the residual stream."""
+    """GPT-2 block: pre-LayerNorm masked self-attention and a GELU MLP, each added to the residual stream. With
+    last_only, only the last token's output is computed (its query attends to every token's key and value)."""
     embed_dim: int
     num_heads: int
     dropout: float
 
     @nn.compact
-    def __call__(self, x, mask, deterministic: bool):
+    def __call__(self, x, mask, deterministic: bool, last_only: bool = False):
         h = nn.LayerNorm()(x)
-        h = nn.MultiHeadDotProductAttention(self.num_heads, dropout_rate=self.dropout)(h, h, mask=mask, deterministic=deterministic)
+        if last_only:
+            x, mask = x[:, -1:], mask[..., -1:, :]
+        attention = nn.MultiHeadDotProductAttention(self.num_heads, dropout_rate=self.dropout, broadcast_dropout=False,
+                                                    kernel_init=INIT)  # one dropout mask per sequence, as GPT-2's
+        h = attention(h[:, -x.shape[1]:], h, mask=mask, deterministic=deterministic)
         x = x + nn.Dropout(self.dropout)(h, deterministic)
-        h = nn.Dense(self.embed_dim)(nn.gelu(nn.Dense(4 * self.embed_dim)(nn.LayerNorm()(x))))
+        h = nn.Dense(4 * self.embed_dim, kernel_init=INIT)(nn.LayerNorm()(x))
+        h = nn.Dense(self.embed_dim, kernel_init=INIT)(nn.gelu(h))
         return x + nn.Dropout(self.dropout)(h, deterministic)
 
 
@@ -96,20 +106,25 @@ class DecisionTransformer(nn.Module):
     max_timestep: int
 
     @nn.compact
-    def __call__(self, rtg, obs, action, timestep, valid, deterministic: bool = True):
+    def __call__(self, rtg, obs, action, timestep, valid, deterministic: bool = True, newest_only: bool = False):
         """(batch, K) returns-to-go, (batch, K, obs_dim) states, (batch, K, |A|) actions, (batch, K) timesteps and
-        valid-step flags -> (batch, K, |A|) actions in [-1, 1], each predicted from its step's state token."""
+        valid-step flags -> (batch, K, |A|) actions in [-1, 1], each predicted from its step's state token.
+        newest_only: (batch, |A|), the last step's action only, the same numbers with less work: its own action token
+        (which nothing before it attends to) is left out, and the last block computes the state token alone."""
         batch, k = rtg.shape
-        time = nn.Embed(self.max_timestep, self.embed_dim)(jnp.clip(timestep, 0, self.max_timestep - 1))
-        tokens = jnp.stack([nn.Dense(self.embed_dim)(rtg[..., None]), nn.Dense(self.embed_dim)(obs),
-                            nn.Dense(self.embed_dim)(action)], axis=2) + time[:, :, None]  # R_t, s_t, a_t per step
-        x = nn.Dropout(self.dropout)(nn.LayerNorm()(tokens.reshape(batch, 3 * k, self.embed_dim)), deterministic)
+        embed = lambda: nn.Dense(self.embed_dim, kernel_init=INIT)
+        time = nn.Embed(self.max_timestep, self.embed_dim, embedding_init=INIT)(jnp.clip(timestep, 0, self.max_timestep - 1))
+        tokens = jnp.stack([embed()(rtg[..., None]), embed()(obs), embed()(action)], axis=2) + time[:, :, None]  # R, s, a
+        n = 3 * k - 1 if newest_only else 3 * k
+        x = nn.Dropout(self.dropout)(nn.LayerNorm()(tokens.reshape(batch, 3 * k, self.embed_dim)[:, :n]), deterministic)
         # Causal over the interleaved sequence, and padding (steps before the episode began) is never attended to.
-        mask = jnp.tril(jnp.ones((3 * k, 3 * k), bool))[None, None] & jnp.repeat(valid, 3, axis=1)[:, None, None, :]
-        for _ in range(self.num_layers):
-            x = Block(self.embed_dim, self.num_heads, self.dropout)(x, mask, deterministic)
+        mask = jnp.tril(jnp.ones((n, n), bool))[None, None] & jnp.repeat(valid, 3, axis=1)[:, None, None, :n]
+        for i in range(self.num_layers):
+            x = Block(self.embed_dim, self.num_heads, self.dropout)(x, mask, deterministic, newest_only and i == self.num_layers - 1)
+        if newest_only:
+            return jnp.tanh(nn.Dense(self.action_dim, kernel_init=INIT)(nn.LayerNorm()(x[:, -1])))
         states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 1]
-        return jnp.tanh(nn.Dense(self.action_dim)(states))
+        return jnp.tanh(nn.Dense(self.action_dim, kernel_init=INIT)(states))
 
 
 class State(NamedTuple):
@@ -137,22 +152,32 @@ def returns_to_go(reward, timestep):
     return jax.lax.associative_scan(segment_sum, (reward[::-1], last[::-1]))[0][::-1]
 
 
-def sample_windows(data, rtg, batch_size: int, context_len: int, rng):
-    """Sub-trajectories of K steps, each ending at a uniformly drawn transition; steps before its episode's start are
-    padding: zeroed and flagged invalid, so no context crosses an episode boundary."""
-    end = jax.random.randint(rng, (batch_size,), 0, data.obs.shape[0])
+def episode_ends(timestep):
+    """The index of each transition's episode's last step (transitions are stored episode after episode)."""
+    last = jnp.append(timestep[1:] == 0, True)
+    return jax.lax.cummin(jnp.where(last, jnp.arange(len(timestep)), len(timestep)), reverse=True)
+
+
+def sample_windows(data, rtg, ends, batch_size: int, context_len: int, rng):
+    """Sub-trajectories of up to K steps from a uniformly drawn transition on, cut at its episode's end (the DT code's
+    and CORL's sampling: every step of an episode but its first K-1 is in K windows' losses), aligned to end at the
+    window's last position. Positions before the start are padding: zeroed and flagged invalid, so no context crosses
+    an episode boundary."""
+    start = jax.random.randint(rng, (batch_size,), 0, data.obs.shape[0])
+    end = jnp.minimum(start + context_len - 1, ends[start])
     idx = end[:, None] + jnp.arange(1 - context_len, 1)
-    valid = idx >= (end - data.timestep[end].astype(jnp.int32))[:, None]
+    valid = idx >= start[:, None]
     take = lambda x: jnp.where(valid.reshape(*valid.shape, *[1] * (x.ndim - 1)), x[jnp.where(valid, idx, 0)], 0)
     return take(rtg), take(data.obs), take(data.action), take(data.timestep).astype(jnp.int32), valid
 
 
 def make_train_step(args, data):
     rtg = returns_to_go(data.reward, data.timestep) * args.reward_scale  # once per compiled chunk, not per update
+    ends = episode_ends(data.timestep)
 
     def train_step(state: State, rng):
         rng_batch, rng_dropout = jax.random.split(rng)
-        window_rtg, obs, action, timestep, valid = sample_windows(data, rtg, args.batch_size, args.context_len, rng_batch)
+        window_rtg, obs, action, timestep, valid = sample_windows(data, rtg, ends, args.batch_size, args.context_len, rng_batch)
 
         def action_loss(params):  # mean squared error over the valid steps
             pred = state.actor.apply_fn(params, window_rtg, obs, action, timestep, valid, deterministic=False,
@@ -167,7 +192,7 @@ def make_train_step(args, data):
 
 class ContextPolicy(NamedTuple):
     """DT's policy for evaluation: the compiled forward pass (the current step's action) and how to condition it."""
-    predict: object  # jitted (params, rtg, obs, action, timestep, valid) -> (workers, |A|)
+    predict: object  # jitted (params, rtg, obs, action, timestep, valid) -> (workers, |A|): the newest step's action
     context_len: int
     reward_scale: float
     target_return: float | None
@@ -176,7 +201,7 @@ class ContextPolicy(NamedTuple):
 
 def make_act(args, action_dim: int) -> ContextPolicy:
     model = make_model(args, action_dim)
-    return ContextPolicy(jax.jit(lambda params, *context: model.apply(params, *context)[:, -1]), args.context_len,
+    return ContextPolicy(jax.jit(lambda params, *context: model.apply(params, *context, newest_only=True)), args.context_len,
                          args.reward_scale, args.target_return, args.target_multiple)
 
 
@@ -562,17 +587,21 @@ def main(args, varied: dict | None = None):
     except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError, jax.errors.TracerIntegerConversionError):
         raise SystemExit(f"error: {', '.join(f'--{k}' for k in traced)}: one of these decides the program's structure or an "
                          f"array's size, so it cannot differ between packed policies; run separate programs") from None
+    @jax.jit
+    def finite_params(state):  # per policy, on the device: are the trained networks and their optimisers finite? (not a buffer or a model)
+        trained = [(t.params, t.opt_state) for t in jax.tree.leaves(state, is_leaf=lambda x: isinstance(x, TrainState)) if isinstance(t, TrainState)]
+        return jnp.stack([jnp.isfinite(x).reshape(len(runs) if packed else 1, -1).all(1) for x in jax.tree.leaves(trained)]).all(0)
+
     start, train_time, num_chunks, saved = time.time(), 0.0, args.num_updates // args.eval_interval, time.time()
     stop = []  # SIGINT / SIGTERM: checkpoint at the end of the chunk being trained, then exit
     handlers = {s: signal.signal(s, lambda sig, _: stop.append(sig)) for s in (signal.SIGINT, signal.SIGTERM)}
     for chunk in range(first, num_chunks + 1):
         t0, last_finite = time.time(), state
         state, metrics = jax.block_until_ready(train_chunk(state, data, jax.vmap(jax.random.fold_in, (0, None))(rng_train, chunk), traced))
-        train_time += time.time() - t0
+        train_time, finite = train_time + time.time() - t0, np.asarray(finite_params(state))
         for i in [i for i, d in enumerate(diverged) if d is None]:
             m, tag = policy(metrics, i), f" policy {i} (seed {runs[i].seed})" if packed else ""
-            if bad := [k for k, v in m.items() if not np.isfinite(v).all()] or \
-                    [k for k, v in flatten_dict(serialization.to_state_dict(policy(state, i))).items() if not np.isfinite(v).all()]:
+            if bad := [k for k, v in m.items() if not np.isfinite(v).all()] or ([] if finite[i] else ["a parameter or optimiser moment"]):
                 nonfinite = [np.argmax(~np.isfinite(m[k])) for k in bad if k in m] or [args.eval_interval - 1]
                 diverged[i] = (chunk - 1) * args.eval_interval + int(min(nonfinite)) + 1
                 print(f"[{ALGORITHM}]{tag} diverged: {bad[0]} is not finite at update {diverged[i]}; evaluating the last finite "

@@ -71,7 +71,7 @@ def run(bench: Bench, method_argv: list[str]):
 
     act = m.make_act(args, action_dim)
     zeros, ones = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
-    m.evaluate(act, params, zeros, ones, info, 2, 2, 0)  # compile the policy
+    m.evaluate(act, params, zeros, ones, info, bench.eval_workers, bench.eval_workers, 0)  # compile for this worker count
     env_rates, steps, originals = {}, [0], {c: c.step for c in (gym.vector.SyncVectorEnv, gym.vector.AsyncVectorEnv)}
 
     def counting(cls):

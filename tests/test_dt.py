@@ -30,8 +30,8 @@ def test_a_later_token_never_changes_an_earlier_prediction():
             changed = list(inputs)
             changed[field] = changed[field].at[:, t].add(1.0)
             out = np.asarray(model.apply(params, *changed))
-            np.testing.assert_allclose(out[:, :t], base[:, :t], atol=1e-6)
             first_seen = t if field < 2 else t + 1  # a_t follows s_t, so it reaches step t + 1 first
+            np.testing.assert_allclose(out[:, :first_seen], base[:, :first_seen], atol=1e-6)  # a_t never predicts a_t
             if first_seen < args.context_len:
                 assert not np.allclose(out[:, first_seen], base[:, first_seen]), (t, field)
 
@@ -57,19 +57,35 @@ def toy_episodes():
 
 
 def test_returns_to_go_and_windows_stay_inside_their_episode():
+    """Windows run from a uniformly drawn step to at most K steps on, cut at the episode's end: with K = 2 each step
+    of the 3-step episode is in windows drawn from it and from the step before, so the later steps weigh as much as
+    the first ones do in the DT code's sampling (only an episode's first step is in fewer windows)."""
     data = toy_episodes()
     rtg = dt.returns_to_go(data.reward, data.timestep)
     np.testing.assert_allclose(rtg, [6.0, 5.0, 3.0, 30.0, 20.0])  # by hand, per episode
-    w_rtg, obs, _, timestep, valid = dt.sample_windows(data, rtg, 400, 4, jax.random.PRNGKey(0))
-    w_rtg, obs, timestep, valid = map(np.asarray, (w_rtg, obs, timestep, valid))
-    assert valid[:, -1].all() and set(np.unique(obs[:, -1, 1])) == {0.0, 1.0, 2.0}  # every end step was drawn
-    for b in range(len(obs)):
-        episode, end_t = obs[b, -1, 0], int(obs[b, -1, 1])
-        assert valid[b].sum() == min(end_t + 1, 4)  # left-padded at the episode's start
-        assert (obs[b, valid[b], 0] == episode).all()  # never a step of another episode
-        np.testing.assert_array_equal(timestep[b, valid[b]], np.arange(end_t + 1)[-4:])
-        assert (obs[b, ~valid[b]] == 0).all() and (w_rtg[b, ~valid[b]] == 0).all()
-        np.testing.assert_allclose(w_rtg[b, valid[b]], np.asarray(rtg)[(np.asarray(data.obs[:, 0]) == episode)][:end_t + 1][-4:])
+    ends = dt.episode_ends(data.timestep)
+    np.testing.assert_array_equal(ends, [2, 2, 2, 4, 4])
+    for k in (2, 4):
+        w_rtg, obs, _, timestep, valid = dt.sample_windows(data, rtg, ends, 400, k, jax.random.PRNGKey(0))
+        w_rtg, obs, timestep, valid = map(np.asarray, (w_rtg, obs, timestep, valid))
+        first = np.argmax(valid, axis=1)
+        start_t = timestep[np.arange(len(obs)), first]
+        assert valid[:, -1].all() and set(start_t) == {0, 1, 2}  # every start step was drawn
+        for b in range(len(obs)):
+            episode = obs[b, -1, 0]
+            length = 3 if episode == 1 else 2
+            assert valid[b].sum() == min(k, length - start_t[b])  # from the start step on, cut at the episode's end
+            assert (obs[b, valid[b], 0] == episode).all()  # never a step of another episode
+            np.testing.assert_array_equal(timestep[b, valid[b]], np.arange(start_t[b], start_t[b] + valid[b].sum()))
+            assert (obs[b, ~valid[b]] == 0).all() and (w_rtg[b, ~valid[b]] == 0).all()
+            np.testing.assert_allclose(w_rtg[b, valid[b]], np.asarray(rtg)[np.asarray(data.obs[:, 0]) == episode][timestep[b, valid[b]]])
+    # Each step's share of the loss (its count over windows, K = 2): equal for all but an episode's first step.
+    counts = np.zeros(5)
+    w_rtg, obs, _, timestep, valid = dt.sample_windows(data, rtg, ends, 20_000, 2, jax.random.PRNGKey(1))
+    for e, t, v in zip(np.asarray(obs)[..., 0].ravel(), np.asarray(timestep).ravel(), np.asarray(valid).ravel()):
+        counts[int(t) + (0 if e == 1 else 3)] += v
+    np.testing.assert_allclose(counts[[1, 2, 4]] / counts[[1, 2, 4]].mean(), 1, atol=0.05)
+    np.testing.assert_allclose(counts[[0, 3]] / counts[[1, 2, 4]].mean(), 0.5, atol=0.05)
 
 
 def test_each_worker_keeps_its_own_context(pendulum_random):
@@ -121,3 +137,24 @@ def test_a_higher_target_return_gives_a_higher_return(pendulum_expert_and_weak, 
         mean_return[target] = dt.evaluate(policy, rec.params["actor"], rec.params["obs_mean"], rec.params["obs_std"],
                                           info, 20, 10, seed=1).mean()
     assert mean_return[200.0] > mean_return[weak] + 30, mean_return
+
+
+def test_the_evaluation_forward_pass_equals_the_full_context(pendulum_expert):
+    """The evaluation's forward pass (the newest step's action only) gives the full-context model's action for the
+    newest step, on every context an evaluation meets: padded ones at an episode's start and full windows later."""
+    args = dt.Args(**{**SMALL, "num_layers": 2, "context_len": 4}, dropout=0.0)
+    _, info = dt.load_dataset(pendulum_expert)
+    model, inputs = dt.make_model(args, 1), random_context(args.context_len, obs_dim=4, action_dim=1)
+    params = model.init(jax.random.PRNGKey(0), *inputs)
+    params = jax.tree.map(lambda x: x * 5, params)  # larger weights than at initialisation: differences would show
+    full = jax.jit(lambda p, *c: model.apply(p, *c)[:, -1])
+    fast, seen = dt.make_act(args, 1), []
+
+    def predict(p, *context):
+        seen.append([np.array(c) for c in context])
+        return fast.predict(p, *context)
+
+    dt.evaluate(fast._replace(predict=predict), params, np.zeros(4, np.float32), np.ones(4, np.float32), info, 10, 2, seed=0)
+    assert len(seen) > 3 * args.context_len and any(c[4].all() for c in seen) and any(not c[4].all() for c in seen)
+    for context in seen:
+        np.testing.assert_allclose(fast.predict(params, *context), full(params, *context), atol=1e-5)

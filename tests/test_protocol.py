@@ -165,15 +165,26 @@ def test_sweep_rejects_bad_configs_before_running(sweep_config, tmp_path):
         sweep(SweepArgs(config=str(path), runs=2, results_dir=str(tmp_path / "never")))
 
 
+CONFIG_PROGRAMS = {"lb_sac": "sac_n"}  # configs of a method file named otherwise
+
+
 @pytest.mark.parametrize("config", sorted((REPO / "configs" / "algorithms").glob("*.yaml")), ids=lambda p: p.stem)
 def test_every_config_parses_with_its_methods_args(config):
     program, Args, fixed, swept = load_config(str(config), None, ())
-    assert program.stem == config.stem and "seed" in swept
+    assert program.stem == CONFIG_PROGRAMS.get(config.stem, config.stem) and "seed" in swept
     raw = yaml.safe_load(config.read_text())
     assert raw["method"] == "random" and all(set(v) & {"value", "values"} for v in raw["parameters"].values())
     for key, values in swept.items():
         for v in values:
             assert getattr(parse_method_args(Args, {**fixed, key: v}), key) == v
+
+
+def test_lb_sac_is_sac_n_with_the_published_large_batch_settings():
+    program, Args, fixed, swept = load_config(str(REPO / "configs" / "algorithms" / "lb_sac.yaml"), None, ())
+    args = parse_method_args(Args, fixed)
+    assert program.name == "sac_n.py" and set(swept) == {"seed"}
+    assert (args.batch_size, args.lr, args.num_critics, args.num_updates) == (10_000, 0.0018, 10, 300_000)
+    assert args.hidden_dims == (256, 256, 256) and args.num_updates % args.eval_interval == 0
 
 
 def test_booleans_reach_the_cli_as_wandb_passes_them():
