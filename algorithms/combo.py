@@ -149,7 +149,8 @@ class State(NamedTuple):
 def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     bad = [f"--{k} must be positive" for k in ("rollout_interval", "rollout_batch_size", "rollout_length",
                                                 "model_retain_epochs") if getattr(args, k) <= 0]
-    bad += ["--real_ratio must be in [0, 1)"] if not 0 <= args.real_ratio < 1 else []
+    bad += [f"--real_ratio {args.real_ratio} of --batch_size {args.batch_size} must give at least 1 real and 1 model row"] \
+        if not 0 < int(args.batch_size * args.real_ratio) < args.batch_size else []
     bad += ["--normalize_obs True is not supported (the world model steps raw observations)"] if args.normalize_obs else []
     if bad:
         raise SystemExit("error: " + "; ".join(bad))
@@ -169,28 +170,32 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
 
 def rollout(args, state: State, data, rng) -> State:
     """MOPO's algorithm 2: rollouts of the current policy in the world model from dataset states, each step from a
-    random elite, written over the buffer's oldest slot. A rollout stores the step into a predicted terminal state and
-    nothing after it."""
+    random elite, written over the buffer's oldest slot (rows past its stored count are zeros). A rollout stores the
+    step into a predicted terminal state and nothing after it; a step whose next state or reward is not finite is
+    dropped and ends its rollout. Returns the state and the number of steps dropped."""
     def model_step(carry, rng):
         obs, timestep, alive = carry
         rng_action, rng_elite, rng_noise = jax.random.split(rng, 3)
         action, _ = sample_action(state.actor.apply_fn, state.actor.params, obs, rng_action)
         mean, std = state.model.predict(obs, action)  # (elites, batch, obs_dim + 1): state change and reward
         elite = jax.random.randint(rng_elite, (len(obs),), 0, len(mean)), jnp.arange(len(obs))
-        sample = (mean + std * jax.random.normal(rng_noise, mean.shape))[elite]
+        sample = mean[elite] + std[elite] * jax.random.normal(rng_noise, mean.shape[1:])  # noise for the chosen elite only
         next_obs, done = obs + sample[:, :-1], state.model.terminated(obs + sample[:, :-1])
+        kept = alive & jnp.isfinite(next_obs).all(-1) & jnp.isfinite(sample[:, -1])
         new = Transitions(obs, action, sample[:, -1], next_obs, done.astype(jnp.float32), action, timestep)
-        return (next_obs, timestep + 1, alive & ~done), (new, alive)
+        next_obs = jnp.where(kept[:, None], next_obs, obs)  # an ended rollout stays where it ended: bounded inputs
+        return (next_obs, timestep + 1, kept & ~done), (new, kept, alive & ~kept)
 
     rng_start, rng_steps = jax.random.split(rng)
     start = jax.random.randint(rng_start, (args.rollout_batch_size,), 0, len(data.obs))
     carry = data.obs[start], data.timestep[start], jnp.ones(args.rollout_batch_size, bool)
-    _, (new, alive) = jax.lax.scan(model_step, carry, jax.random.split(rng_steps, args.rollout_length))
+    _, (new, alive, dropped) = jax.lax.scan(model_step, carry, jax.random.split(rng_steps, args.rollout_length))
     new = new._replace(next_action=jnp.concatenate([new.action[1:], new.action[-1:]]))  # the next model step's action
+    new = jax.tree.map(lambda x: jnp.where(alive.reshape(*alive.shape, *[1] * (x.ndim - 2)), x, 0), new)
     first = jnp.argsort(~alive.reshape(-1), stable=True)  # the stored transitions first
     slot = state.actor.step // args.rollout_interval % args.model_retain_epochs
     buffer = jax.tree.map(lambda b, x: b.at[slot].set(x.reshape(-1, *x.shape[2:])[first]), state.buffer, new)
-    return state._replace(buffer=buffer, buffer_sizes=state.buffer_sizes.at[slot].set(alive.sum()))
+    return state._replace(buffer=buffer, buffer_sizes=state.buffer_sizes.at[slot].set(alive.sum())), dropped.sum()
 
 
 def sample_model_batch(state: State, batch_size: int, rng):
@@ -269,8 +274,8 @@ def make_train_step(args, data):
 
     def train_step(state: State, rng):
         rng_batch, rng_critic, rng_actor, rng_rollout, rng_model = jax.random.split(rng, 5)
-        state = jax.lax.cond(state.actor.step % args.rollout_interval == 0,
-                             lambda s: rollout(args, s, data, rng_rollout), lambda s: s, state)
+        state, dropped = jax.lax.cond(state.actor.step % args.rollout_interval == 0,
+                                      lambda s: rollout(args, s, data, rng_rollout), lambda s: (s, jnp.int32(0)), state)
         num_real = int(args.batch_size * args.real_ratio)
         batch = jax.tree.map(lambda *x: jnp.concatenate(x), sample_batch(data, num_real, rng_batch),
                              sample_model_batch(state, args.batch_size - num_real, rng_model))
@@ -278,7 +283,8 @@ def make_train_step(args, data):
         state, actor_loss, log_prob = update_actor(state, batch, rng_actor)
         state = update_alpha(state, jax.lax.stop_gradient(log_prob))
         return state, {"critic_loss": critic_loss, "actor_loss": actor_loss, "entropy": -log_prob,
-                       "alpha": state.alpha.apply_fn(state.alpha.params)}
+                       "alpha": state.alpha.apply_fn(state.alpha.params),
+                       "rollout_nonfinite": dropped}
 
     return train_step
 
@@ -631,17 +637,21 @@ def main(args, varied: dict | None = None):
     except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError, jax.errors.TracerIntegerConversionError):
         raise SystemExit(f"error: {', '.join(f'--{k}' for k in traced)}: one of these decides the program's structure or an "
                          f"array's size, so it cannot differ between packed policies; run separate programs") from None
+    @jax.jit
+    def finite_params(state):  # per policy, on the device: are the trained networks and their optimisers finite? (not a buffer or a model)
+        trained = [(t.params, t.opt_state) for t in jax.tree.leaves(state, is_leaf=lambda x: isinstance(x, TrainState)) if isinstance(t, TrainState)]
+        return jnp.stack([jnp.isfinite(x).reshape(len(runs) if packed else 1, -1).all(1) for x in jax.tree.leaves(trained)]).all(0)
+
     start, train_time, num_chunks, saved = time.time(), 0.0, args.num_updates // args.eval_interval, time.time()
     stop = []  # SIGINT / SIGTERM: checkpoint at the end of the chunk being trained, then exit
     handlers = {s: signal.signal(s, lambda sig, _: stop.append(sig)) for s in (signal.SIGINT, signal.SIGTERM)}
     for chunk in range(first, num_chunks + 1):
         t0, last_finite = time.time(), state
         state, metrics = jax.block_until_ready(train_chunk(state, data, jax.vmap(jax.random.fold_in, (0, None))(rng_train, chunk), traced))
-        train_time += time.time() - t0
+        train_time, finite = train_time + time.time() - t0, np.asarray(finite_params(state))
         for i in [i for i, d in enumerate(diverged) if d is None]:
             m, tag = policy(metrics, i), f" policy {i} (seed {runs[i].seed})" if packed else ""
-            if bad := [k for k, v in m.items() if not np.isfinite(v).all()] or \
-                    [k for k, v in flatten_dict(serialization.to_state_dict(policy(state, i))).items() if not np.isfinite(v).all()]:
+            if bad := [k for k, v in m.items() if not np.isfinite(v).all()] or ([] if finite[i] else ["a parameter or optimiser moment"]):
                 nonfinite = [np.argmax(~np.isfinite(m[k])) for k in bad if k in m] or [args.eval_interval - 1]
                 diverged[i] = (chunk - 1) * args.eval_interval + int(min(nonfinite)) + 1
                 print(f"[{ALGORITHM}]{tag} diverged: {bad[0]} is not finite at update {diverged[i]}; evaluating the last finite "

@@ -88,6 +88,7 @@ class WorldModel:
     out_mean: jax.Array  # target normalisation: (delta obs, reward)
     out_std: jax.Array
     mean_disagreement: jax.Array  # MOReL: the dataset's mean of max_ij |delta_i - delta_j| (same input)
+    max_disagreement: jax.Array  # and its maximum (MOReL's own code)
     min_reward: jax.Array  # the dataset's smallest reward
     member: Member = struct.field(pytree_node=False)
     termination: str = struct.field(pytree_node=False)  # JSON of the rule (see termination_rule)
@@ -101,6 +102,19 @@ class WorldModel:
 
     def terminated(self, next_obs):
         return terminated(json.loads(self.termination), next_obs)
+
+    def statistic(self, name: str):
+        """MOReL's threshold unit: the dataset's mean or maximum disagreement."""
+        return self.mean_disagreement if name == "mean" else self.max_disagreement
+
+    @staticmethod
+    def uncertainty(mean, std, penalty_type: str):
+        """MOPO's u(s, a), (elites, batch, obs_dim + 1) -> (batch,). max_std: the largest norm of an elite's predicted
+        std, reward included (MOPO's paper, the released code; the configs' eta ranges were tuned for it). ensemble_std:
+        the norm of the elites' std of the predicted mean state change (the unified paper's equation)."""
+        if penalty_type == "max_std":
+            return jnp.linalg.norm(std, axis=-1).max(0)
+        return jnp.linalg.norm(mean[..., :-1].std(0), axis=-1)
 
     @staticmethod
     def disagreement(delta_means):
@@ -162,13 +176,14 @@ def gaussian_nll(params, member: Member, x, y, bound_coef: float):
     return (nll + bound_coef * bounds).sum(), nll
 
 
-def make_epoch(args, member: Member, train_x, train_y):
-    """One pass over the training split for every member, each in its own random order: one compiled lax.scan."""
-    num_batches = max(len(train_x) // args.batch_size, 1)
-    size = min(num_batches * args.batch_size, len(train_x))
+def make_epoch(args, member: Member, num_train: int):
+    """One pass over the training split for every member, each in its own random order: one compiled lax.scan. The
+    split is an argument, not a constant compiled into the program."""
+    num_batches = max(num_train // args.batch_size, 1)
+    size = min(num_batches * args.batch_size, num_train)
 
     @jax.jit
-    def epoch(state: TrainState, rng):
+    def epoch(state: TrainState, train_x, train_y, rng):
         order = jax.vmap(lambda k: jax.random.permutation(k, len(train_x))[:size])(jax.random.split(rng, args.num_members))
         batches = order.reshape(args.num_members, num_batches, -1).swapaxes(0, 1)  # (batches, members, batch)
 
@@ -184,31 +199,33 @@ def make_epoch(args, member: Member, train_x, train_y):
 
 
 def make_holdout_error(member: Member, x, y, chunk: int = 8192):
-    """Each member's mean squared error of its predicted mean on the holdout split (normalised units)."""
+    """Each member's mean squared error of its predicted mean on the holdout split (normalised units): a function of
+    the parameters, with the split padded to whole chunks and passed to the compiled program as arguments."""
     pad = -len(x) % chunk
     xs, ys = (jnp.pad(a, ((0, pad), (0, 0))).reshape(-1, chunk, a.shape[1]) for a in (x, y))
     mask = (jnp.arange(len(x) + pad) < len(x)).reshape(-1, chunk)
 
     @jax.jit
-    def holdout_error(params):
+    def error(params, xs, ys, mask):
         def chunk_error(args):
             xc, yc, mc = args
             mean, _ = jax.vmap(member.apply, in_axes=(0, None))(params, xc)
             return (((mean - yc) ** 2).mean(-1) * mc).sum(-1)
 
-        return jax.lax.map(chunk_error, (xs, ys, mask)).sum(0) / len(x)
+        return jax.lax.map(chunk_error, (xs, ys, mask)).sum(0) / mask.sum()
 
-    return holdout_error
+    return lambda params: error(params, xs, ys, mask)
 
 
 def dataset_statistics(model: WorldModel, data, chunk: int = 8192):
-    """(mean disagreement over the dataset, its smallest reward): what MOReL's thresholds are relative to."""
+    """(mean and maximum disagreement over the dataset, its smallest reward): what MOReL's thresholds are relative to."""
     @jax.jit
-    def chunk_disagreement(obs, action):
-        return model.disagreement(model.predict(obs, action)[0][..., :-1]).sum()
+    def chunk_disagreement(model, obs, action):
+        return model.disagreement(model.predict(obs, action)[0][..., :-1])
 
-    total = sum(float(chunk_disagreement(data.obs[i:i + chunk], data.action[i:i + chunk])) for i in range(0, len(data.obs), chunk))
-    return total / len(data.obs), float(data.reward.min())
+    found = np.concatenate([np.asarray(chunk_disagreement(model, data.obs[i:i + chunk], data.action[i:i + chunk]))
+                            for i in range(0, len(data.obs), chunk)])
+    return float(found.mean()), float(found.max()), float(data.reward.min())
 
 
 def train(args, data):
@@ -227,7 +244,7 @@ def train(args, data):
     params = jax.vmap(member.init, in_axes=(0, None))(keys, jnp.zeros((1, x.shape[1])))
     state = TrainState.create(apply_fn=None, params=params,
                               tx=optax.adamw(args.lr, eps=1e-5, weight_decay=args.weight_decay))
-    epoch = make_epoch(args, member, jnp.asarray(nx[tr]), jnp.asarray(ny[tr]))
+    epoch, train_x, train_y = make_epoch(args, member, len(tr)), jnp.asarray(nx[tr]), jnp.asarray(ny[tr])
     holdout_error = make_holdout_error(member, jnp.asarray(nx[hold]), jnp.asarray(ny[hold]))
     keep = jax.jit(lambda better, new, old: jax.tree.map(
         lambda n, o: jnp.where(better.reshape(-1, *[1] * (n.ndim - 1)), n, o), new, old))
@@ -236,7 +253,7 @@ def train(args, data):
           f"{args.num_layers}x{args.layer_size} ({args.activation}); initial holdout error {best.mean():.4f}", flush=True)
     start, since_improved = time.time(), 0
     for i in range(1, args.num_epochs + 1):
-        state, nll = epoch(state, jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i))
+        state, nll = epoch(state, train_x, train_y, jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i))
         error = np.asarray(holdout_error(state.params))
         better = (best - error) / best > args.min_improvement
         best_params, best = keep(better, state.params, best_params), np.where(better, error, best)
@@ -278,37 +295,69 @@ def write_checkpoint(path: Path, header: dict, payload: dict, overwrite: bool):
         tmp.unlink(missing_ok=True)
 
 
-def read_header(path: Path) -> tuple[dict, bytes]:
-    """(header, payload bytes), or one line saying why the file is not a readable checkpoint."""
+def header_problem(header) -> str | None:
+    """What makes a parsed header unusable (wrong types, out-of-range or repeated elites, an unknown activation or
+    termination rule), or None: every field a reader relies on is checked before it is used."""
+    is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)
+    is_num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
+    types = {"format": is_int, "dataset_id": lambda v: isinstance(v, str), "obs_dim": is_int, "action_dim": is_int,
+             "num_members": is_int, "payload_bytes": is_int, "payload_sha256": lambda v: isinstance(v, str),
+             "mean_disagreement": is_num, "min_reward": is_num, "termination": lambda v: isinstance(v, dict),
+             "elites": lambda v: isinstance(v, list) and all(map(is_int, v)), "member": lambda v: isinstance(v, list)}
+    if not isinstance(header, dict) or (missing := sorted(set(types) - set(header))):
+        return f"fields missing: {', '.join(missing) if isinstance(header, dict) else 'all'}"
+    if wrong := [k for k, ok in types.items() if not ok(header[k])]:
+        return f"fields of the wrong type: {', '.join(f'{k}={header[k]!r}' for k in wrong)}"
+    elites, n = header["elites"], header["num_members"]
+    if len(elites) < 2 or len(set(elites)) != len(elites) or not all(0 <= e < n for e in elites):
+        return f"elites {elites} must be at least 2 distinct members in [0, {n})"
+    member = header["member"]
+    if len(member) != 3 or not (is_int(member[0]) and is_int(member[1])) or member[2] not in ("swish", "relu"):
+        return f"member {member!r} must be [layers, width, 'swish' or 'relu']"
+    rule = header["termination"]
+    need = {"never": (), "inverted_pendulum": (), "ant": ("z_index", "z_range"),
+            "hopper": ("z_index", "z_range", "angle_range", "state_range"),
+            "walker2d": ("z_index", "z_range", "angle_range", "state_range")}
+    if rule.get("name") not in need or not set(need[rule["name"]]) <= set(rule):
+        return f"termination rule {rule!r} is not one this code knows ({', '.join(need)}, with their ranges)"
+    return None
+
+
+def read_header(path: Path, check_payload: bool = True) -> tuple[dict, bytes]:
+    """(header, payload bytes), or one line saying why the file is not a readable checkpoint. Without check_payload
+    only the header is read (finding the newest checkpoint for a dataset reads no payload)."""
     try:
-        raw = Path(path).read_bytes()
+        with open(path, "rb") as f:
+            magic, first = f.read(len(MAGIC)), f.readline(1 << 20)
+            rest = f.read() if check_payload else b""
     except OSError as e:
         raise SystemExit(f"error: dynamics checkpoint {path} cannot be read ({e.strerror})") from None
-    first, _, rest = raw.removeprefix(MAGIC).partition(b"\n")
-    required = {"format", "dataset_id", "obs_dim", "action_dim", "termination", "num_members", "elites", "member",
-                "mean_disagreement", "min_reward", "payload_bytes", "payload_sha256"}
     try:
-        assert raw.startswith(MAGIC)
+        assert magic == MAGIC
         header = json.loads(first)
-        assert isinstance(header, dict) and required <= set(header)
     except (AssertionError, ValueError):
         raise SystemExit(f"error: {path} is not a unifloral dynamics checkpoint (train one with "
                          f"python algorithms/dynamics.py)") from None
-    if header.get("format", 0) > FORMAT_VERSION:
+    if isinstance(header, dict) and isinstance(header.get("format"), int) and header["format"] > FORMAT_VERSION:
         raise SystemExit(f"error: {path} has checkpoint format {header['format']}, newer than this code's "
                          f"{FORMAT_VERSION}; update unifloral or retrain it")
-    if len(rest) != header["payload_bytes"] or hashlib.sha256(rest).hexdigest() != header["payload_sha256"]:
+    if problem := header_problem(header):
+        raise SystemExit(f"error: dynamics checkpoint {path} has an invalid header ({problem}); retrain it")
+    if check_payload and (len(rest) != header["payload_bytes"] or hashlib.sha256(rest).hexdigest() != header["payload_sha256"]):
         raise SystemExit(f"error: dynamics checkpoint {path} is corrupt or truncated ({len(rest)} of "
                          f"{header['payload_bytes']} payload bytes, checksum mismatch); retrain it")
     return header, rest
 
 
 def newest_checkpoint(results_dir: str, dataset_id: str) -> Path:
+    """The newest checkpoint for the dataset, from the headers alone; a file that cannot be read is named and skipped."""
     found = []
     for path in Path(results_dir, "dynamics").glob("*.dynamics"):
-        with contextlib.suppress(SystemExit, KeyError):
-            if read_header(path)[0]["dataset_id"] == dataset_id:
+        try:
+            if read_header(path, check_payload=False)[0]["dataset_id"] == dataset_id:
                 found.append(path)
+        except SystemExit as e:
+            print(f"[dynamics] skipping {path}: {str(e).removeprefix('error: ')}", flush=True)
     if not found:
         raise SystemExit(f"error: no dynamics checkpoint for '{dataset_id}' in {Path(results_dir, 'dynamics')}; train one "
                          f"with: python algorithms/dynamics.py --dataset {dataset_id} --results_dir {results_dir}")
@@ -325,13 +374,27 @@ def load_world_model(path: str | None, results_dir: str, dataset: str, obs_dim: 
                 (("dataset_id", dataset_id), ("obs_dim", obs_dim), ("action_dim", action_dim)) if header[k] != v]
     if mismatch:
         raise SystemExit(f"error: dynamics checkpoint {path} was trained for another dataset: {'; '.join(mismatch)}")
-    payload = serialization.msgpack_restore(blob)
-    elites = np.asarray(header["elites"])
+    member, elites = Member(obs_dim + 1, *header["member"]), np.asarray(header["elites"])
+    template = jax.vmap(member.init, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), header["num_members"]),
+                                                         jnp.zeros((1, obs_dim + action_dim)))
+    try:
+        payload = serialization.msgpack_restore(blob)
+        params = serialization.from_state_dict(template, payload["params"])
+        norm = [np.asarray(payload[k], np.float32) for k in ("in_mean", "in_std", "out_mean", "out_std")]
+        shapes = [p.shape for p in jax.tree.leaves(params)] == [p.shape for p in jax.tree.leaves(template)]
+        assert shapes and [x.shape for x in norm] == [(obs_dim + action_dim,)] * 2 + [(obs_dim + 1,)] * 2
+    except Exception as e:  # msgpack garbage, missing arrays, or arrays of other shapes than the header says
+        raise SystemExit(f"error: dynamics checkpoint {path} has a payload that does not match its header "
+                         f"({type(e).__name__}: {str(e)[:100]}); retrain it") from None
     print(f"[dynamics] loaded {path}: elites {header['elites']} of {header['num_members']} members", flush=True)
-    return WorldModel(jax.tree.map(lambda p: jnp.asarray(p[elites]), payload["params"]),
-                      *(jnp.asarray(payload[k]) for k in ("in_mean", "in_std", "out_mean", "out_std")),
-                      jnp.asarray(header["mean_disagreement"], jnp.float32), jnp.asarray(header["min_reward"], jnp.float32),
-                      Member(obs_dim + 1, *header["member"]), json.dumps(header["termination"]))
+    model = WorldModel(jax.tree.map(lambda p: jnp.asarray(p[elites]), params), *map(jnp.asarray, norm),
+                       jnp.asarray(header["mean_disagreement"], jnp.float32),
+                       jnp.asarray(header.get("max_disagreement", np.nan), jnp.float32),
+                       jnp.asarray(header["min_reward"], jnp.float32), member, json.dumps(header["termination"]))
+    if "max_disagreement" not in header:  # written before the maximum was recorded: measure it now, as training would
+        print("[dynamics] the checkpoint predates the recorded maximum disagreement; measuring it on the dataset", flush=True)
+        model = model.replace(max_disagreement=jnp.asarray(dataset_statistics(model, load_dataset(dataset)[0])[1], jnp.float32))
+    return model
 
 
 # ============================================================ shared: data ============
@@ -460,6 +523,8 @@ def main(args) -> Path:
                 ("num_members", "num_elites", "num_layers", "layer_size", "batch_size", "num_epochs", "patience") if getattr(args, k) <= 0]
     if args.num_elites > args.num_members:
         problems.append(f"--num_elites ({args.num_elites}) cannot exceed --num_members ({args.num_members})")
+    if args.num_elites < 2:  # one elite has no spread: MOPO's ensemble penalty and MOReL's disagreement would be 0
+        problems.append(f"--num_elites must be at least 2 (got {args.num_elites})")
     if not 0 < args.holdout_ratio < 1:
         problems.append(f"--holdout_ratio must be in (0, 1) (got {args.holdout_ratio})")
     if args.checkpoint and Path(args.checkpoint).exists() and not args.overwrite:
@@ -473,13 +538,13 @@ def main(args) -> Path:
     start = time.time()
     params, norm, errors, elites, epochs = train(args, data)
     model = WorldModel(jax.tree.map(lambda p: p[elites], params), *(jnp.asarray(norm[k]) for k in norm), jnp.zeros(()),
-                       jnp.zeros(()), Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation), "")
-    mean_disagreement, min_reward = dataset_statistics(model, data)
+                       jnp.zeros(()), jnp.zeros(()), Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation), "")
+    mean_disagreement, max_disagreement, min_reward = dataset_statistics(model, data)
     header = {"format": FORMAT_VERSION, "dataset_id": info.dataset_id, "obs_dim": data.obs.shape[1],
               "action_dim": data.action.shape[1], "termination": rule, "num_members": args.num_members,
               "members": list(range(args.num_members)), "elites": elites.tolist(), "holdout_errors": errors.tolist(),
               "member": [args.num_layers, args.layer_size, args.activation], "mean_disagreement": mean_disagreement,
-              "min_reward": min_reward, "epochs": epochs, "train_time_s": time.time() - start, "args": asdict(args)}
+              "max_disagreement": max_disagreement, "min_reward": min_reward, "epochs": epochs, "train_time_s": time.time() - start, "args": asdict(args)}
     stamp = f"{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
     path = Path(args.checkpoint or Path(args.results_dir, "dynamics", f"{info.dataset_id.replace('/', '__')}-{stamp}.dynamics"))
     write_checkpoint(path, header, {"params": params, **norm}, args.overwrite)

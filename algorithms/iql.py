@@ -527,17 +527,21 @@ def main(args, varied: dict | None = None):
     except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError, jax.errors.TracerIntegerConversionError):
         raise SystemExit(f"error: {', '.join(f'--{k}' for k in traced)}: one of these decides the program's structure or an "
                          f"array's size, so it cannot differ between packed policies; run separate programs") from None
+    @jax.jit
+    def finite_params(state):  # per policy, on the device: are the trained networks and their optimisers finite? (not a buffer or a model)
+        trained = [(t.params, t.opt_state) for t in jax.tree.leaves(state, is_leaf=lambda x: isinstance(x, TrainState)) if isinstance(t, TrainState)]
+        return jnp.stack([jnp.isfinite(x).reshape(len(runs) if packed else 1, -1).all(1) for x in jax.tree.leaves(trained)]).all(0)
+
     start, train_time, num_chunks, saved = time.time(), 0.0, args.num_updates // args.eval_interval, time.time()
     stop = []  # SIGINT / SIGTERM: checkpoint at the end of the chunk being trained, then exit
     handlers = {s: signal.signal(s, lambda sig, _: stop.append(sig)) for s in (signal.SIGINT, signal.SIGTERM)}
     for chunk in range(first, num_chunks + 1):
         t0, last_finite = time.time(), state
         state, metrics = jax.block_until_ready(train_chunk(state, data, jax.vmap(jax.random.fold_in, (0, None))(rng_train, chunk), traced))
-        train_time += time.time() - t0
+        train_time, finite = train_time + time.time() - t0, np.asarray(finite_params(state))
         for i in [i for i, d in enumerate(diverged) if d is None]:
             m, tag = policy(metrics, i), f" policy {i} (seed {runs[i].seed})" if packed else ""
-            if bad := [k for k, v in m.items() if not np.isfinite(v).all()] or \
-                    [k for k, v in flatten_dict(serialization.to_state_dict(policy(state, i))).items() if not np.isfinite(v).all()]:
+            if bad := [k for k, v in m.items() if not np.isfinite(v).all()] or ([] if finite[i] else ["a parameter or optimiser moment"]):
                 nonfinite = [np.argmax(~np.isfinite(m[k])) for k in bad if k in m] or [args.eval_interval - 1]
                 diverged[i] = (chunk - 1) * args.eval_interval + int(min(nonfinite)) + 1
                 print(f"[{ALGORITHM}]{tag} diverged: {bad[0]} is not finite at update {diverged[i]}; evaluating the last finite "

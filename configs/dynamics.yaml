@@ -9,6 +9,7 @@ parameters:
   num_members: {value: 7}
   num_elites: {value: 5}
   num_layers: {value: 4}
+  activation: {value: swish}  # MBPO/MOPO's; the released code uses relu (and 400 epochs with no early stopping)
   layer_size: {value: 200}
   lr: {value: 0.001}
   weight_decay: {value: 2.5e-05}

@@ -49,7 +49,7 @@ def test_dynamics_learns_a_linear_system():
     params, norm, errors, elites, _ = dyn.train(args, data)
     assert errors[elites].max() < 0.01, errors
     model = dyn.WorldModel(jax.tree.map(lambda p: p[elites], params), *(jnp.asarray(norm[k]) for k in norm), jnp.zeros(()),
-                           jnp.zeros(()), dyn.Member(4, 2, 64, "swish"), "")
+                           jnp.zeros(()), jnp.zeros(()), dyn.Member(4, 2, 64, "swish"), "")
     test = linear_system(500, seed=1)
     mean, std = model.predict(test.obs, test.action)
     truth = np.concatenate([test.next_obs - test.obs, test.reward[:, None]], 1)
@@ -98,7 +98,7 @@ def test_checkpoint_round_trip_and_refusals(pendulum_model, pendulum_random, pen
     (tmp_path / "other").write_bytes(b"PK\x03\x04 not a checkpoint")
     refused("is not a unifloral dynamics checkpoint", str(tmp_path / "other"), str(results), pendulum_random, 4, 1)
     (tmp_path / "headless").write_bytes(dyn.MAGIC + b'{"format": 1}\n' + b"payload")
-    refused("is not a unifloral dynamics checkpoint", str(tmp_path / "headless"), str(results), pendulum_random, 4, 1)
+    refused("invalid header .fields missing", str(tmp_path / "headless"), str(results), pendulum_random, 4, 1)
     first, rest = raw[len(dyn.MAGIC):].split(b"\n", 1)
     (tmp_path / "newer").write_bytes(dyn.MAGIC + json.dumps({**json.loads(first), "format": 99}).encode() + b"\n" + rest)
     refused("format 99, newer", str(tmp_path / "newer"), str(results), pendulum_random, 4, 1)
@@ -140,7 +140,8 @@ def test_environment_without_a_rule_is_refused():
 
 def model_state(module, pendulum_model, pendulum_random, **overrides):
     results, path = pendulum_model
-    args = module.Args(dataset=pendulum_random, dynamics=str(path), **{**FAST, **overrides})
+    real = {"real_ratio": 0.05} if module is morel else {}  # MOReL's 0.01 of a 64-row batch would be no real row
+    args = module.Args(dataset=pendulum_random, dynamics=str(path), **{**FAST, **real, **overrides})
     data, _ = module.load_dataset(pendulum_random)
     return args, jax.device_put(data), module.create_state(args, 4, 1, jax.random.PRNGKey(0))
 
@@ -152,7 +153,7 @@ def stored(state, slot):
 def test_model_buffer_is_a_fifo_of_the_newest_rollout_batches(pendulum_model, pendulum_random):
     args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=16, rollout_length=3,
                                     model_retain_epochs=3)
-    rollout = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))
+    rollout = jax.jit(lambda s, k: mopo.rollout(args, s, data, k)[0])
     batches = []
     for k in range(5):  # five rollout batches into three slots
         state = rollout(state._replace(actor=state.actor.replace(step=k * args.rollout_interval)), jax.random.PRNGKey(k))
@@ -171,7 +172,7 @@ def test_no_stored_transition_follows_a_predicted_terminal(pendulum_model, pendu
     """An untrained policy topples the modelled pole within a few steps. Every stored transition must start from a
     non-terminal state (a step after a terminal would start from one), and some must end in one."""
     args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=400, rollout_length=10)
-    state = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(state, jax.random.PRNGKey(1))
+    state = jax.jit(lambda s, k: mopo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(1))
     kept, rule = stored(state, 0), json.loads(state.model.termination)
     assert kept.done.sum() > 50 and len(kept.obs) < 400 * 10
     assert not np.asarray(dyn.terminated(rule, kept.obs)).any()
@@ -194,7 +195,7 @@ def test_morel_halts_unknown_transitions_with_the_penalty_reward(pendulum_model,
     """Threshold 0: every transition is unknown (the elites always disagree a little): each rollout halts at its first
     step with the dataset's smallest reward plus the offset."""
     args, data, state = model_state(morel, pendulum_model, pendulum_random, threshold_coef=0.0, term_penalty_offset=-50.0)
-    state = jax.jit(lambda s, k: morel.rollout(args, s, data, k))(state, jax.random.PRNGKey(2))
+    state = jax.jit(lambda s, k: morel.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(2))
     kept = stored(state, 0)
     assert len(kept.obs) == args.rollout_batch_size and kept.done.all()
     np.testing.assert_allclose(kept.reward, float(data.reward.min()) - 50.0)
@@ -214,7 +215,7 @@ def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random):
 @pytest.mark.parametrize("module", [morel, combo], ids=["morel", "combo"])
 def test_morel_and_combo_run_end_to_end(module, pendulum_model, pendulum_random):
     results, _ = pendulum_model
-    extra = {"cql_num_samples": 4} if module is combo else {}
+    extra = {"cql_num_samples": 4} if module is combo else {"real_ratio": 0.05}
     rec = load_record(module.main(module.Args(dataset=pendulum_random, num_updates=1000, results_dir=str(results), **FAST, **extra)))
     assert rec.meta["algorithm"] == module.ALGORITHM and len(rec.returns) == 10 and np.isfinite(rec.returns).all()
 
@@ -260,7 +261,7 @@ def test_a_model_based_sweep_trains_one_world_model_first_and_shares_it(pendulum
     (tmp_path / "dynamics.yaml").write_text(yaml.safe_dump(tiny_model))
     run = {"dataset": pendulum_random, "num_updates": 200, "eval_interval": 100, "eval_episodes": 1, "eval_workers": 2,
            "eval_final_episodes": 2, "batch_size": 16, "hidden_dims": [16], "num_critics": 2, "rollout_interval": 100,
-           "rollout_batch_size": 50}
+           "rollout_batch_size": 50, "real_ratio": 0.25}
     cfg = {"program": "algorithms/mopo.py", "method": "random", "parameters": {
         **{k: {"value": v} for k, v in run.items()}, "penalty_coef": {"values": [0.5, 1.0]}, "seed": {"values": [0, 1, 2]}}}
     (tmp_path / "mopo.yaml").write_text(yaml.safe_dump(cfg))
@@ -278,10 +279,184 @@ def test_a_model_based_sweep_trains_one_world_model_first_and_shares_it(pendulum
 
 @pytest.mark.parametrize("overrides, message", [
     (dict(rollout_length=0), "--rollout_length must be positive"),
-    (dict(real_ratio=1.0), r"--real_ratio must be in \[0, 1\)"),
+    (dict(real_ratio=1.0), "--real_ratio 1.0 of --batch_size 64 must give at least 1 real and 1 model row"),
+    (dict(real_ratio=0.01), "--real_ratio 0.01 of --batch_size 64 must give at least 1 real"),
     (dict(normalize_obs=True), "--normalize_obs True is not supported"),
 ])
 def test_bad_model_based_settings_fail_in_one_line(overrides, message, pendulum_model, pendulum_random):
     with pytest.raises(SystemExit, match=message) as e:
         model_state(mopo, pendulum_model, pendulum_random, **overrides)
     assert "\n" not in str(e.value)
+
+
+NOISE = np.array([0.1, 0.2, 0.4, 0.1])  # per output: the three state changes and the reward
+
+
+def test_dynamics_recovers_the_noise_of_a_linear_system():
+    """Gaussian noise of known std on each predicted dimension: the elites' predicted std, averaged over fresh inputs,
+    is within 10% of it per dimension (an NLL with the wrong sign, or without its variance term, cannot learn it)."""
+    clean, rng = linear_system(20_000), np.random.default_rng(3)
+    noise = rng.normal(size=(len(clean.obs), 4)) * NOISE
+    data = clean._replace(next_obs=clean.next_obs + noise[:, :3].astype(np.float32), reward=clean.reward + noise[:, 3].astype(np.float32))
+    args = dyn.Args(num_epochs=60, patience=60, **{**SMALL_MODEL, "num_layers": 2, "batch_size": 256})
+    params, norm, _, elites, _ = dyn.train(args, data)
+    model = dyn.WorldModel(jax.tree.map(lambda p: p[elites], params), *(jnp.asarray(norm[k]) for k in norm), jnp.zeros(()),
+                           jnp.zeros(()), jnp.zeros(()), dyn.Member(4, 2, 64, "swish"), "")
+    test = linear_system(2000, seed=1)
+    std = np.asarray(model.predict(test.obs, test.action)[1]).mean((0, 1))
+    np.testing.assert_allclose(std, NOISE, rtol=0.1)
+
+
+def test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_holdout_error():
+    data, args = linear_system(3000), dyn.Args(num_epochs=300, patience=3, min_improvement=0.05, num_members=4, num_elites=2,
+                                               **{**SMALL_MODEL, "num_layers": 2})
+    params, norm, best, elites, epochs = dyn.train(args, data)
+    assert epochs < args.num_epochs  # it stopped
+    np.testing.assert_array_equal(elites, np.sort(np.argsort(best)[:2]))  # the lowest holdout errors
+    # The returned parameters are each member's best snapshot: their holdout error is the best one recorded.
+    x = np.concatenate([data.obs, data.action], 1)
+    y = np.concatenate([data.next_obs - data.obs, data.reward[:, None]], 1)
+    hold = np.random.default_rng(args.seed).permutation(len(x))[:int(args.holdout_ratio * len(x))]
+    member = dyn.Member(4, 2, 64, "swish")
+    error = dyn.make_holdout_error(member, jnp.asarray((x[hold] - norm["in_mean"]) / norm["in_std"]),
+                                   jnp.asarray((y[hold] - norm["out_mean"]) / norm["out_std"]))
+    np.testing.assert_allclose(np.asarray(error(params)), best, rtol=1e-4)
+
+
+@pytest.mark.parametrize("penalty_type", ["max_std", "ensemble_std"])
+def test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty(penalty_type, pendulum_model, pendulum_random):
+    """Rollouts with the same key at eta = 2.5 and eta = 0 store the same transitions; the rewards differ by exactly
+    eta x u(s, a), u by hand from the elites' predictions for the stored (s, a). At eta = 0 they are the prediction:
+    COMBO's unpenalised rollout with the same actor and key stores the same rewards."""
+    kept = {}
+    for eta in (0.0, 2.5):
+        args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=300, rollout_length=3,
+                                        penalty_coef=eta, penalty_type=penalty_type)
+        kept[eta] = stored(jax.jit(lambda s, k: mopo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(4)), 0)
+    np.testing.assert_array_equal(kept[0.0].next_obs, kept[2.5].next_obs)
+    mean, std = (np.asarray(x) for x in state.model.predict(kept[0.0].obs, kept[0.0].action))
+    u = np.linalg.norm(std, axis=-1).max(0) if penalty_type == "max_std" else np.linalg.norm(mean[..., :-1].std(0), axis=-1)
+    assert u.min() > 0
+    np.testing.assert_allclose(kept[0.0].reward - kept[2.5].reward, 2.5 * u, rtol=1e-4, atol=1e-6)
+    args, data, state = model_state(combo, pendulum_model, pendulum_random, rollout_batch_size=300, rollout_length=3)
+    unpenalised = stored(jax.jit(lambda s, k: combo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(4)), 0)
+    np.testing.assert_array_equal(unpenalised.reward, kept[0.0].reward)
+
+
+@pytest.mark.parametrize("stat, coef", [("mean", 1.0), ("max", 0.3)])
+def test_morel_halts_exactly_the_transitions_above_its_threshold(stat, coef, pendulum_model, pendulum_random):
+    args, data, state = model_state(morel, pendulum_model, pendulum_random, rollout_batch_size=300, rollout_length=1,
+                                    threshold_coef=coef, threshold_stat=stat, term_penalty_offset=-50.0)
+    kept = stored(jax.jit(lambda s, k: morel.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(5)), 0)
+    threshold = coef * float(state.model.mean_disagreement if stat == "mean" else state.model.max_disagreement)
+    disagreement = np.asarray(state.model.disagreement(state.model.predict(kept.obs, kept.action)[0][..., :-1]))
+    clear = np.abs(disagreement - threshold) > 1e-4 * threshold  # leave out float ties at the threshold
+    unknown = disagreement > threshold
+    assert 0 < unknown[clear].sum() < clear.sum(), (threshold, disagreement)
+    halted = kept.reward == np.float32(float(data.reward.min()) - 50.0)
+    np.testing.assert_array_equal(halted[clear], unknown[clear])
+    assert kept.done[unknown].all()
+
+
+def test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions_are_dropped(pendulum_model, pendulum_random):
+    """Long rollouts of an untrained policy end early: the rows after each slot's stored count are zeros (not 1e5s
+    from stepping on past a terminal). A model whose predictions overflow stores nothing and counts every drop."""
+    args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=200, rollout_length=50)
+    after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(state, jax.random.PRNGKey(6))
+    count = int(after.buffer_sizes[0])
+    assert 0 < count < 200 * 50 and int(dropped) == 0
+    assert all((np.asarray(x[0, count:]) == 0).all() for x in jax.tree.leaves(after.buffer))
+    assert np.abs(np.asarray(after.buffer.next_obs[0, :count])).max() < 100
+    broken = state._replace(model=state.model.replace(out_std=state.model.out_std * 1e38))  # std * noise overflows
+    after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(broken, jax.random.PRNGKey(6))
+    assert int(after.buffer_sizes[0]) == 0 and int(dropped) == 200
+
+
+def test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for(pendulum_model, pendulum_random, monkeypatch):
+    sizes = {}
+    for module, ratio in ((mopo, 0.25), (combo, 0.5), (morel, 0.1)):
+        args, data, state = model_state(module, pendulum_model, pendulum_random, real_ratio=ratio)
+        real, model = module.sample_batch, module.sample_model_batch
+        monkeypatch.setattr(module, "sample_batch", lambda d, n, k, f=real: sizes.setdefault(module.ALGORITHM, []).append(n) or f(d, n, k))
+        monkeypatch.setattr(module, "sample_model_batch", lambda s, n, k, f=model: sizes[module.ALGORITHM].append(n) or f(s, n, k))
+        jax.eval_shape(module.make_train_step(args, data), state, jax.random.PRNGKey(0))
+        assert sizes[module.ALGORITHM] == [int(64 * ratio), 64 - int(64 * ratio)], (module.ALGORITHM, sizes)
+
+
+@pytest.mark.parametrize("env_id, kwargs", [("Hopper-v5", dict(exclude_current_positions_from_observation=False)),
+                                            ("Walker2d-v5", dict(exclude_current_positions_from_observation=False)),
+                                            ("Ant-v5", dict(exclude_current_positions_from_observation=False)),
+                                            ("Hopper-v5", dict(terminate_when_unhealthy=False))])
+def test_termination_rule_agrees_with_the_environment_under_its_keyword_arguments(env_id, kwargs):
+    env = gym.make(env_id, **kwargs)
+    rule, rng = dyn.termination_rule(env.spec), np.random.default_rng(1)
+    obs, _ = env.reset(seed=1)
+    verdicts, truth = [], []
+    for _ in range(1500):
+        obs, _, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+        verdicts.append(bool(dyn.terminated(rule, obs.astype(np.float32)[None])[0]))
+        truth.append(term)
+        if term or trunc:
+            obs, _ = env.reset()
+    assert verdicts == truth and any(truth) == kwargs.get("terminate_when_unhealthy", True)
+
+
+def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(pendulum_model, pendulum_random, tmp_path, capsys):
+    """Consistent-looking files with one thing wrong: each refused in one line naming it, and a results directory
+    holding them still finds its good checkpoint (naming the files it skipped)."""
+    results, path = pendulum_model
+    raw = path.read_bytes()
+    first, payload = raw[len(dyn.MAGIC):].split(b"\n", 1)
+    header = json.loads(first)
+    (tmp_path / "dynamics").mkdir()
+    good = tmp_path / "dynamics" / "good.dynamics"
+    good.write_bytes(raw)
+
+    def crafted(name, payload=payload, **changes):
+        blob = payload
+        h = {**header, **changes, "payload_bytes": len(blob), "payload_sha256": __import__("hashlib").sha256(blob).hexdigest()}
+        out = tmp_path / "dynamics" / f"{name}.dynamics"
+        out.write_bytes(dyn.MAGIC + json.dumps(h).encode() + b"\n" + blob)
+        return out
+
+    from flax import serialization
+    cases = {"format-string": (dict(format="1"), "wrong type: format='1'"),
+             "format-null": (dict(format=None), "wrong type: format=None"),
+             "elite-out-of-range": (dict(elites=[0, 9]), r"elites \[0, 9\] must be"),
+             "elite-repeated": (dict(elites=[1, 1, 2]), r"elites \[1, 1, 2\] must be"),
+             "one-elite": (dict(elites=[0]), r"elites \[0\] must be at least 2"),
+             "bad-rule": (dict(termination={"name": "hopper"}), "termination rule"),
+             "bad-activation": (dict(member=[3, 64, "tanh"]), "member"),
+             "wrong-shapes": (dict(obs_dim=4, payload=serialization.msgpack_serialize({"params": {}, "in_mean": np.zeros(3)})),
+                              "payload that does not match"),
+             "garbage": (dict(payload=b"\xc1\xc1 not msgpack"), "payload that does not match")}
+    for name, (changes, message) in cases.items():
+        file = crafted(name, **{"payload": changes.pop("payload", payload), **changes})
+        with pytest.raises(SystemExit, match=message) as e:
+            dyn.load_world_model(str(file), str(tmp_path), pendulum_random, 4, 1)
+        assert "\n" not in str(e.value) and str(e.value).startswith("error: "), name
+    import os
+    for file in (tmp_path / "dynamics").glob("*.dynamics"):  # the bad headers newer than the good file, the bad payloads
+        older = file == good or file.stem in ("wrong-shapes", "garbage")  # older (discovery reads headers, not payloads)
+        os.utime(file, (1e9, 1e9) if file == good else (5e8, 5e8) if older else (2e9, 2e9))
+    capsys.readouterr()
+    model = dyn.load_world_model(None, str(tmp_path), pendulum_random, 4, 1)
+    out = capsys.readouterr().out
+    assert f"loaded {good}" in out and "skipping" in out and "format-string" in out
+    assert jax.tree.leaves(model.params)[0].shape[0] == len(header["elites"])
+
+
+def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_model, pendulum_random):
+    """300 updates from the same state and keys with and without the conservative term: with it, Q at the model
+    buffer's (s, a) falls relative to Q at the dataset's (s, a) (COMBO eq. 2; a sign flip raises it instead)."""
+    gaps = {}
+    for weight in (0.0, 5.0):
+        args, data, state = model_state(combo, pendulum_model, pendulum_random, cql_min_q_weight=weight, cql_num_samples=4, lr=1e-3,
+                                        rollout_batch_size=200, rollout_interval=100)
+        step = jax.jit(lambda s, k: jax.lax.scan(combo.make_train_step(args, data), s, jax.random.split(k, 300))[0])
+        state = step(state, jax.random.PRNGKey(7))
+        real = jax.tree.map(lambda x: x[:500], data)
+        model = combo.sample_model_batch(state, 500, jax.random.PRNGKey(8))
+        q = lambda b: float(state.critic.apply_fn(state.critic.params, b.obs, b.action).mean())  # noqa: E731
+        gaps[weight] = q(real) - q(model)
+    assert gaps[5.0] > gaps[0.0] + 0.05, gaps

@@ -78,10 +78,10 @@ def test_config_keeps_the_standalone_methods_settings_and_ranges(name):
 
 
 MODEL_SETTINGS = {"dynamics", "rollout_interval", "rollout_batch_size", "rollout_length", "model_retain_epochs",
-                  "real_ratio", "penalty_coef"}
+                  "real_ratio", "penalty_coef", "penalty_type"}
 
 
-@pytest.mark.parametrize("name", PRIOR + NEW)
+@pytest.mark.parametrize("name", PRIOR + NEW + ("rebrac_paper",))
 def test_every_config_sets_every_switch_and_passes_the_sweep_runners_checks(name):
     program, Args, fixed, swept = load_config(str(REPO / "configs" / "unifloral" / f"{name}.yaml"), None, ())
     fields = [f.name for f in dataclasses.fields(Args)]
@@ -141,3 +141,129 @@ def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(pendulum_
     (rec,) = list(iter_records(results))
     assert rec.meta["args"]["dynamics"] == str(model) and rec.meta["args"]["model_based"] is True
     assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
+
+
+IMPLIED = {"iql": {"deterministic_eval": True}}  # what a file does without a setting for it: IQL evaluates the mean
+
+
+def standalone_values(name: str) -> dict:
+    """What a standalone run of `name` uses, in unifloral's names: its Args defaults, overridden by the fixed values of
+    configs/algorithms/<name>.yaml (its swept settings left out: their ranges are compared above)."""
+    method = load_method(name)
+    spec = yaml.safe_load((REPO / "configs" / "algorithms" / f"{name}.yaml").read_text())["parameters"]
+    values = dict(IMPLIED.get(name, {}))
+    for field in dataclasses.fields(method.Args):
+        if "values" in spec.get(field.name, {}):
+            continue
+        v = spec[field.name]["value"] if field.name in spec else getattr(method.Args(), field.name)
+        v = tuple(v) if isinstance(v, list) else v
+        if field.name == "hidden_dims":
+            values.update(actor_hidden_dims=v, critic_hidden_dims=v)
+        elif field.name == "lr":
+            values.update(lr=v, actor_lr=v)
+        else:
+            values[UNIFLORAL_NAMES.get(field.name, field.name)] = v
+    return values
+
+
+@pytest.mark.parametrize("name", PRIOR)
+def test_every_fixed_value_of_a_prior_config_is_the_standalone_files(name):
+    """Network sizes, deterministic evaluation, learning rates, batch: every setting the standalone file and the
+    unified config share has the same value in both (the equivalence test above sets the sizes itself, so it cannot)."""
+    theirs, ours = standalone_values(name), config(name)
+    shared = [k for k in theirs if k in ours and "value" in ours[k]]
+    assert {"actor_hidden_dims", "critic_hidden_dims", "batch_size", "actor_lr", "num_updates"} <= set(shared), shared
+    for key in shared:
+        value = ours[key]["value"]
+        assert (tuple(value) if isinstance(value, list) else value) == theirs[key], (key, value, theirs[key])
+
+
+def actor_objective(args, state, batch, actor_params):
+    """The actor loss of a deterministic unified actor, written out: AWR weights min(A_max, exp(eta (min_n Q'_n(s, a)
+    - V(s)))) (weight 1 without AWR) times beta_BC times the squared error to the data action, minus beta_q times the
+    aggregated Q at the policy's action over the batch mean of its magnitude (a constant to the gradient)."""
+    policy_action = state.actor.apply_fn(actor_params, batch.obs)
+    error = (policy_action - batch.action) ** 2
+    bc = error.mean(-1) if args.bc_mean_over_actions else error.sum(-1)
+    weight = 1.0
+    if args.use_awr:
+        advantage = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0) - state.value.apply_fn(state.value.params, batch.obs)
+        weight = jax.numpy.minimum(jax.numpy.exp(args.awr_temperature * advantage), args.awr_exp_adv_clip)
+    q_all = state.critic.apply_fn(state.critic_target if args.q_target_in_actor else state.critic.params, batch.obs, policy_action)
+    q = {"min": q_all.min(0), "mean": q_all.mean(0), "first": q_all[0]}[args.aggregate_q]
+    scale = jax.lax.stop_gradient(1 / (jax.numpy.abs(q).mean() + 1e-7))
+    return (args.actor_bc_coef * weight * bc - args.actor_q_coef * scale * q).mean()
+
+
+@pytest.mark.parametrize("name, overrides", [
+    ("td3_awr", {}),
+    ("td3_awr", dict(q_target_in_actor=True, aggregate_q="mean")),
+    ("td3_bc", dict(actor_q_coef=2.5, q_target_in_actor=True)),
+])
+def test_the_actor_loss_and_its_gradient_are_the_formula(name, overrides, hopper_random):
+    """One update with the critics' and value's learning rate 0, so the actor step reads the initial networks; the
+    target critics are moved away from the critics, so reading one for the other shows. The logged actor loss is the
+    formula's value and Adam's first moment after one step is 0.1 x the formula's gradient."""
+    args = config_args(name, **{**overrides, **dict(lr=0.0, batch_size=32, actor_hidden_dims=(16, 16), critic_hidden_dims=(16, 16))},
+                       **({} if name != "td3_awr" else dict(actor_bc_coef=0.1, critic_bc_coef=0.01, awr_temperature=3.0, value_expectile=0.7)))
+    data = jax.device_put(uni.load_dataset(hopper_random)[0])
+    state = uni.create_state(args, 11, 3, jax.random.PRNGKey(0))
+    state = state._replace(critic_target=jax.tree.map(lambda x: 1.5 * x + 0.01, state.critic_target))
+    if args.use_awr:  # a value network far from the critics: advantages of order 1, some weights clipped
+        state = state._replace(value=state.value.replace(params=jax.tree.map(lambda x: 30 * x, state.value.params)))
+    rng = jax.random.PRNGKey(1)
+    after, metrics = jax.jit(uni.make_train_step(args, data))(state, rng)
+    batch = uni.sample_batch(data, args.batch_size, jax.random.split(rng, 5)[0])  # the update's batch key
+    loss, grads = jax.value_and_grad(lambda p: actor_objective(args, state, batch, p))(state.actor.params)
+    np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-5)
+    mu = flatten_dict(after.actor.opt_state[0].mu, sep="/")
+    for key, g in flatten_dict(grads, sep="/").items():
+        np.testing.assert_allclose(mu[key], 0.1 * g, rtol=1e-4, atol=1e-7 * np.abs(g).max(), err_msg=key)
+    if args.use_awr:
+        weights = np.asarray(jax.numpy.exp(3.0 * (state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)
+                                                  - state.value.apply_fn(state.value.params, batch.obs))))
+        assert weights.std() > 0.1, weights  # the weights differ between transitions, so dropping them shows
+
+
+@pytest.mark.parametrize("name, deterministic_eval", [("iql", True), ("iql", False), ("sac_n", True), ("sac_n", False)])
+def test_stochastic_evaluation_actions_are_the_standalone_files(name, deterministic_eval, hopper_random):
+    """make_act's stochastic branches on the standalone file's parameters and keys: SAC-N's sample and tanh(mean) are
+    its file's; IQL's mean is its file's, and its sample (which its file never draws) is Normal(tanh(mu), std)'s."""
+    method = load_method(name)
+    standalone = method.Args(hidden_dims=(16, 16), **({"deterministic_eval": deterministic_eval} if name == "sac_n" else {}))
+    unified = unifloral_args(name, standalone)
+    unified = dataclasses.replace(unified, deterministic_eval=deterministic_eval)
+    params = method.create_state(standalone, 11, 3, jax.random.PRNGKey(0)).actor.params
+    obs, key = jax.random.normal(jax.random.PRNGKey(1), (64, 11)), jax.random.PRNGKey(2)
+    ours = np.asarray(uni.make_act(unified, 3)(params, obs, key))
+    if name == "iql" and not deterministic_eval:
+        mean, log_std = method.Actor(3, standalone.hidden_dims).apply(params, obs)
+        theirs = mean + np.exp(log_std) * jax.random.normal(key, mean.shape)
+    else:
+        theirs = method.make_act(standalone, 3)(params, obs, key)
+    np.testing.assert_allclose(ours, theirs, rtol=1e-6, atol=1e-6)
+    assert deterministic_eval or not np.allclose(ours, uni.make_act(dataclasses.replace(unified, deterministic_eval=True), 3)(params, obs, key))
+
+
+def test_the_critics_cosine_schedule_spans_all_its_steps(pendulum_random):
+    """With 2 critic steps an update, the critics' cosine schedule runs over 2 x num_updates steps: the last update
+    still moves the critics (a schedule over num_updates would have reached 0 halfway)."""
+    args = config_args("iql", awr_temperature=3.0, value_expectile=0.7, batch_size=16, actor_hidden_dims=(8,), critic_hidden_dims=(8,),
+                       num_updates=10, critic_updates_per_step=2, lr_schedule="cosine")
+    data = jax.device_put(uni.load_dataset(pendulum_random)[0])
+    step = jax.jit(uni.make_train_step(args, data))
+    state = uni.create_state(args, 4, 1, jax.random.PRNGKey(0))
+    for i in range(args.num_updates):
+        before, (state, _) = state, step(state, jax.random.PRNGKey(i))
+    moved = [float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(state.critic.params), jax.tree.leaves(before.critic.params))]
+    assert max(moved) > 0 and int(state.critic.opt_state[0].count) == 2 * args.num_updates
+
+
+def test_the_new_methods_differ_from_the_papers_rebrac_only_in_what_they_add():
+    """rebrac_paper (the paper's ReBRAC, actor LayerNorm on) is the like-for-like baseline: TD3-AWR adds the AWR
+    switches, MoBRAC the world model, and nothing else differs (rebrac.yaml, without the LayerNorm, is the file's)."""
+    base = config("rebrac_paper")
+    assert base["actor_ln"] == {"value": True} and config("rebrac")["actor_ln"] == {"value": False}
+    for name, added in (("td3_awr", {"use_awr", "awr_temperature", "value_expectile"}), ("mobrac", {"model_based"} | MODEL_SETTINGS)):
+        other = config(name)
+        assert {k for k in base.keys() | other.keys() if base.get(k) != other.get(k)} <= added, name

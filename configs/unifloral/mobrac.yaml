@@ -61,6 +61,7 @@ parameters:
   real_ratio: {value: 0.05}
   rollout_length:
     values: [1, 5]
+  penalty_type: {value: max_std}  # MOPO's paper and the released code's u(s, a), for which the eta range was tuned
   penalty_coef:
     values: [0.0, 0.25, 0.5, 1.0, 5.0]
   seed:
