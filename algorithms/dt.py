@@ -90,7 +90,7 @@ class Block(nn.Module):
             x, mask = x[:, -1:], mask[..., -1:, :]
         attention = nn.MultiHeadDotProductAttention(self.num_heads, dropout_rate=self.dropout, broadcast_dropout=False,
                                                     kernel_init=INIT)  # one dropout mask per sequence, as GPT-2's
-        h = attention(h[:, -x.shape[1]:], h, mask=mask, deterministic=deterministic)
+        h = attention(h[:, -x.shape[1]:], h, mask=mask, deterministic=deterministic)  # queries: the tokens computed
         x = x + nn.Dropout(self.dropout)(h, deterministic)
         h = nn.Dense(4 * self.embed_dim, kernel_init=INIT)(nn.LayerNorm()(x))
         h = nn.Dense(self.embed_dim, kernel_init=INIT)(nn.gelu(h))

@@ -312,13 +312,18 @@ def header_problem(header) -> str | None:
     if len(elites) < 2 or len(set(elites)) != len(elites) or not all(0 <= e < n for e in elites):
         return f"elites {elites} must be at least 2 distinct members in [0, {n})"
     member = header["member"]
-    if len(member) != 3 or not (is_int(member[0]) and is_int(member[1])) or member[2] not in ("swish", "relu"):
+    if len(member) != 3 or not all(is_int(v) and v > 0 for v in member[:2]) or member[2] not in ("swish", "relu"):
         return f"member {member!r} must be [layers, width, 'swish' or 'relu']"
+    if not all(header[k] > 0 for k in ("obs_dim", "action_dim")) or not is_num(header.get("max_disagreement", 0.0)):
+        return "obs_dim and action_dim must be positive and max_disagreement a number"
     rule = header["termination"]
     need = {"never": (), "inverted_pendulum": (), "ant": ("z_index", "z_range"),
             "hopper": ("z_index", "z_range", "angle_range", "state_range"),
             "walker2d": ("z_index", "z_range", "angle_range", "state_range")}
-    if rule.get("name") not in need or not set(need[rule["name"]]) <= set(rule):
+    is_range = lambda v: isinstance(v, list) and len(v) == 2 and all(map(is_num, v))
+    ranges_ok = lambda r: is_int(r["z_index"]) and all(is_range(r[k]) or (k == "state_range" and r[k] is None)
+                                                      for k in need[r["name"]] if k != "z_index")
+    if rule.get("name") not in need or not set(need[rule["name"]]) <= set(rule) or (need[rule["name"]] and not ranges_ok(rule)):
         return f"termination rule {rule!r} is not one this code knows ({', '.join(need)}, with their ranges)"
     return None
 

@@ -28,7 +28,12 @@ class Bench:
 
 def main(bench: Bench):
     dt = load_method("dt")
-    rec = load_record(bench.record) if bench.record else None
+    try:
+        rec = load_record(bench.record) if bench.record else None
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    if rec and rec.meta["algorithm"] != "dt":
+        raise SystemExit(f"error: {bench.record} is a {rec.meta['algorithm']} record; this benchmark runs DT records")
     args = dt.Args(**{k: v for k, v in rec.meta["args"].items() if k in dt.Args.__dataclass_fields__}) if rec else dt.Args()
     data, info = dt.load_dataset(args.dataset)
     obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]

@@ -115,11 +115,16 @@ def test_checkpoint_is_never_overwritten_unless_asked(pendulum_random, tmp_path)
     assert dyn.read_header(target)[0]["epochs"] == 1
 
 
-@pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "Ant-v5", "HalfCheetah-v5", "InvertedPendulum-v5"])
-def test_termination_rule_agrees_with_the_environment(env_id):
-    """Random actions, with resets, in the real environment: the rule's verdict on each next observation equals the
-    environment's own `terminated` on every transition (and the environments that can terminate do)."""
-    env = gym.make(env_id)
+KEYWORDS = [dict(exclude_current_positions_from_observation=False), dict(terminate_when_unhealthy=False)]
+
+
+@pytest.mark.parametrize("env_id, kwargs", [(e, {}) for e in ("Hopper-v5", "Walker2d-v5", "Ant-v5", "HalfCheetah-v5", "InvertedPendulum-v5")]
+                         + [(e, KEYWORDS[0]) for e in ("Hopper-v5", "Walker2d-v5", "Ant-v5")] + [("Hopper-v5", KEYWORDS[1])])
+def test_termination_rule_agrees_with_the_environment(env_id, kwargs):
+    """Random actions, with resets, in the real environment (defaults, and the keyword arguments that move z in the
+    observation or switch termination off): the rule's verdict on each next observation equals the environment's own
+    `terminated` on every transition (and the environments that can terminate do)."""
+    env = gym.make(env_id, **kwargs)
     rule, rng = dyn.termination_rule(env.spec), np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
     verdicts, truth = [], []
@@ -130,7 +135,7 @@ def test_termination_rule_agrees_with_the_environment(env_id):
         if term or trunc:
             obs, _ = env.reset()
     assert verdicts == truth
-    assert any(truth) == (env_id != "HalfCheetah-v5")
+    assert any(truth) == (env_id != "HalfCheetah-v5" and kwargs.get("terminate_when_unhealthy", True))
 
 
 def test_environment_without_a_rule_is_refused():
@@ -383,24 +388,6 @@ def test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for(pendulum_mode
         assert sizes[module.ALGORITHM] == [int(64 * ratio), 64 - int(64 * ratio)], (module.ALGORITHM, sizes)
 
 
-@pytest.mark.parametrize("env_id, kwargs", [("Hopper-v5", dict(exclude_current_positions_from_observation=False)),
-                                            ("Walker2d-v5", dict(exclude_current_positions_from_observation=False)),
-                                            ("Ant-v5", dict(exclude_current_positions_from_observation=False)),
-                                            ("Hopper-v5", dict(terminate_when_unhealthy=False))])
-def test_termination_rule_agrees_with_the_environment_under_its_keyword_arguments(env_id, kwargs):
-    env = gym.make(env_id, **kwargs)
-    rule, rng = dyn.termination_rule(env.spec), np.random.default_rng(1)
-    obs, _ = env.reset(seed=1)
-    verdicts, truth = [], []
-    for _ in range(1500):
-        obs, _, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
-        verdicts.append(bool(dyn.terminated(rule, obs.astype(np.float32)[None])[0]))
-        truth.append(term)
-        if term or trunc:
-            obs, _ = env.reset()
-    assert verdicts == truth and any(truth) == kwargs.get("terminate_when_unhealthy", True)
-
-
 def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(pendulum_model, pendulum_random, tmp_path, capsys):
     """Consistent-looking files with one thing wrong: each refused in one line naming it, and a results directory
     holding them still finds its good checkpoint (naming the files it skipped)."""
@@ -426,6 +413,8 @@ def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(pe
              "elite-repeated": (dict(elites=[1, 1, 2]), r"elites \[1, 1, 2\] must be"),
              "one-elite": (dict(elites=[0]), r"elites \[0\] must be at least 2"),
              "bad-rule": (dict(termination={"name": "hopper"}), "termination rule"),
+             "bad-range": (dict(termination={"name": "ant", "z_index": 0, "z_range": "0.2-1.0"}), "termination rule"),
+             "bad-width": (dict(member=[3, -64, "swish"]), "member"),
              "bad-activation": (dict(member=[3, 64, "tanh"]), "member"),
              "wrong-shapes": (dict(obs_dim=4, payload=serialization.msgpack_serialize({"params": {}, "in_mean": np.zeros(3)})),
                               "payload that does not match"),
