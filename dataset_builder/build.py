@@ -13,8 +13,10 @@ Scores of these datasets are normalised with their own reference returns (unifor
 policy and our expert, 100 episodes each), so they are not comparable with D4RL's.
 """
 
+import contextlib
 import copy
 import dataclasses
+import fcntl
 import json
 import re
 import time
@@ -239,9 +241,30 @@ def from_dataset_id(args: Args) -> Args:
     return dataclasses.replace(args, env_id=env_id, levels=(level,), version=int(version), from_weights=str(weights[-1]))
 
 
+@contextlib.contextmanager
+def exclusive(dataset_id_: str):
+    """Held while one process builds a dataset id: a second process asking for it (two sweep workers on first use)
+    waits here instead of building it again or failing on the first one's copy."""
+    import minari
+    root = Path(minari.storage.get_dataset_path())
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / f".{dataset_id_.replace('/', '__')}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
 def build(args: Args):
-    if args.dataset_id:
-        args = from_dataset_id(args)
+    if args.dataset_id:  # what a method file asks for: build it unless another process just has
+        import minari
+        with exclusive(args.dataset_id):
+            if not args.overwrite and args.dataset_id in minari.list_local_datasets():
+                print(f"[build] {args.dataset_id} was built by another process meanwhile; using it", flush=True)
+                return
+            return build_levels(from_dataset_id(args))
+    return build_levels(args)
+
+
+def build_levels(args: Args):
     unknown = set(args.levels) - set(LEVELS)
     if unknown:
         raise SystemExit(f"unknown level(s) {sorted(unknown)}; choose from {LEVELS}")

@@ -65,3 +65,16 @@ def test_corrupt_weights_give_a_clear_error(tmp_path):
     out = subprocess.run([sys.executable, "-m", "dataset_builder.build", "--from_weights", str(folder), "--levels", "expert"],
                          capture_output=True, text=True, cwd=REPO)
     assert out.returncode != 0 and "unreadable or do not match" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_two_processes_asking_for_one_local_dataset_build_it_once(tmp_path):
+    """Two sweep workers needing the same embedded dataset on first use: one builds it, the other waits for it and
+    uses it (before, the second failed with "already exists locally")."""
+    did = "unifloral-local/hopper/medium-v7"
+    cmd = [sys.executable, "-m", "dataset_builder.build", "--dataset_id", did, "--steps_per_dataset", "500"]
+    procs = [subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-500:] for o in outs]
+    printed = "".join(o[0] for o in outs)
+    assert printed.count(f"[build] wrote {did}") == 1 and printed.count("built by another process meanwhile") == 1
+    assert minari.load_dataset(did).total_steps >= 500
