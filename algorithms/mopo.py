@@ -4,14 +4,13 @@
 """
 
 # ============================================================ shared: imports =========
-import contextlib, difflib, functools, json, os, shutil, signal, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
+import contextlib, difflib, functools, io, json, os, shutil, signal, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Literal, NamedTuple
 
 import flax.linen as nn
 import gymnasium as gym
-import gymnasium_robotics
 import jax
 import jax.numpy as jnp
 import minari
@@ -22,7 +21,8 @@ from flax import serialization
 from flax.training.train_state import TrainState
 from flax.traverse_util import flatten_dict
 
-gym.register_envs(gymnasium_robotics)
+with contextlib.redirect_stderr(io.StringIO()) as ROBOTICS_NOTICE:  # its notice on Adroit's rewards: shown for Adroit only
+    import gymnasium_robotics  # noqa: E402, F401 (registers the robotics environments)
 # ============================================================ end shared: imports =====
 from dynamics import WorldModel, load_world_model  # noqa: E402 (beside this file: the world model and its checkpoint)
 
@@ -269,7 +269,7 @@ def make_act(args, action_dim: int):
 
 
 # ============================================================ shared: data ============
-LOCAL_NAMESPACE = "unifloral-local"  # datasets built by dataset_builder/ (never official ids)
+LOCAL_NAMESPACE = "unifloral-local"  # datasets built by unifloral_kit.datasets.build (never official ids)
 MUJOCO, ADROIT = ("hopper", "halfcheetah", "walker2d"), ("pen", "door", "hammer", "relocate")
 D4RL_TO_MINARI = {  # D4RL-style names -> Minari ids (README: "Datasets")
     **{f"{e}-{lvl}": f"mujoco/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("medium", "expert")},
@@ -324,12 +324,12 @@ def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
         raise dataset_error(name, "unknown dataset name (not a D4RL-style alias, not a Minari id)",
                             "Names: README 'Datasets'; ids: `minari list remote`.")
     if dataset_id.startswith(LOCAL_NAMESPACE + "/"):  # the builder makes it offline from saved weights, or says why not
-        out = subprocess.run([sys.executable, "-m", "dataset_builder.build", "--dataset_id", dataset_id],
+        out = subprocess.run([sys.executable, "-m", "unifloral_kit.datasets.build", "--dataset_id", dataset_id],
                              cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True)
         if out.returncode:
             raise dataset_error(name, (out.stderr.strip().splitlines() or ["the local builder failed"])[-1].removeprefix("error: "))
         return minari.load_dataset(dataset_id)
-    offline = f"Offline: copy it into $MINARI_DATASETS_PATH ({minari.storage.get_dataset_path()}) or build a stand-in with dataset_builder."
+    offline = f"Offline: copy it into $MINARI_DATASETS_PATH ({minari.storage.get_dataset_path()}) or build a stand-in: python -m unifloral_kit.datasets.build --help."
     try:  # fail in seconds, not after minutes of retries, when there is no network
         socket.create_connection(("huggingface.co", 443), timeout=5).close()
     except OSError as e:
@@ -367,6 +367,8 @@ def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
         package = str(spec.entry_point).split(".")[0].split(":")[0].replace("_", "-") if spec else "?"
         raise SystemExit(f"error: dataset '{datasets[0].id}': evaluation environment '{spec.id if spec else 'unknown'}' "
                          f"cannot be built ({type(e).__name__}: {e}); it needs the package '{package}' (pip install {package}).")
+    if env.spec.id.startswith("AdroitHand") and ROBOTICS_NOTICE.getvalue():
+        print(ROBOTICS_NOTICE.getvalue().strip(), file=sys.stderr)
     space, obs_dim = datasets[0].action_space, gym.spaces.flatdim(env.observation_space)
     env.close()
     parts = [episodes_to_transitions(ds, space.low, space.high) for ds in datasets]

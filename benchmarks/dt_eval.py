@@ -14,8 +14,8 @@ import jax
 import numpy as np
 import tyro
 
-from evaluation.methods import load_method
-from evaluation.records import load_record
+from unifloral_kit.methods import load_method
+from unifloral_kit.records import load_record
 
 
 @dataclass

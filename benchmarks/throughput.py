@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from evaluation.methods import load_method
+from unifloral_kit.methods import load_method
 
 @dataclass
 class Bench:

@@ -18,7 +18,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from evaluation.methods import load_method, unifloral_args  # noqa: E402
+from unifloral_kit.methods import load_method, unifloral_args  # noqa: E402
 
 
 @dataclass

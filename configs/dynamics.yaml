@@ -1,6 +1,6 @@
 # dynamics: the world model that mopo, morel and combo load (../shared/reference/hyperparameters.md, Dynamics row).
 # One model per dataset; nothing is swept. Train it: python algorithms/dynamics.py --dataset <id>
-# The sweep runner trains one with these settings when a model-based sweep finds none (evaluation.sweep --dynamics_config).
+# The sweep runner trains one with these settings when a model-based sweep finds none (unifloral_kit.sweep --dynamics_config).
 program: algorithms/dynamics.py
 method: grid
 name: dynamics

@@ -6,6 +6,7 @@ too): an expert reaches return 200, a uniform-random policy about 5.
 """
 
 import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -22,8 +23,20 @@ sys.path.insert(0, str(REPO))
 
 import gymnasium as gym  # noqa: E402
 
-from dataset_builder.build import rollout_episodes, write_dataset  # noqa: E402
-from evaluation.methods import load_method  # noqa: E402,F401
+from unifloral_kit.datasets.build import rollout_episodes, write_dataset  # noqa: E402
+from unifloral_kit.methods import load_method  # noqa: E402,F401
+
+# Changed lines of `diff parent child` in the paper's released code: no child of ours may add more (README's table).
+RELEASED_DIFF = {("bc", "td3_bc"): 142, ("td3_bc", "rebrac"): 84, ("td3_bc", "iql"): 196, ("sac_n", "edac"): 27,
+                 ("sac_n", "cql"): 44, ("sac_n", "mopo"): 84, ("mopo", "morel"): 15, ("mopo", "combo"): 54,
+                 ("rebrac", "unifloral"): 562}
+
+
+def diff_size(parent: str, child: str) -> int:
+    """Changed lines of `diff algorithms/<parent>.py algorithms/<child>.py`."""
+    out = subprocess.run(["diff", REPO / f"algorithms/{parent}.py", REPO / f"algorithms/{child}.py"], capture_output=True, text=True)
+    return sum(line[:1] in "<>" for line in out.stdout.splitlines())
+
 
 PENDULUM = dict(env_id="InvertedPendulum-v5", env_kwargs={"max_episode_steps": 200})
 PENDULUM_GAINS = np.array([1.0, 20.0, 2.0, 2.0])  # linear state feedback: balances from any reset

@@ -9,7 +9,7 @@ from rliable import library as rly
 from rliable import metrics
 
 from conftest import load_method
-from evaluation import aggregate, bandit
+from unifloral_kit import aggregate, bandit
 from test_protocol import curves_for
 
 

@@ -7,7 +7,7 @@ import minari
 import numpy as np
 
 from conftest import REPO, load_method
-from dataset_builder.build import Args, build, dataset_id
+from unifloral_kit.datasets.build import Args, build, dataset_id
 
 SMALL = dict(env_id="Hopper-v5", total_steps=3000, learning_starts=1000, eval_every=1000, steps_per_dataset=1000)
 
@@ -45,14 +45,14 @@ def test_embedded_default_builds_offline_and_loads():
     data, info = bc.load_dataset(bc.Args().dataset)
     assert info.dataset_id == "unifloral-local/hopper/medium-v0" and info.env_spec.id == "Hopper-v5"
     assert len(data.obs) >= 100_000 and info.ref_min_score is not None
-    saved = __import__("json").loads((REPO / "dataset_builder/weights/hopper-v5/meta.json").read_text())
+    saved = __import__("json").loads((REPO / "unifloral_kit/datasets/weights/hopper-v5/meta.json").read_text())
     assert (info.ref_min_score, info.ref_max_score) == (saved["ref_min_score"], saved["ref_max_score"])
     returns = returns_of(info.dataset_id)
     assert saved["ref_min_score"] < returns.mean() < saved["ref_max_score"]
 
 
 def test_builder_cli_rejects_unknown_levels():
-    out = subprocess.run([sys.executable, "-m", "dataset_builder.build", "--levels", "mediocre"],
+    out = subprocess.run([sys.executable, "-m", "unifloral_kit.datasets.build", "--levels", "mediocre"],
                          capture_output=True, text=True, cwd=REPO)
     assert out.returncode != 0 and "mediocre" in out.stderr
 
@@ -60,9 +60,9 @@ def test_builder_cli_rejects_unknown_levels():
 def test_corrupt_weights_give_a_clear_error(tmp_path):
     import shutil
     folder = tmp_path / "hopper-v5"
-    shutil.copytree(REPO / "dataset_builder/weights/hopper-v5", folder)
+    shutil.copytree(REPO / "unifloral_kit/datasets/weights/hopper-v5", folder)
     (folder / "expert.msgpack").write_bytes((folder / "expert.msgpack").read_bytes()[:100])
-    out = subprocess.run([sys.executable, "-m", "dataset_builder.build", "--from_weights", str(folder), "--levels", "expert"],
+    out = subprocess.run([sys.executable, "-m", "unifloral_kit.datasets.build", "--from_weights", str(folder), "--levels", "expert"],
                          capture_output=True, text=True, cwd=REPO)
     assert out.returncode != 0 and "unreadable or do not match" in out.stderr and "Traceback" not in out.stderr
 
@@ -71,7 +71,7 @@ def test_two_processes_asking_for_one_local_dataset_build_it_once(tmp_path):
     """Two sweep workers needing the same embedded dataset on first use: one builds it, the other waits for it and
     uses it (before, the second failed with "already exists locally")."""
     did = "unifloral-local/hopper/medium-v7"
-    cmd = [sys.executable, "-m", "dataset_builder.build", "--dataset_id", did, "--steps_per_dataset", "500"]
+    cmd = [sys.executable, "-m", "unifloral_kit.datasets.build", "--dataset_id", did, "--steps_per_dataset", "500"]
     procs = [subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], [o[1][-500:] for o in outs]

@@ -61,7 +61,7 @@ def test_absent_official_dataset_fails_fast_and_clearly(minari_root):
     assert time.time() - start < 60
     assert "mujoco/hopper/medium-v0" in msg and "hopper-medium" in msg
     assert "cannot be downloaded" in msg or "failed" in msg
-    assert "Offline" in msg and "MINARI_DATASETS_PATH" in msg and "dataset_builder" in msg
+    assert "Offline" in msg and "MINARI_DATASETS_PATH" in msg and "unifloral_kit.datasets.build" in msg
     assert "\n" not in msg
 
 
@@ -99,7 +99,7 @@ def test_normalised_score_matches_hand_computation(pendulum_expert, pendulum_unn
 
 
 def test_nan_in_dataset_fails_loudly(minari_root):
-    from dataset_builder.build import write_dataset
+    from unifloral_kit.datasets.build import write_dataset
     ep = {"observations": np.zeros((4, 4)), "actions": np.zeros((3, 1)), "rewards": np.array([1.0, np.nan, 1.0]),
           "terminations": np.array([False, False, True]), "truncations": np.zeros(3, bool)}
     write_dataset("unifloral-test/invertedpendulum/nan-v0", [ep], "InvertedPendulum-v5", None, None, "bad")

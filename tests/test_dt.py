@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import _built, episode_mean_return, load_method
-from evaluation.records import load_record
+from unifloral_kit.records import load_record
 
 dt = load_method("dt")
 SMALL = dict(context_len=8, embed_dim=32, num_layers=1, warmup_updates=100)
@@ -121,7 +121,7 @@ def test_dt_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path):
     rec = load_record(dt.main(args))
     assert rec.returns.mean() >= 0.9 * episode_mean_return(pendulum_expert), rec.returns
     # Like any method's record, it replays through the method file to the same returns.
-    from evaluation.replay import ReplayArgs, replay
+    from unifloral_kit.replay import ReplayArgs, replay
     np.testing.assert_array_equal(replay(ReplayArgs(record=str(rec.path)))["returns"], rec.returns)
 
 

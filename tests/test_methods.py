@@ -9,9 +9,9 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import REPO, episode_mean_return, load_method
-from evaluation.records import load_record
-from shared_blocks import extract_blocks, method_files
+from conftest import RELEASED_DIFF, REPO, diff_size, episode_mean_return, load_method
+from unifloral_kit.records import load_record
+from unifloral_kit.shared_blocks import extract_blocks, method_files
 
 bc, td3_bc = load_method("bc"), load_method("td3_bc")
 FAST = dict(eval_interval=1000, eval_episodes=3, eval_workers=5, eval_final_episodes=10, batch_size=64)
@@ -161,7 +161,7 @@ def test_every_method_file_loads_data_through_its_own_block(method, pendulum_exp
 
 def test_method_files_import_third_party_packages_only():
     """The one exception: the model-based files import the world model from dynamics.py."""
-    local = {p.stem for p in REPO.iterdir()} | {p.stem for p in (REPO / "algorithms").iterdir()} | {"dataset_builder", "tests"}
+    local = {p.stem for p in REPO.iterdir()} | {p.stem for p in (REPO / "algorithms").iterdir()} | {"unifloral_kit", "tests"}
     for f in method_files():
         for line in f.read_text().splitlines():
             if line.startswith(("import ", "from ")):
@@ -170,14 +170,9 @@ def test_method_files_import_third_party_packages_only():
                 assert top not in local or top in sys.stdlib_module_names or allowed, (f.name, line)
 
 
-@pytest.mark.parametrize("parent, child, released", [("bc", "td3_bc", 142), ("td3_bc", "rebrac", 84), ("td3_bc", "iql", 196),
-                                                     ("sac_n", "edac", 27), ("sac_n", "cql", 44),
-                                                     ("sac_n", "mopo", 84), ("mopo", "morel", 15), ("mopo", "combo", 54),
-                                                     ("rebrac", "unifloral", 562)])
-def test_a_child_method_adds_no_more_lines_than_in_the_released_code(parent, child, released):
-    out = subprocess.run(["diff", REPO / f"algorithms/{parent}.py", REPO / f"algorithms/{child}.py"], capture_output=True, text=True)
-    changed = [line for line in out.stdout.splitlines() if line[:1] in "<>"]
-    assert len(changed) <= released, len(changed)
+@pytest.mark.parametrize("parent, child", sorted(RELEASED_DIFF))
+def test_a_child_method_adds_no_more_lines_than_in_the_released_code(parent, child):
+    assert diff_size(parent, child) <= RELEASED_DIFF[parent, child]
 
 
 def test_wandb_offline_logs_a_real_run_without_network(pendulum_unnormalised, tmp_path, monkeypatch):

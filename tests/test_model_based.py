@@ -15,8 +15,8 @@ import pytest
 import yaml
 
 from conftest import REPO, episode_mean_return, load_method
-from evaluation.records import iter_records, load_record
-from evaluation.sweep import SweepArgs, sweep
+from unifloral_kit.records import iter_records, load_record
+from unifloral_kit.sweep import SweepArgs, sweep
 
 dyn, mopo, morel, combo = (load_method(m) for m in ("dynamics", "mopo", "morel", "combo"))
 SMALL_MODEL = dict(num_layers=3, layer_size=64, batch_size=64)

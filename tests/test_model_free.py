@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import episode_mean_return, load_method
-from evaluation.records import load_record
+from unifloral_kit.records import load_record
 
 iql, rebrac, sac_n, edac, cql = (load_method(m) for m in ("iql", "rebrac", "sac_n", "edac", "cql"))
 FAST = dict(eval_interval=1000, eval_episodes=3, eval_workers=5, eval_final_episodes=10, batch_size=64, hidden_dims=(64, 64))

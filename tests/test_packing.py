@@ -11,8 +11,8 @@ import pytest
 from flax.traverse_util import flatten_dict
 
 from conftest import REPO, load_method
-from evaluation.records import iter_records, load_record
-from evaluation.sweep import SweepArgs, sweep
+from unifloral_kit.records import iter_records, load_record
+from unifloral_kit.sweep import SweepArgs, sweep
 
 td3_bc = load_method("td3_bc")
 TINY = dict(num_updates=400, eval_interval=200, eval_episodes=2, eval_workers=2, eval_final_episodes=4, batch_size=32,

@@ -1,5 +1,6 @@
 """The evaluation protocol: configs, the sweep runner, UCB tuning-budget curves and their CIs."""
 
+import shutil
 from pathlib import Path
 
 import gymnasium as gym
@@ -8,9 +9,9 @@ import pytest
 import yaml
 
 from conftest import REPO, load_method
-from evaluation import bandit
-from evaluation.records import iter_records
-from evaluation.sweep import ConfigError, SweepArgs, load_config, parse_method_args, sweep
+from unifloral_kit import bandit
+from unifloral_kit.records import iter_records
+from unifloral_kit.sweep import ConfigError, SweepArgs, load_config, parse_method_args, sweep
 
 
 def curves_for(arm_episodes, policies, max_pulls=50, repeats=400, seed=0):
@@ -215,8 +216,8 @@ def test_sweep_groups_records_and_never_mixes_fixed_arguments(sweep_config, tmp_
 
 
 @pytest.mark.parametrize("command, flags", [
-    (["-m", "evaluation.bandit"], ["--results_dir", "--max_pulls", "--plots {True,False}"]),
-    (["-m", "evaluation.sweep"], ["--results_dir", "--sweep_seed", "--group"]),
+    (["-m", "unifloral_kit.bandit"], ["--results_dir", "--max_pulls", "--plots {True,False}"]),
+    (["-m", "unifloral_kit.sweep"], ["--results_dir", "--sweep_seed", "--group"]),
     (["benchmarks/throughput.py"], ["--chunk_updates", "--eval_workers"]),
 ], ids=["bandit", "sweep", "throughput"])
 def test_scripts_take_flags_as_the_method_files_do(command, flags):
@@ -232,7 +233,7 @@ def test_scripts_take_flags_as_the_method_files_do(command, flags):
 def test_bandit_cli_takes_boolean_values(tmp_path):
     import subprocess
     import sys
-    out = subprocess.run([sys.executable, "-m", "evaluation.bandit", "--results_dir", str(tmp_path), "--plots", "False"],
+    out = subprocess.run([sys.executable, "-m", "unifloral_kit.bandit", "--results_dir", str(tmp_path), "--plots", "False"],
                          capture_output=True, text=True, cwd=REPO)
     assert out.returncode != 0 and "no result records" in out.stderr, out.stderr
 
@@ -270,3 +271,12 @@ def test_slurm_needs_a_partition(sweep_config, tmp_path):
     path, _ = sweep_config
     with pytest.raises(ConfigError, match="--slurm_partition"):
         sweep(SweepArgs(config=str(path), runs=1, results_dir=str(tmp_path / "r"), executor="slurm"))
+
+
+def test_slurm_off_a_cluster_says_what_to_use_instead(sweep_config, tmp_path):
+    if shutil.which("srun"):
+        pytest.skip("this machine has SLURM")
+    path, _ = sweep_config
+    with pytest.raises(ConfigError, match="srun and sbatch.*--executor subprocess.*--executor local") as e:
+        sweep(SweepArgs(config=str(path), runs=1, results_dir=str(tmp_path / "r"), executor="slurm", slurm_partition="gpu"))
+    assert "\n" not in str(e.value) and not (tmp_path / "r" / "submitit").exists()

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import load_method
-from evaluation.records import load_record
-from evaluation.replay import ReplayArgs, replay
+from unifloral_kit.records import load_record
+from unifloral_kit.replay import ReplayArgs, replay
 
 bc = load_method("bc")
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from conftest import REPO, load_method
-from evaluation import bandit
-from evaluation.records import iter_records, load_record
-from evaluation.sweep import SweepArgs, sweep
+from unifloral_kit import bandit
+from unifloral_kit.records import iter_records, load_record
+from unifloral_kit.sweep import SweepArgs, sweep
 
 td3_bc = load_method("td3_bc")
 RUN = dict(num_updates=1200, eval_interval=100, eval_episodes=2, eval_workers=2, eval_final_episodes=6, batch_size=32,
@@ -121,7 +121,7 @@ def test_the_same_seed_gives_the_same_numbers(method, pendulum_mixed, tmp_path):
 def test_sweep_rerun_after_killing_the_runner_loses_and_duplicates_nothing(sweep_config, tmp_path):
     path, _ = sweep_config
     results = tmp_path / "r"
-    runner = subprocess.Popen([sys.executable, "-m", "evaluation.sweep", str(path), "--runs", "3", "--workers", "1",
+    runner = subprocess.Popen([sys.executable, "-m", "unifloral_kit.sweep", str(path), "--runs", "3", "--workers", "1",
                                "--results_dir", str(results), "--set", "num_updates=3000"],
                               cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 180

@@ -12,9 +12,9 @@ from flax import serialization
 from flax.traverse_util import flatten_dict
 
 from conftest import REPO, episode_mean_return, load_method
-from evaluation.methods import UNIFLORAL_NAMES, unifloral_args, unifloral_config_args as config_args
-from evaluation.records import iter_records, load_record
-from evaluation.sweep import SweepArgs, load_config, sweep
+from unifloral_kit.methods import UNIFLORAL_NAMES, unifloral_args, unifloral_config_args as config_args
+from unifloral_kit.records import iter_records, load_record
+from unifloral_kit.sweep import SweepArgs, load_config, sweep
 
 uni = load_method("unifloral")
 PRIOR = ("bc", "td3_bc", "iql", "rebrac", "sac_n", "edac")

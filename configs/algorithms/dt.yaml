@@ -1,7 +1,7 @@
 # dt: Decision Transformer. NOT part of the paper's sweep (the released code has no DT): the ranges below are
 # what DT users tune (Chen et al., 2021; CORL), the target return as a multiple of the dataset's best episode
 # return, the learning rate and the context length, around the DT paper's fixed settings.
-# Local: python -m evaluation.sweep configs/algorithms/dt.yaml --dataset <id> --runs P --workers W
+# Local: python -m unifloral_kit.sweep configs/algorithms/dt.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/dt.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/dt.py
 method: random

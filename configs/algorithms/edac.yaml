@@ -1,5 +1,5 @@
 # edac: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
-# Local: python -m evaluation.sweep configs/algorithms/edac.yaml --dataset <id> --runs P --workers W
+# Local: python -m unifloral_kit.sweep configs/algorithms/edac.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/edac.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/edac.py
 method: random

@@ -2,7 +2,7 @@
 # SAC-N with a batch of 10,000 and learning rates 0.0018 (actor, critics and entropy coefficient), 10 critics without
 # LayerNorm, 300k updates (CORL's lb_sac.py: 300 epochs of 1,000 updates). Those are fixed on every dataset, as in CORL
 # and the paper's reimplementation, so only the seed is sampled. Runs on algorithms/sac_n.py.
-# Local: python -m evaluation.sweep configs/algorithms/lb_sac.yaml --dataset <id> --runs P --workers W
+# Local: python -m unifloral_kit.sweep configs/algorithms/lb_sac.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/lb_sac.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/sac_n.py
 method: random

@@ -1,5 +1,5 @@
 # morel: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
-# Local: python -m evaluation.sweep configs/algorithms/morel.yaml --dataset <id> --runs P --workers W
+# Local: python -m unifloral_kit.sweep configs/algorithms/morel.yaml --dataset <id> --runs P --workers W
 #   (uses the newest world model for the dataset in <results_dir>/dynamics/, training one first if there is none)
 # wandb: wandb sweep configs/algorithms/morel.yaml  (train the world model first; set dataset below)
 program: algorithms/morel.py

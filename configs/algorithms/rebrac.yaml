@@ -1,5 +1,5 @@
 # rebrac: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
-# Local: python -m evaluation.sweep configs/algorithms/rebrac.yaml --dataset <id> --runs P --workers W
+# Local: python -m unifloral_kit.sweep configs/algorithms/rebrac.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/rebrac.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/rebrac.py
 method: random

@@ -1,5 +1,5 @@
 # sac_n: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
-# Local: python -m evaluation.sweep configs/algorithms/sac_n.yaml --dataset <id> --runs P --workers W
+# Local: python -m unifloral_kit.sweep configs/algorithms/sac_n.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/sac_n.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/sac_n.py
 method: random

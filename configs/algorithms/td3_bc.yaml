@@ -1,5 +1,5 @@
 # td3_bc: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
-# Local: python -m evaluation.sweep configs/algorithms/td3_bc.yaml --dataset <id> --runs P --workers W
+# Local: python -m unifloral_kit.sweep configs/algorithms/td3_bc.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/td3_bc.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/td3_bc.py
 method: random

@@ -1,6 +1,6 @@
 # iql: IQL as a unifloral config (algorithms/iql.py): AWR actor, expectile value network, V(s') critic target.
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m evaluation.sweep configs/unifloral/iql.yaml
+# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/iql.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/iql.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

@@ -1,7 +1,7 @@
 # rebrac: ReBRAC as a unifloral config (algorithms/rebrac.py; no actor LayerNorm, as that file, the released one and CORL's;
 # the paper's table has one: rebrac_paper.yaml, the like-for-like baseline for td3_awr and mobrac).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m evaluation.sweep configs/unifloral/rebrac.yaml
+# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/rebrac.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/rebrac.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

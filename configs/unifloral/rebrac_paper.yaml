@@ -1,7 +1,7 @@
 # rebrac_paper: ReBRAC as the paper's switch table has it: rebrac.yaml with an actor LayerNorm, like td3_awr and mobrac
 # (compare those with this one for the AWR or model effect alone; rebrac.yaml matches algorithms/rebrac.py).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m evaluation.sweep configs/unifloral/rebrac_paper.yaml
+# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/rebrac_paper.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/rebrac_paper.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

@@ -1,6 +1,6 @@
 # td3_bc: TD3-BC as a unifloral config (algorithms/td3_bc.py); actor_q_coef is TD3-BC's alpha.
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m evaluation.sweep configs/unifloral/td3_bc.yaml
+# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/td3_bc.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/td3_bc.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

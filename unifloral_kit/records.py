@@ -11,7 +11,7 @@ A record holds
            absent when the dataset has no reference scores (meta["normalised"] is False)
   params   the final policy's parameters ("actor": flax params, "obs_mean", "obs_std")
 
-    from evaluation.records import load_record
+    from unifloral_kit.records import load_record
     rec = load_record("results/td3_bc-20261213-101500-1a2b3c4d.npz")
     rec.meta["algorithm"], rec.returns.mean(), rec.params["actor"]
 """

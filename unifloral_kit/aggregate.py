@@ -2,7 +2,7 @@
 profiles, and the probability that one method beats another (Agarwal et al., "Deep RL at the Edge of the
 Statistical Precipice", NeurIPS 2021), all through rliable with its stratified bootstrap.
 
-    python -m evaluation.bandit --results_dir results --aggregate_pulls 1 10 100
+    python -m unifloral_kit.bandit --results_dir results --aggregate_pulls 1 10 100
 
 The bandit calls this after its tuning-budget curves. The score matrix of a method at a budget of N pulls has one
 row per bandit repeat and one column per dataset: the true mean normalised score of the policy the bandit picked

@@ -1,7 +1,7 @@
 """Replay a saved policy: rebuild it from a result record and re-evaluate it, optionally to an MP4.
 
-    python -m evaluation.replay results/td3_bc-20261213-101500-1a2b3c4d.npz
-    python -m evaluation.replay RECORD.npz --episodes 20 --seed 7 --video hopper.mp4
+    python -m unifloral_kit.replay results/td3_bc-20261213-101500-1a2b3c4d.npz
+    python -m unifloral_kit.replay RECORD.npz --episodes 20 --seed 7 --video hopper.mp4
 
 The policy is the record's own method file (algorithms/<algorithm>.py) given the record's
 arguments: its `make_act` builds the network and its `evaluate` runs the episodes, so nothing is
@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from evaluation.methods import ALGORITHMS
-from evaluation.records import RECORD_FORMAT, load_record
+from unifloral_kit.methods import ALGORITHMS
+from unifloral_kit.records import RECORD_FORMAT, load_record
 
 
 @dataclass
@@ -66,8 +66,8 @@ def load_policy(path):
     if not program.exists():
         raise SystemExit(f"error: {path} was written by {rec.meta['algorithm']}, but {program} does not exist; "
                          f"check out the version of the code that trained it")
-    from evaluation.methods import load_method
-    from evaluation.sweep import parse_method_args
+    from unifloral_kit.methods import load_method
+    from unifloral_kit.sweep import parse_method_args
 
     method = load_method(program)
     fields = {f.name for f in dataclasses.fields(method.Args)}

@@ -6,8 +6,8 @@ expert; then write random, medium, expert, medium-replay (the replay buffer up t
 medium snapshot) and medium-expert (medium + expert) with minari's own writer, under the
 namespace `unifloral-local/`, which no official Minari dataset uses.
 
-    python -m dataset_builder.build --env_id Hopper-v5 --total_steps 150000
-    python -m dataset_builder.build --from_weights dataset_builder/weights/hopper-v5 --levels medium
+    python -m unifloral_kit.datasets.build --env_id Hopper-v5 --total_steps 150000
+    python -m unifloral_kit.datasets.build --from_weights unifloral_kit/datasets/weights/hopper-v5 --levels medium
 
 Scores of these datasets are normalised with their own reference returns (uniform-random
 policy and our expert, 100 episodes each), so they are not comparable with D4RL's.
@@ -30,7 +30,7 @@ import jax
 import numpy as np
 import tyro
 
-from dataset_builder.sac import SAC, ReplayBuffer
+from unifloral_kit.datasets.sac import SAC, ReplayBuffer
 
 LOCAL_NAMESPACE = "unifloral-local"
 LEVELS = ("random", "medium", "expert", "medium-replay", "medium-expert")
@@ -49,7 +49,7 @@ class Args:
     ref_episodes: int = 100  # episodes for ref_min_score (random) and ref_max_score (expert)
     levels: tuple[str, ...] = LEVELS  # datasets to write
     from_weights: str | None = None  # folder of saved behaviour policies: collect without training
-    weights_dir: str = "dataset_builder/weights"  # where trained behaviour policies are saved
+    weights_dir: str = "unifloral_kit/datasets/weights"  # where trained behaviour policies are saved
     version: int = 0  # dataset version suffix (-v0)
     overwrite: bool = False  # replace existing local datasets of the same id
     dataset_id: str | None = None  # build just this local id from the saved weights, offline (what method files ask for)
@@ -236,7 +236,7 @@ def from_dataset_id(args: Args) -> Args:
     env_id = json.loads((weights[-1] / "meta.json").read_text())["env_id"] if weights else KNOWN_ENV_IDS.get(env, "<env id>")
     if not weights or level == "medium-replay":
         raise SystemExit(f"error: '{args.dataset_id}' is not in the local Minari root and no saved behaviour policy can "
-                         f"make it; build it offline with: python -m dataset_builder.build --env_id {env_id} --levels {level}")
+                         f"make it; build it offline with: python -m unifloral_kit.datasets.build --env_id {env_id} --levels {level}")
     print(f"[build] {args.dataset_id} from {weights[-1]} (offline, no training)", flush=True)
     return dataclasses.replace(args, env_id=env_id, levels=(level,), version=int(version), from_weights=str(weights[-1]))
 

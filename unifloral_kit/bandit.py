@@ -1,6 +1,6 @@
 """Tuning-budget curves: the score of the policy a UCB bandit picks after N online evaluations.
 
-    python -m evaluation.bandit --results_dir results --out_dir results/bandit
+    python -m unifloral_kit.bandit --results_dir results --out_dir results/bandit
 
 For every (algorithm, dataset, sweep group) found in the records' content, repeat B times:
 subsample K trained policies without replacement, run UCB1 over them where one pull is one
@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from evaluation.aggregate import DEFAULT_PULLS, aggregate
-from evaluation.records import iter_records
+from unifloral_kit.aggregate import DEFAULT_PULLS, aggregate
+from unifloral_kit.records import iter_records
 
 TABLE_PULLS = (1, 5, 10, 20, 50, 100)
 

@@ -1,7 +1,7 @@
 """Local sweep runner: sample P configurations from a method's config and train them, W at a time.
 
-    python -m evaluation.sweep configs/algorithms/td3_bc.yaml --dataset hopper-medium --runs 20 --workers 2
-    python -m evaluation.sweep configs/algorithms/bc.yaml --runs 4 --set num_updates=5000 eval_final_episodes=50
+    python -m unifloral_kit.sweep configs/algorithms/td3_bc.yaml --dataset hopper-medium --runs 20 --workers 2
+    python -m unifloral_kit.sweep configs/algorithms/bc.yaml --runs 4 --set num_updates=5000 eval_final_episodes=50
 
 Each run gets values drawn uniformly, with replacement, from every `values` list, plus a
 fresh seed (drawn without replacement from the config's seed values); the draw is
@@ -22,6 +22,7 @@ import hashlib
 import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -33,8 +34,8 @@ import numpy as np
 import tyro
 import yaml
 
-from evaluation.methods import load_method
-from evaluation.records import iter_records
+from unifloral_kit.methods import load_method
+from unifloral_kit.records import iter_records
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -208,6 +209,9 @@ def submit(args: SweepArgs, program: Path, algorithm: str, todo: list, results_d
 
     if args.executor == "slurm" and not args.slurm_partition:
         raise ConfigError("error: --executor slurm needs --slurm_partition")
+    if args.executor == "slurm" and not (shutil.which("srun") and shutil.which("sbatch")):
+        raise ConfigError("error: --executor slurm needs SLURM's srun and sbatch, which this machine does not have; off a "
+                          "cluster use --executor subprocess (W runs at a time here) or --executor local (submitit's local executor)")
     results_dir = results_dir.resolve()
     logs = [results_dir / "logs" / f"{algorithm}-{key}.log" for key, _ in todo]
     if not todo:
