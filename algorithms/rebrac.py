@@ -170,7 +170,7 @@ def make_act(args, action_dim: int):
 # ============================================================ shared: data ============
 LOCAL_NAMESPACE = "unifloral-local"  # datasets built by unifloral_kit.datasets.build (never official ids)
 MUJOCO, ADROIT = ("hopper", "halfcheetah", "walker2d"), ("pen", "door", "hammer", "relocate")
-D4RL_TO_MINARI = {  # D4RL-style names -> Minari ids (README: "Datasets")
+D4RL_TO_MINARI = {  # D4RL-style names -> Minari ids (docs/datasets.md)
     **{f"{e}-{lvl}": f"mujoco/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("medium", "expert")},
     **{f"{e}-medium-expert": (f"mujoco/{e}/medium-v0", f"mujoco/{e}/expert-v0") for e in MUJOCO},  # D4RL's: concatenated
     **{f"{e}-{lvl}": f"{LOCAL_NAMESPACE}/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("random", "medium-replay")},  # local only
@@ -221,7 +221,7 @@ def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
         return minari.load_dataset(dataset_id)
     if "/" not in dataset_id:  # neither an alias nor a namespaced Minari id
         raise dataset_error(name, "unknown dataset name (not a D4RL-style alias, not a Minari id)",
-                            "Names: README 'Datasets'; ids: `minari list remote`.")
+                            "Names: docs/datasets.md; ids: `minari list remote`.")
     if dataset_id.startswith(LOCAL_NAMESPACE + "/"):  # the builder makes it offline from saved weights, or says why not
         out = subprocess.run([sys.executable, "-m", "unifloral_kit.datasets.build", "--dataset_id", dataset_id],
                              cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True)

@@ -19,6 +19,11 @@ REPO = Path(__file__).resolve().parents[1]
 _ROOT = tempfile.mkdtemp(prefix="unifloral-minari-")
 os.environ["MINARI_DATASETS_PATH"] = _ROOT  # before anything touches minari
 os.environ.setdefault("WANDB_SILENT", "true")
+# The tests compile the same small programs many times, here and in the method processes they start: a session-wide
+# on-disk cache of compiled programs (the same executable on a hit, so the same numbers) saves most of that time.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="unifloral-jax-cache-"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 sys.path.insert(0, str(REPO))
 
 import gymnasium as gym  # noqa: E402

@@ -235,3 +235,13 @@ def test_tested_commands_run_and_start_quietly(command, docs_root, tmp_path):
     rest = [line for line in out.stderr.splitlines() if line.strip() and not line.startswith(ROBOTICS_NOTICE)]
     assert len(notice) == adroit, out.stderr
     assert rest == [], "start-up printed to stderr:\n" + "\n".join(rest)
+
+
+def test_the_install_puts_one_package_of_ours_on_the_path():
+    """One top-level package, named so that no method file run as a script (its folder first on the path) shadows it."""
+    import importlib.metadata
+
+    top_level = (importlib.metadata.distribution("unifloral").read_text("top_level.txt") or "").split()
+    assert top_level == ["unifloral_kit"]
+    assert not {p.stem for p in (REPO / "algorithms").glob("*.py")} & set(top_level)
+    assert Path(importlib.import_module("unifloral_kit").__file__).parent == REPO / "unifloral_kit"

@@ -1,6 +1,6 @@
 """The blocks every method file shares verbatim, between `# === shared: NAME ===` markers.
 
-    python unifloral_kit/shared_blocks.py algorithms/bc.py   # copy bc.py's shared blocks into every other method file
+    python -m unifloral_kit.shared_blocks algorithms/bc.py   # copy bc.py's shared blocks into every other method file
 """
 
 import re

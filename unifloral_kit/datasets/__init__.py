@@ -1,0 +1,1 @@
+"""Local Minari datasets: SAC behaviour policies (sac), the builder (build), the embedded default's weights."""
