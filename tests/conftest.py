@@ -21,15 +21,22 @@ os.environ["MINARI_DATASETS_PATH"] = _ROOT  # before anything touches minari
 os.environ.setdefault("WANDB_SILENT", "true")
 # The tests compile the same small programs many times, here and in the method processes they start: a session-wide
 # on-disk cache of compiled programs (the same executable on a hit, so the same numbers) saves most of that time.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="unifloral-jax-cache-"))
+os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="unifloral-jax-cache-")  # one per test process
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # test processes share a GPU where there is one
 sys.path.insert(0, str(REPO))
 
 import gymnasium as gym  # noqa: E402
 
 from unifloral_kit.datasets.build import rollout_episodes, write_dataset  # noqa: E402
 from unifloral_kit.methods import load_method  # noqa: E402,F401
+
+
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto` (pyproject.toml): one test process a core, at most 4 (each holds JAX and its fixture datasets)."""
+    return min(4, os.cpu_count() or 1)
+
 
 # Changed lines of `diff parent child` in the paper's released code: no child of ours may add more (README's table).
 RELEASED_DIFF = {("bc", "td3_bc"): 142, ("td3_bc", "rebrac"): 84, ("td3_bc", "iql"): 196, ("sac_n", "edac"): 27,

@@ -311,8 +311,8 @@ def build_levels(args: Args):
 
         def policy(o, _rng):
             nonlocal key
-            key, k = jax.random.split(key)
-            return np.asarray(sac.act(params[level], o[None].astype(np.float32), k)[0])
+            key, action = sac.split_and_act(params[level], o[None].astype(np.float32), key)
+            return np.asarray(action[0])
         return policy
 
     def collect(level):
