@@ -34,8 +34,9 @@ from unifloral_kit.methods import load_method  # noqa: E402,F401
 
 
 def pytest_xdist_auto_num_workers(config):
-    """`-n auto` (pyproject.toml): one test process a core, at most 4 (each holds JAX and its fixture datasets)."""
-    return min(4, os.cpu_count() or 1)
+    """`-n auto` (pyproject.toml): one test process more than cores, since tests wait on the processes they start and on
+    environment steps; at most 4 (each holds JAX and its fixture datasets). 2 cores: 7.7 minutes with 3, 8.8 with 2."""
+    return min(4, (os.cpu_count() or 1) + 1)
 
 
 # Changed lines of `diff parent child` in the paper's released code: no child of ours may add more (README's table).
