@@ -202,3 +202,17 @@ def test_async_evaluation_gives_the_synchronous_returns(pendulum_random):
     act, params, mean, std, info = untrained_policy(pendulum_random)
     sync = bc.evaluate(act, params, mean, std, info, 7, 3, seed=11, backend="sync")
     np.testing.assert_array_equal(bc.evaluate(act, params, mean, std, info, 7, 3, seed=11, backend="async"), sync)
+
+
+def test_the_copy_tool_spreads_one_files_shared_blocks_and_refuses_a_file_without_them(tmp_path, monkeypatch):
+    from unifloral_kit import shared_blocks
+
+    for f in ("bc.py", "td3_bc.py", "dt.py"):
+        (tmp_path / f).write_text((REPO / "algorithms" / f).read_text())
+    edited = (tmp_path / "bc.py").read_text().replace("def sample_batch(", "def sample_batch_edited(")
+    (tmp_path / "bc.py").write_text(edited)
+    monkeypatch.setattr(shared_blocks, "ALGORITHMS", tmp_path)
+    assert sorted(p.name for p in shared_blocks.sync_from(tmp_path / "bc.py")) == ["dt.py", "td3_bc.py"]
+    assert all("def sample_batch_edited(" in (tmp_path / f).read_text() for f in ("td3_bc.py", "dt.py"))
+    out = subprocess.run([sys.executable, "-m", "unifloral_kit.shared_blocks", "README.md"], cwd=REPO, capture_output=True, text=True)
+    assert out.returncode == 1 and out.stderr.startswith("usage: python -m unifloral_kit.shared_blocks")

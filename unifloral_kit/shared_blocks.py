@@ -31,5 +31,8 @@ def sync_from(source: Path) -> list[Path]:
 
 
 if __name__ == "__main__":
+    if len(sys.argv) != 2 or not extract_blocks(Path(sys.argv[1]).read_text() if Path(sys.argv[1]).is_file() else ""):
+        raise SystemExit("usage: python -m unifloral_kit.shared_blocks algorithms/<method>.py (a method file whose shared "
+                         "blocks are copied into every other)")
     for p in sync_from(Path(sys.argv[1])):
         print(f"updated {p}")
