@@ -12,6 +12,7 @@
 
 import contextlib
 import importlib
+import importlib.metadata
 import importlib.util
 import io
 import os
@@ -21,14 +22,14 @@ import shlex
 import shutil
 import subprocess
 import sys
-import tomllib
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 import tyro
 
-from conftest import RELEASED_DIFF, REPO, diff_size, make_fixture, random_policy
+from conftest import RELEASED_DIFF, REPO, diff_size, load_method, make_fixture, random_policy
 from unifloral_kit.shared_blocks import extract_blocks
 
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
@@ -39,14 +40,12 @@ TINY = ["--num_updates", "4", "--eval_interval", "2", "--eval_episodes", "2", "-
 ROBOTICS_NOTICE = "AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1, AdroitHandDoorDense-v1 environment's reward"
 
 
-class Command(tuple):
-    """(doc, line, argv, comment, tested)."""
-
-    doc = property(lambda self: self[0])
-    line = property(lambda self: self[1])
-    argv = property(lambda self: self[2])
-    comment = property(lambda self: self[3])
-    tested = property(lambda self: self[4])
+class Command(NamedTuple):
+    doc: Path
+    line: int
+    argv: list[str]
+    comment: str  # the text after " # " on its line
+    tested: bool  # in a ```bash tested block
 
     def __str__(self):
         return f"{self.doc.relative_to(REPO)}:{self.line}: {shlex.join(self.argv)}"
@@ -73,7 +72,7 @@ def commands() -> list[Command]:
             text, comment = (re.split(r"(?:^|\s+)#\s", joined.strip(), maxsplit=1) + [""])[:2]
             joined = ""
             for part in filter(None, (p.strip() for p in text.split("&&"))):
-                out.append(Command((doc, start, shlex.split(part), comment.strip(), "tested" in info)))
+                out.append(Command(doc, start, shlex.split(part), comment.strip(), "tested" in info))
     return out
 
 
@@ -116,7 +115,7 @@ def parse_python(argv: list[str], monkeypatch) -> object:
             raise AssertionError("the program finished without parsing a command line through tyro")
     if split < len(args):
         monkeypatch.undo()
-        method = importlib.import_module("unifloral_kit.methods").load_method(parsed.method)
+        method = load_method(parsed.method)
         tyro.cli(method.Args, args=args[split + 1:], config=(tyro.conf.FlagConversionOff,), use_underscores=True)
     return parsed
 
@@ -143,7 +142,7 @@ def test_every_command_of_the_docs_names_real_programs_flags_and_files(command, 
     elif argv[0] == "pip":
         assert argv[1:3] == ["install", "-e"], command
         extras = re.fullmatch(r"\.(?:\[(\w+)\])?", argv[3]).group(1)
-        optional = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+        optional = importlib.metadata.metadata("unifloral").get_all("Provides-Extra")
         assert extras is None or extras in optional, f"no extra '{extras}' in pyproject.toml"
     elif argv[0] == "bash":
         assert subprocess.run(["bash", "-n", REPO / argv[1]]).returncode == 0
@@ -239,8 +238,6 @@ def test_tested_commands_run_and_start_quietly(command, docs_root, tmp_path):
 
 def test_the_install_puts_one_package_of_ours_on_the_path():
     """One top-level package, named so that no method file run as a script (its folder first on the path) shadows it."""
-    import importlib.metadata
-
     top_level = (importlib.metadata.distribution("unifloral").read_text("top_level.txt") or "").split()
     assert top_level == ["unifloral_kit"]
     assert not {p.stem for p in (REPO / "algorithms").glob("*.py")} & set(top_level)

@@ -190,14 +190,14 @@ def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100), iqm=
         columns.append(("IQM", p))
         cells.update({(label, "IQM", p): est for label, est in by_method.items()})
     lines = ["| method | " + " | ".join(f"{d} @ {p}" for d, p in columns) + " |", "|---" * (len(columns) + 1) + "|"]
-    best = {c: max(cells[label, *c][0] for label in labels if (label, *c) in cells) for c in columns}
+    best = {c: max(cells[(label, *c)][0] for label in labels if (label, *c) in cells) for c in columns}
     for label in labels:
         row = []
         for c in columns:
             if (label, *c) not in cells:
                 row.append("")
                 continue
-            m, lo, hi = cells[label, *c]
+            m, lo, hi = cells[(label, *c)]
             text = f"{m:.1f} [{lo:.1f}, {hi:.1f}]"
             row.append(f"**{text}**" if m == best[c] else text)
         lines.append(f"| {label} | " + " | ".join(row) + " |")
