@@ -5,30 +5,26 @@ and the reward as a diagonal Gaussian of (obs, action). MOPO, MOReL and COMBO lo
     python algorithms/mopo.py --dataset hopper-medium              # loads the newest one for that dataset
 """
 
-# ============================================================ shared: imports =========
-import contextlib, difflib, functools, io, json, os, shutil, signal, socket, subprocess, sys, time, uuid  # noqa: E401 (one line: this block is in every file)
-from dataclasses import asdict, dataclass, fields, replace
+import hashlib
+import json
+import os
+import time
+import uuid
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import Literal
 
 import flax.linen as nn
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
-import minari
 import numpy as np
 import optax
 import tyro
-from flax import serialization
+from flax import serialization, struct
 from flax.training.train_state import TrainState
-from flax.traverse_util import flatten_dict
 
-with contextlib.redirect_stderr(io.StringIO()) as ROBOTICS_NOTICE:  # its notice on Adroit's rewards: shown for Adroit only
-    import gymnasium_robotics  # noqa: E402, F401 (registers the robotics environments)
-# ============================================================ end shared: imports =====
-import hashlib
-
-from flax import struct
+from unifloral_kit.data import D4RL_TO_MINARI, load_dataset
 
 FORMAT_VERSION = 1  # of the checkpoint file; a reader refuses newer ones
 MAGIC = b"unifloral-dynamics\n"  # first line of every checkpoint; then one JSON header line; then the msgpack payload
@@ -38,7 +34,7 @@ MAGIC = b"unifloral-dynamics\n"  # first line of every checkpoint; then one JSON
 class Args:
     # --- Experiment ---
     seed: int = 0  # seeds initialisation, the holdout split and minibatch order
-    dataset: str = "unifloral-local/hopper/medium-v0"  # Minari id or D4RL-style name; default is the embedded local stand-in
+    dataset: str = "unifloral-local/hopper/medium-v0"  # Minari id, D4RL-style name or local build
     results_dir: str = "results"  # the checkpoint goes to <results_dir>/dynamics/ (where the model-based methods look)
     checkpoint: str | None = None  # write the checkpoint here instead
     overwrite: bool = False  # replace an existing file at --checkpoint (never done otherwise)
@@ -47,14 +43,22 @@ class Args:
     num_elites: int = 5  # members with the lowest holdout error; the methods sample from these
     num_layers: int = 4  # hidden layers per member
     layer_size: int = 200  # hidden width
-    activation: Literal["swish", "relu"] = "swish"  # swish: MBPO/MOPO's; relu: the released Unifloral code's
+    activation: Literal["swish", "relu"] = (
+        "swish"  # swish: MBPO/MOPO's; relu: the released Unifloral code's
+    )
     # --- Optimisation ---
     lr: float = 1e-3  # AdamW learning rate
     weight_decay: float = 2.5e-5  # AdamW weight decay
     batch_size: int = 256  # transitions per member per step
-    logvar_bound_coef: float = 0.01  # penalty on sum(max_logvar - min_logvar): keeps the learned bounds tight
-    holdout_ratio: float = 0.2  # transitions held out to measure each member's error and choose the elites
-    num_epochs: int = 400  # upper bound; training stops earlier once the holdout error stops improving
+    logvar_bound_coef: float = (
+        0.01  # penalty on sum(max_logvar - min_logvar): keeps the learned bounds tight
+    )
+    holdout_ratio: float = (
+        0.2  # transitions held out to measure each member's error and choose the elites
+    )
+    num_epochs: int = (
+        400  # upper bound; training stops earlier once the holdout error stops improving
+    )
     patience: int = 5  # stop after this many epochs in which no member improved its holdout error by min_improvement
     min_improvement: float = 0.01  # relative improvement that counts (MBPO: 1%)
 
@@ -62,6 +66,7 @@ class Args:
 class Member(nn.Module):
     """One member: (normalised obs, action) -> mean and log-variance of the normalised (delta obs, reward), with the
     log-variance softly bounded by learned limits (PETS, appendix A.1)."""
+
     out_dim: int
     num_layers: int
     layer_size: int
@@ -82,12 +87,15 @@ class Member(nn.Module):
 @struct.dataclass
 class WorldModel:
     """The elites of a trained ensemble, ready to step: a pytree (it travels inside a method's training state)."""
+
     params: dict  # member parameters stacked on a leading axis (elites only)
     in_mean: jax.Array  # input normalisation: (obs, action)
     in_std: jax.Array
     out_mean: jax.Array  # target normalisation: (delta obs, reward)
     out_std: jax.Array
-    mean_disagreement: jax.Array  # MOReL: the dataset's mean of max_ij |delta_i - delta_j| (same input)
+    mean_disagreement: (
+        jax.Array
+    )  # MOReL: the dataset's mean of max_ij |delta_i - delta_j| (same input)
     max_disagreement: jax.Array  # and its maximum (MOReL's own code)
     min_reward: jax.Array  # the dataset's smallest reward
     member: Member = struct.field(pytree_node=False)
@@ -128,21 +136,38 @@ class WorldModel:
 # Each rule mirrors gymnasium v5's check and reads its ranges from the environment instance (kwargs included).
 def termination_rule(env_spec) -> dict:
     """The rule for this exact environment id, as JSON-able parameters; other environments are refused."""
-    rules = {"Hopper-v5": "hopper", "Walker2d-v5": "walker2d", "Ant-v5": "ant", "HalfCheetah-v5": "never",
-             "InvertedPendulum-v5": "inverted_pendulum"}
+    rules = {
+        "Hopper-v5": "hopper",
+        "Walker2d-v5": "walker2d",
+        "Ant-v5": "ant",
+        "HalfCheetah-v5": "never",
+        "InvertedPendulum-v5": "inverted_pendulum",
+    }
     if env_spec.id not in rules:
-        raise SystemExit(f"error: no termination rule for environment '{env_spec.id}' (the world model does not predict "
-                         f"termination); supported: {', '.join(rules)}")
+        raise SystemExit(
+            f"error: no termination rule for environment '{env_spec.id}' (the world model does not predict "
+            f"termination); supported: {', '.join(rules)}"
+        )
     env = gym.make(env_spec).unwrapped
     name, rule = rules[env_spec.id], {"env_id": env_spec.id}
     if name in ("hopper", "walker2d", "ant") and not env._terminate_when_unhealthy:
         name = "never"
-    if name in ("hopper", "walker2d"):  # observation = qpos[1:] (or qpos with x), qvel: z, then the torso angle
+    if name in (
+        "hopper",
+        "walker2d",
+    ):  # observation = qpos[1:] (or qpos with x), qvel: z, then the torso angle
         offset = 0 if env._exclude_current_positions_from_observation else 1
-        rule.update(z_index=offset, z_range=env._healthy_z_range, angle_range=env._healthy_angle_range,
-                    state_range=getattr(env, "_healthy_state_range", None))  # Hopper only: every obs[z_index + 1:]
+        rule.update(
+            z_index=offset,
+            z_range=env._healthy_z_range,
+            angle_range=env._healthy_angle_range,
+            state_range=getattr(env, "_healthy_state_range", None),
+        )  # Hopper only: every obs[z_index + 1:]
     elif name == "ant":  # observation = qpos[2:] (or with x, y), ...; z is qpos[2]
-        rule.update(z_index=0 if env._exclude_current_positions_from_observation else 2, z_range=env._healthy_z_range)
+        rule.update(
+            z_index=0 if env._exclude_current_positions_from_observation else 2,
+            z_range=env._healthy_z_range,
+        )
     env.close()
     return {"name": name, **rule}
 
@@ -161,7 +186,7 @@ def terminated(rule: dict, next_obs):
     healthy = (z_lo < z) & (z < z_hi) & (a_lo < angle) & (angle < a_hi)
     if rule["state_range"] is not None:  # Hopper-v5: every element after z inside the open range
         s_lo, s_hi = rule["state_range"]
-        state = next_obs[..., rule["z_index"] + 1:]
+        state = next_obs[..., rule["z_index"] + 1 :]
         healthy &= ((s_lo < state) & (state < s_hi)).all(-1)
     return ~healthy
 
@@ -184,12 +209,17 @@ def make_epoch(args, member: Member, num_train: int):
 
     @jax.jit
     def epoch(state: TrainState, train_x, train_y, rng):
-        order = jax.vmap(lambda k: jax.random.permutation(k, len(train_x))[:size])(jax.random.split(rng, args.num_members))
-        batches = order.reshape(args.num_members, num_batches, -1).swapaxes(0, 1)  # (batches, members, batch)
+        order = jax.vmap(lambda k: jax.random.permutation(k, len(train_x))[:size])(
+            jax.random.split(rng, args.num_members)
+        )
+        batches = order.reshape(args.num_members, num_batches, -1).swapaxes(
+            0, 1
+        )  # (batches, members, batch)
 
         def step(state, idx):
             (_, nll), grads = jax.value_and_grad(gaussian_nll, has_aux=True)(
-                state.params, member, train_x[idx], train_y[idx], args.logvar_bound_coef)
+                state.params, member, train_x[idx], train_y[idx], args.logvar_bound_coef
+            )
             return state.apply_gradients(grads=grads), nll
 
         state, nll = jax.lax.scan(step, state, batches)
@@ -219,12 +249,19 @@ def make_holdout_error(member: Member, x, y, chunk: int = 8192):
 
 def dataset_statistics(model: WorldModel, data, chunk: int = 8192):
     """(mean and maximum disagreement over the dataset, its smallest reward): what MOReL's thresholds are relative to."""
+
     @jax.jit
     def chunk_disagreement(model, obs, action):
         return model.disagreement(model.predict(obs, action)[0][..., :-1])
 
-    found = np.concatenate([np.asarray(chunk_disagreement(model, data.obs[i:i + chunk], data.action[i:i + chunk]))
-                            for i in range(0, len(data.obs), chunk)])
+    found = np.concatenate(
+        [
+            np.asarray(
+                chunk_disagreement(model, data.obs[i : i + chunk], data.action[i : i + chunk])
+            )
+            for i in range(0, len(data.obs), chunk)
+        ]
+    )
     return float(found.mean()), float(found.max()), float(data.reward.min())
 
 
@@ -237,36 +274,62 @@ def train(args, data):
     perm = np.random.default_rng(args.seed).permutation(len(x))
     num_holdout = max(int(args.holdout_ratio * len(x)), 1)
     hold, tr = perm[:num_holdout], perm[num_holdout:]
-    norm = {"in_mean": x[tr].mean(0), "in_std": x[tr].std(0) + 1e-6, "out_mean": y[tr].mean(0), "out_std": y[tr].std(0) + 1e-6}
+    norm = {
+        "in_mean": x[tr].mean(0),
+        "in_std": x[tr].std(0) + 1e-6,
+        "out_mean": y[tr].mean(0),
+        "out_std": y[tr].std(0) + 1e-6,
+    }
     nx, ny = (x - norm["in_mean"]) / norm["in_std"], (y - norm["out_mean"]) / norm["out_std"]
     member = Member(y.shape[1], args.num_layers, args.layer_size, args.activation)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.num_members)
     params = jax.vmap(member.init, in_axes=(0, None))(keys, jnp.zeros((1, x.shape[1])))
-    state = TrainState.create(apply_fn=None, params=params,
-                              tx=optax.adamw(args.lr, eps=1e-5, weight_decay=args.weight_decay))
-    epoch, train_x, train_y = make_epoch(args, member, len(tr)), jnp.asarray(nx[tr]), jnp.asarray(ny[tr])
+    state = TrainState.create(
+        apply_fn=None,
+        params=params,
+        tx=optax.adamw(args.lr, eps=1e-5, weight_decay=args.weight_decay),
+    )
+    epoch, train_x, train_y = (
+        make_epoch(args, member, len(tr)),
+        jnp.asarray(nx[tr]),
+        jnp.asarray(ny[tr]),
+    )
     holdout_error = make_holdout_error(member, jnp.asarray(nx[hold]), jnp.asarray(ny[hold]))
-    keep = jax.jit(lambda better, new, old: jax.tree.map(
-        lambda n, o: jnp.where(better.reshape(-1, *[1] * (n.ndim - 1)), n, o), new, old))
+    keep = jax.jit(
+        lambda better, new, old: jax.tree.map(
+            lambda n, o: jnp.where(better.reshape(-1, *[1] * (n.ndim - 1)), n, o), new, old
+        )
+    )
     best_params, best = params, np.asarray(holdout_error(params))
-    print(f"[dynamics] {len(tr)} training and {len(hold)} holdout transitions, {args.num_members} members of "
-          f"{args.num_layers}x{args.layer_size} ({args.activation}); initial holdout error {best.mean():.4f}", flush=True)
+    print(
+        f"[dynamics] {len(tr)} training and {len(hold)} holdout transitions, {args.num_members} members of "
+        f"{args.num_layers}x{args.layer_size} ({args.activation}); initial holdout error {best.mean():.4f}",
+        flush=True,
+    )
     start, since_improved = time.time(), 0
     for i in range(1, args.num_epochs + 1):
-        state, nll = epoch(state, train_x, train_y, jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i))
+        state, nll = epoch(
+            state, train_x, train_y, jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i)
+        )
         error = np.asarray(holdout_error(state.params))
         better = (best - error) / best > args.min_improvement
         best_params, best = keep(better, state.params, best_params), np.where(better, error, best)
         since_improved = 0 if better.any() else since_improved + 1
         rate = i / (time.time() - start)
-        print(f"[dynamics] epoch {i}/{args.num_epochs} | train nll {float(nll.mean()):8.4f} | holdout error "
-              f"{error.mean():.4f} (best {best.mean():.4f}) | elites {sorted(np.argsort(best)[:args.num_elites].tolist())} | "
-              f"{rate:.2f} epochs/s | ETA {(args.num_epochs - i) / rate / 60:5.1f} min at most", flush=True)
+        print(
+            f"[dynamics] epoch {i}/{args.num_epochs} | train nll {float(nll.mean()):8.4f} | holdout error "
+            f"{error.mean():.4f} (best {best.mean():.4f}) | elites {sorted(np.argsort(best)[: args.num_elites].tolist())} | "
+            f"{rate:.2f} epochs/s | ETA {(args.num_epochs - i) / rate / 60:5.1f} min at most",
+            flush=True,
+        )
         if since_improved >= args.patience:
-            print(f"[dynamics] stopping: no member improved its holdout error by {args.min_improvement:.0%} "
-                  f"in {args.patience} epochs", flush=True)
+            print(
+                f"[dynamics] stopping: no member improved its holdout error by {args.min_improvement:.0%} "
+                f"in {args.patience} epochs",
+                flush=True,
+            )
             break
-    return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[:args.num_elites]), i
+    return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[: args.num_elites]), i
 
 
 # ---------------------------------------------------------------- checkpoint
@@ -280,7 +343,11 @@ def write_checkpoint(path: Path, header: dict, payload: dict, overwrite: bool):
     """MAGIC, one JSON header line, then the msgpack payload; written to a temporary file first, and never over an
     existing file unless overwrite."""
     blob = serialization.msgpack_serialize(payload)
-    header = {**header, "payload_bytes": len(blob), "payload_sha256": hashlib.sha256(blob).hexdigest()}
+    header = {
+        **header,
+        "payload_bytes": len(blob),
+        "payload_sha256": hashlib.sha256(blob).hexdigest(),
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     with open(tmp, "wb") as f:
@@ -290,7 +357,9 @@ def write_checkpoint(path: Path, header: dict, payload: dict, overwrite: bool):
     try:
         os.replace(tmp, path) if overwrite else os.link(tmp, path)
     except FileExistsError:
-        raise SystemExit(f"error: {path} exists; choose another --checkpoint or pass --overwrite True") from None
+        raise SystemExit(
+            f"error: {path} exists; choose another --checkpoint or pass --overwrite True"
+        ) from None
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -300,10 +369,20 @@ def header_problem(header) -> str | None:
     termination rule), or None: every field a reader relies on is checked before it is used."""
     is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)
     is_num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
-    types = {"format": is_int, "dataset_id": lambda v: isinstance(v, str), "obs_dim": is_int, "action_dim": is_int,
-             "num_members": is_int, "payload_bytes": is_int, "payload_sha256": lambda v: isinstance(v, str),
-             "mean_disagreement": is_num, "min_reward": is_num, "termination": lambda v: isinstance(v, dict),
-             "elites": lambda v: isinstance(v, list) and all(map(is_int, v)), "member": lambda v: isinstance(v, list)}
+    types = {
+        "format": is_int,
+        "dataset_id": lambda v: isinstance(v, str),
+        "obs_dim": is_int,
+        "action_dim": is_int,
+        "num_members": is_int,
+        "payload_bytes": is_int,
+        "payload_sha256": lambda v: isinstance(v, str),
+        "mean_disagreement": is_num,
+        "min_reward": is_num,
+        "termination": lambda v: isinstance(v, dict),
+        "elites": lambda v: isinstance(v, list) and all(map(is_int, v)),
+        "member": lambda v: isinstance(v, list),
+    }
     if not isinstance(header, dict) or (missing := sorted(set(types) - set(header))):
         return f"fields missing: {', '.join(missing) if isinstance(header, dict) else 'all'}"
     if wrong := [k for k, ok in types.items() if not ok(header[k])]:
@@ -312,18 +391,38 @@ def header_problem(header) -> str | None:
     if len(elites) < 2 or len(set(elites)) != len(elites) or not all(0 <= e < n for e in elites):
         return f"elites {elites} must be at least 2 distinct members in [0, {n})"
     member = header["member"]
-    if len(member) != 3 or not all(is_int(v) and v > 0 for v in member[:2]) or member[2] not in ("swish", "relu"):
+    if (
+        len(member) != 3
+        or not all(is_int(v) and v > 0 for v in member[:2])
+        or member[2] not in ("swish", "relu")
+    ):
         return f"member {member!r} must be [layers, width, 'swish' or 'relu']"
-    if not all(header[k] > 0 for k in ("obs_dim", "action_dim")) or not is_num(header.get("max_disagreement", 0.0)):
+    if not all(header[k] > 0 for k in ("obs_dim", "action_dim")) or not is_num(
+        header.get("max_disagreement", 0.0)
+    ):
         return "obs_dim and action_dim must be positive and max_disagreement a number"
     rule = header["termination"]
-    need = {"never": (), "inverted_pendulum": (), "ant": ("z_index", "z_range"),
-            "hopper": ("z_index", "z_range", "angle_range", "state_range"),
-            "walker2d": ("z_index", "z_range", "angle_range", "state_range")}
+    need = {
+        "never": (),
+        "inverted_pendulum": (),
+        "ant": ("z_index", "z_range"),
+        "hopper": ("z_index", "z_range", "angle_range", "state_range"),
+        "walker2d": ("z_index", "z_range", "angle_range", "state_range"),
+    }
     is_range = lambda v: isinstance(v, list) and len(v) == 2 and all(map(is_num, v))
-    ranges_ok = lambda r: is_int(r["z_index"]) and all(is_range(r[k]) or (k == "state_range" and r[k] is None)
-                                                      for k in need[r["name"]] if k != "z_index")
-    if rule.get("name") not in need or not set(need[rule["name"]]) <= set(rule) or (need[rule["name"]] and not ranges_ok(rule)):
+    ranges_ok = lambda r: (
+        is_int(r["z_index"])
+        and all(
+            is_range(r[k]) or (k == "state_range" and r[k] is None)
+            for k in need[r["name"]]
+            if k != "z_index"
+        )
+    )
+    if (
+        rule.get("name") not in need
+        or not set(need[rule["name"]]) <= set(rule)
+        or (need[rule["name"]] and not ranges_ok(rule))
+    ):
         return f"termination rule {rule!r} is not one this code knows ({', '.join(need)}, with their ranges)"
     return None
 
@@ -336,21 +435,38 @@ def read_header(path: Path, check_payload: bool = True) -> tuple[dict, bytes]:
             magic, first = f.read(len(MAGIC)), f.readline(1 << 20)
             rest = f.read() if check_payload else b""
     except OSError as e:
-        raise SystemExit(f"error: dynamics checkpoint {path} cannot be read ({e.strerror})") from None
+        raise SystemExit(
+            f"error: dynamics checkpoint {path} cannot be read ({e.strerror})"
+        ) from None
     try:
         assert magic == MAGIC
         header = json.loads(first)
     except (AssertionError, ValueError):
-        raise SystemExit(f"error: {path} is not a unifloral dynamics checkpoint (train one with "
-                         f"python algorithms/dynamics.py)") from None
-    if isinstance(header, dict) and isinstance(header.get("format"), int) and header["format"] > FORMAT_VERSION:
-        raise SystemExit(f"error: {path} has checkpoint format {header['format']}, newer than this code's "
-                         f"{FORMAT_VERSION}; update unifloral or retrain it")
+        raise SystemExit(
+            f"error: {path} is not a unifloral dynamics checkpoint (train one with "
+            f"python algorithms/dynamics.py)"
+        ) from None
+    if (
+        isinstance(header, dict)
+        and isinstance(header.get("format"), int)
+        and header["format"] > FORMAT_VERSION
+    ):
+        raise SystemExit(
+            f"error: {path} has checkpoint format {header['format']}, newer than this code's "
+            f"{FORMAT_VERSION}; update unifloral or retrain it"
+        )
     if problem := header_problem(header):
-        raise SystemExit(f"error: dynamics checkpoint {path} has an invalid header ({problem}); retrain it")
-    if check_payload and (len(rest) != header["payload_bytes"] or hashlib.sha256(rest).hexdigest() != header["payload_sha256"]):
-        raise SystemExit(f"error: dynamics checkpoint {path} is corrupt or truncated ({len(rest)} of "
-                         f"{header['payload_bytes']} payload bytes, checksum mismatch); retrain it")
+        raise SystemExit(
+            f"error: dynamics checkpoint {path} has an invalid header ({problem}); retrain it"
+        )
+    if check_payload and (
+        len(rest) != header["payload_bytes"]
+        or hashlib.sha256(rest).hexdigest() != header["payload_sha256"]
+    ):
+        raise SystemExit(
+            f"error: dynamics checkpoint {path} is corrupt or truncated ({len(rest)} of "
+            f"{header['payload_bytes']} payload bytes, checksum mismatch); retrain it"
+        )
     return header, rest
 
 
@@ -364,199 +480,163 @@ def newest_checkpoint(results_dir: str, dataset_id: str) -> Path:
         except SystemExit as e:
             print(f"[dynamics] skipping {path}: {str(e).removeprefix('error: ')}", flush=True)
     if not found:
-        raise SystemExit(f"error: no dynamics checkpoint for '{dataset_id}' in {Path(results_dir, 'dynamics')}; train one "
-                         f"with: python algorithms/dynamics.py --dataset {dataset_id} --results_dir {results_dir}")
+        raise SystemExit(
+            f"error: no dynamics checkpoint for '{dataset_id}' in {Path(results_dir, 'dynamics')}; train one "
+            f"with: python algorithms/dynamics.py --dataset {dataset_id} --results_dir {results_dir}"
+        )
     return max(found, key=os.path.getmtime)
 
 
-def load_world_model(path: str | None, results_dir: str, dataset: str, obs_dim: int, action_dim: int) -> WorldModel:
+def load_world_model(
+    path: str | None, results_dir: str, dataset: str, obs_dim: int, action_dim: int
+) -> WorldModel:
     """The checkpoint at `path` (default: the newest for this dataset under <results_dir>/dynamics/), checked against
     the dataset and its dimensions; every refusal is one line."""
     dataset_id = resolve_dataset_id(dataset)
     path = Path(path) if path else newest_checkpoint(results_dir, dataset_id)
     header, blob = read_header(path)
-    mismatch = [f"{k} {header[k]!r} (this run: {v!r})" for k, v in
-                (("dataset_id", dataset_id), ("obs_dim", obs_dim), ("action_dim", action_dim)) if header[k] != v]
+    mismatch = [
+        f"{k} {header[k]!r} (this run: {v!r})"
+        for k, v in (("dataset_id", dataset_id), ("obs_dim", obs_dim), ("action_dim", action_dim))
+        if header[k] != v
+    ]
     if mismatch:
-        raise SystemExit(f"error: dynamics checkpoint {path} was trained for another dataset: {'; '.join(mismatch)}")
+        raise SystemExit(
+            f"error: dynamics checkpoint {path} was trained for another dataset: {'; '.join(mismatch)}"
+        )
     member, elites = Member(obs_dim + 1, *header["member"]), np.asarray(header["elites"])
-    template = jax.vmap(member.init, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), header["num_members"]),
-                                                         jnp.zeros((1, obs_dim + action_dim)))
+    template = jax.vmap(member.init, in_axes=(0, None))(
+        jax.random.split(jax.random.PRNGKey(0), header["num_members"]),
+        jnp.zeros((1, obs_dim + action_dim)),
+    )
     try:
         payload = serialization.msgpack_restore(blob)
         params = serialization.from_state_dict(template, payload["params"])
-        norm = [np.asarray(payload[k], np.float32) for k in ("in_mean", "in_std", "out_mean", "out_std")]
-        shapes = [p.shape for p in jax.tree.leaves(params)] == [p.shape for p in jax.tree.leaves(template)]
-        assert shapes and [x.shape for x in norm] == [(obs_dim + action_dim,)] * 2 + [(obs_dim + 1,)] * 2
-    except Exception as e:  # msgpack garbage, missing arrays, or arrays of other shapes than the header says
-        raise SystemExit(f"error: dynamics checkpoint {path} has a payload that does not match its header "
-                         f"({type(e).__name__}: {str(e)[:100]}); retrain it") from None
-    print(f"[dynamics] loaded {path}: elites {header['elites']} of {header['num_members']} members", flush=True)
-    model = WorldModel(jax.tree.map(lambda p: jnp.asarray(p[elites]), params), *map(jnp.asarray, norm),
-                       jnp.asarray(header["mean_disagreement"], jnp.float32),
-                       jnp.asarray(header.get("max_disagreement", np.nan), jnp.float32),
-                       jnp.asarray(header["min_reward"], jnp.float32), member, json.dumps(header["termination"]))
-    if "max_disagreement" not in header:  # written before the maximum was recorded: measure it now, as training would
-        print("[dynamics] the checkpoint predates the recorded maximum disagreement; measuring it on the dataset", flush=True)
-        model = model.replace(max_disagreement=jnp.asarray(dataset_statistics(model, load_dataset(dataset)[0])[1], jnp.float32))
+        norm = [
+            np.asarray(payload[k], np.float32) for k in ("in_mean", "in_std", "out_mean", "out_std")
+        ]
+        shapes = [p.shape for p in jax.tree.leaves(params)] == [
+            p.shape for p in jax.tree.leaves(template)
+        ]
+        assert (
+            shapes
+            and [x.shape for x in norm] == [(obs_dim + action_dim,)] * 2 + [(obs_dim + 1,)] * 2
+        )
+    except (
+        Exception
+    ) as e:  # msgpack garbage, missing arrays, or arrays of other shapes than the header says
+        raise SystemExit(
+            f"error: dynamics checkpoint {path} has a payload that does not match its header "
+            f"({type(e).__name__}: {str(e)[:100]}); retrain it"
+        ) from None
+    print(
+        f"[dynamics] loaded {path}: elites {header['elites']} of {header['num_members']} members",
+        flush=True,
+    )
+    model = WorldModel(
+        jax.tree.map(lambda p: jnp.asarray(p[elites]), params),
+        *map(jnp.asarray, norm),
+        jnp.asarray(header["mean_disagreement"], jnp.float32),
+        jnp.asarray(header.get("max_disagreement", np.nan), jnp.float32),
+        jnp.asarray(header["min_reward"], jnp.float32),
+        member,
+        json.dumps(header["termination"]),
+    )
+    if (
+        "max_disagreement" not in header
+    ):  # written before the maximum was recorded: measure it now, as training would
+        print(
+            "[dynamics] the checkpoint predates the recorded maximum disagreement; measuring it on the dataset",
+            flush=True,
+        )
+        model = model.replace(
+            max_disagreement=jnp.asarray(
+                dataset_statistics(model, load_dataset(dataset)[0])[1], jnp.float32
+            )
+        )
     return model
 
 
-# ============================================================ shared: data ============
-LOCAL_NAMESPACE = "unifloral-local"  # datasets built by unifloral_kit.datasets.build (never official ids)
-MUJOCO, ADROIT = ("hopper", "halfcheetah", "walker2d"), ("pen", "door", "hammer", "relocate")
-D4RL_TO_MINARI = {  # D4RL-style names -> Minari ids (docs/datasets.md)
-    **{f"{e}-{lvl}": f"mujoco/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("medium", "expert")},
-    **{f"{e}-medium-expert": (f"mujoco/{e}/medium-v0", f"mujoco/{e}/expert-v0") for e in MUJOCO},  # D4RL's: concatenated
-    **{f"{e}-{lvl}": f"{LOCAL_NAMESPACE}/{e}/{lvl}-v0" for e in MUJOCO for lvl in ("random", "medium-replay")},  # local only
-    **{f"{e}-{lvl}": f"D4RL/{e}/{lvl}-v2" for e in ADROIT for lvl in ("human", "cloned", "expert")},
-    **{f"kitchen-{lvl}": f"D4RL/kitchen/{lvl}-v2" for lvl in ("complete", "partial", "mixed")},
-    **{f"maze2d-{lvl}": f"D4RL/pointmaze/{lvl}-v2" for lvl in ("umaze", "medium", "large")},
-    **{f"antmaze-{lvl}": f"D4RL/antmaze/{lvl}-v1"
-       for lvl in ("umaze", "umaze-diverse", "medium-play", "medium-diverse", "large-play", "large-diverse")},
-}
-
-
-class Transitions(NamedTuple):
-    obs: np.ndarray
-    action: np.ndarray  # rescaled to [-1, 1] from the action space's bounds
-    reward: np.ndarray
-    next_obs: np.ndarray
-    done: np.ndarray  # true terminations only: a time-limit truncation still bootstraps
-    next_action: np.ndarray  # dataset action at next_obs (an episode's last step repeats its own)
-    timestep: np.ndarray  # step index within its episode (0 at each reset)
-
-
-class DatasetInfo(NamedTuple):
-    dataset_id: str  # Minari id ("a+b" when several are concatenated)
-    env_spec: gym.envs.registration.EnvSpec  # evaluation environment, recovered from the dataset
-    action_low: np.ndarray
-    action_high: np.ndarray
-    ref_min_score: float | None  # None: scores are reported unnormalised
-    ref_max_score: float | None
-    episode_returns: np.ndarray  # one per episode; transitions are stored episode after episode
-
-
-def flatten_obs(obs) -> np.ndarray:
-    """Batch of observations -> (batch, dim). Dicts: keys in sorted order at every level."""
-    if isinstance(obs, dict):
-        return np.concatenate([flatten_obs(obs[k]) for k in sorted(obs)], axis=-1)
-    return np.asarray(obs, np.float32).reshape(len(obs), -1)
-
-
-def dataset_error(name: str, reason: str, hint: str = "") -> SystemExit:
-    close = difflib.get_close_matches(name, [*D4RL_TO_MINARI, *minari.list_local_datasets()], n=3, cutoff=0.6)
-    close_msg = f" Did you mean: {', '.join(close)}?" if close and name not in close else ""
-    return SystemExit(f"error: dataset '{name}': {reason}.{close_msg} {hint}".strip())
-
-
-def open_minari(dataset_id: str, name: str) -> minari.MinariDataset:
-    """Local copy, else a local build (our namespace) or a download through minari."""
-    with contextlib.suppress(FileNotFoundError):
-        return minari.load_dataset(dataset_id)
-    if "/" not in dataset_id:  # neither an alias nor a namespaced Minari id
-        raise dataset_error(name, "unknown dataset name (not a D4RL-style alias, not a Minari id)",
-                            "Names: docs/datasets.md; ids: `minari list remote`.")
-    if dataset_id.startswith(LOCAL_NAMESPACE + "/"):  # the builder makes it offline from saved weights, or says why not
-        out = subprocess.run([sys.executable, "-m", "unifloral_kit.datasets.build", "--dataset_id", dataset_id],
-                             cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True)
-        if out.returncode:
-            raise dataset_error(name, (out.stderr.strip().splitlines() or ["the local builder failed"])[-1].removeprefix("error: "))
-        return minari.load_dataset(dataset_id)
-    offline = f"Offline: copy it into $MINARI_DATASETS_PATH ({minari.storage.get_dataset_path()}) or build a stand-in: python -m unifloral_kit.datasets.build --help."
-    try:  # fail in seconds, not after minutes of retries, when there is no network
-        socket.create_connection(("huggingface.co", 443), timeout=5).close()
-    except OSError as e:
-        raise dataset_error(name, f"Minari id '{dataset_id}' is not local and cannot be downloaded (no network: {e})", offline)
-    try:
-        minari.download_dataset(dataset_id)
-    except Exception as e:  # minari raises ValueError/ImportError/connection errors
-        raise dataset_error(name, f"download of Minari id '{dataset_id}' failed ({type(e).__name__}: {e})", offline)
-    return minari.load_dataset(dataset_id)
-
-
-def episodes_to_transitions(ds: minari.MinariDataset, low, high) -> Transitions:
-    parts = []
-    for ep in ds.iterate_episodes():
-        obs, n = flatten_obs(ep.observations), len(ep.rewards)
-        action = np.clip(2 * (np.asarray(ep.actions, np.float32).reshape(n, -1) - low) / (high - low) - 1, -1, 1)
-        if len(obs) != n + 1 or len(action) != n or len(ep.terminations) != n:
-            raise SystemExit(f"error: dataset '{ds.id}' episode {ep.id}: mismatched lengths (obs {len(obs)}, "
-                             f"actions {len(action)}, rewards {n}, terminations {len(ep.terminations)})")
-        parts.append((obs[:-1], action, ep.rewards, obs[1:], ep.terminations, np.concatenate([action[1:], action[-1:]]), np.arange(n)))
-    data = Transitions(*(np.concatenate(x).astype(np.float32) for x in zip(*parts)))
-    if bad := [f"{field} has {(~np.isfinite(x)).sum()} NaN/inf values" for field, x in zip(data._fields, data) if not np.isfinite(x).all()]:
-        raise SystemExit(f"error: dataset '{ds.id}': " + "; ".join(bad))
-    return data, np.array([np.sum(p[2], dtype=np.float64) for p in parts])
-
-
-def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
-    ids = D4RL_TO_MINARI.get(name, name)
-    ids = (ids,) if isinstance(ids, str) else ids
-    datasets = [open_minari(i, name) for i in ids]
-    try:
-        env = datasets[0].recover_environment(eval_env=True)
-    except Exception as e:
-        spec = datasets[0].spec.env_spec
-        package = str(spec.entry_point).split(".")[0].split(":")[0].replace("_", "-") if spec else "?"
-        raise SystemExit(f"error: dataset '{datasets[0].id}': evaluation environment '{spec.id if spec else 'unknown'}' "
-                         f"cannot be built ({type(e).__name__}: {e}); it needs the package '{package}' (pip install {package}).")
-    if env.spec.id.startswith("AdroitHand") and ROBOTICS_NOTICE.getvalue():
-        print(ROBOTICS_NOTICE.getvalue().strip(), file=sys.stderr)
-    space, obs_dim = datasets[0].action_space, gym.spaces.flatdim(env.observation_space)
-    env.close()
-    parts = [episodes_to_transitions(ds, space.low, space.high) for ds in datasets]
-    data = Transitions(*(np.concatenate(x) for x in zip(*[p[0] for p in parts])))
-    if obs_dim != data.obs.shape[1]:
-        raise SystemExit(f"error: dataset '{name}': observations have {data.obs.shape[1]} dims, env {env.spec.id} has {obs_dim}")
-    refs = [datasets[0].storage.metadata.get(f"ref_{k}_score") for k in ("min", "max")]
-    return data, DatasetInfo("+".join(ids), env.spec, space.low, space.high, *refs, np.concatenate([p[1] for p in parts]))
-
-
-def normalised_score(returns: np.ndarray, info: DatasetInfo) -> np.ndarray | None:
-    """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores."""
-    lo, hi = info.ref_min_score, info.ref_max_score
-    return None if lo is None or hi is None else 100 * (np.asarray(returns) - lo) / (hi - lo)
-
-
-def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
-    idx = jax.random.randint(rng, (batch_size,), 0, data.obs.shape[0])
-    return jax.tree.map(lambda x: x[idx], data)
-# ============================================================ end shared: data ========
-
-
 def main(args) -> Path:
-    problems = [f"--{k} must be positive (got {getattr(args, k)})" for k in
-                ("num_members", "num_elites", "num_layers", "layer_size", "batch_size", "num_epochs", "patience") if getattr(args, k) <= 0]
+    problems = [
+        f"--{k} must be positive (got {getattr(args, k)})"
+        for k in (
+            "num_members",
+            "num_elites",
+            "num_layers",
+            "layer_size",
+            "batch_size",
+            "num_epochs",
+            "patience",
+        )
+        if getattr(args, k) <= 0
+    ]
     if args.num_elites > args.num_members:
-        problems.append(f"--num_elites ({args.num_elites}) cannot exceed --num_members ({args.num_members})")
-    if args.num_elites < 2:  # one elite has no spread: MOPO's ensemble penalty and MOReL's disagreement would be 0
+        problems.append(
+            f"--num_elites ({args.num_elites}) cannot exceed --num_members ({args.num_members})"
+        )
+    if (
+        args.num_elites < 2
+    ):  # one elite has no spread: MOPO's ensemble penalty and MOReL's disagreement would be 0
         problems.append(f"--num_elites must be at least 2 (got {args.num_elites})")
     if not 0 < args.holdout_ratio < 1:
         problems.append(f"--holdout_ratio must be in (0, 1) (got {args.holdout_ratio})")
     if args.checkpoint and Path(args.checkpoint).exists() and not args.overwrite:
-        problems.append(f"--checkpoint {args.checkpoint} exists (pass --overwrite True to replace it)")
+        problems.append(
+            f"--checkpoint {args.checkpoint} exists (pass --overwrite True to replace it)"
+        )
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
     data, info = load_dataset(args.dataset)
     rule = termination_rule(info.env_spec)  # refuses an environment without one before any training
-    print(f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions, termination rule '{rule['name']}' "
-          f"({info.env_spec.id})", flush=True)
+    print(
+        f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions, termination rule '{rule['name']}' "
+        f"({info.env_spec.id})",
+        flush=True,
+    )
     start = time.time()
     params, norm, errors, elites, epochs = train(args, data)
-    model = WorldModel(jax.tree.map(lambda p: p[elites], params), *(jnp.asarray(norm[k]) for k in norm), jnp.zeros(()),
-                       jnp.zeros(()), jnp.zeros(()), Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation), "")
+    model = WorldModel(
+        jax.tree.map(lambda p: p[elites], params),
+        *(jnp.asarray(norm[k]) for k in norm),
+        jnp.zeros(()),
+        jnp.zeros(()),
+        jnp.zeros(()),
+        Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation),
+        "",
+    )
     mean_disagreement, max_disagreement, min_reward = dataset_statistics(model, data)
-    header = {"format": FORMAT_VERSION, "dataset_id": info.dataset_id, "obs_dim": data.obs.shape[1],
-              "action_dim": data.action.shape[1], "termination": rule, "num_members": args.num_members,
-              "members": list(range(args.num_members)), "elites": elites.tolist(), "holdout_errors": errors.tolist(),
-              "member": [args.num_layers, args.layer_size, args.activation], "mean_disagreement": mean_disagreement,
-              "max_disagreement": max_disagreement, "min_reward": min_reward, "epochs": epochs, "train_time_s": time.time() - start, "args": asdict(args)}
+    header = {
+        "format": FORMAT_VERSION,
+        "dataset_id": info.dataset_id,
+        "obs_dim": data.obs.shape[1],
+        "action_dim": data.action.shape[1],
+        "termination": rule,
+        "num_members": args.num_members,
+        "members": list(range(args.num_members)),
+        "elites": elites.tolist(),
+        "holdout_errors": errors.tolist(),
+        "member": [args.num_layers, args.layer_size, args.activation],
+        "mean_disagreement": mean_disagreement,
+        "max_disagreement": max_disagreement,
+        "min_reward": min_reward,
+        "epochs": epochs,
+        "train_time_s": time.time() - start,
+        "args": asdict(args),
+    }
     stamp = f"{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
-    path = Path(args.checkpoint or Path(args.results_dir, "dynamics", f"{info.dataset_id.replace('/', '__')}-{stamp}.dynamics"))
+    path = Path(
+        args.checkpoint
+        or Path(
+            args.results_dir, "dynamics", f"{info.dataset_id.replace('/', '__')}-{stamp}.dynamics"
+        )
+    )
     write_checkpoint(path, header, {"params": params, **norm}, args.overwrite)
-    print(f"[dynamics] {epochs} epochs in {time.time() - start:.0f} s; elites {elites.tolist()} (holdout error "
-          f"{errors[elites].mean():.4f}); mean disagreement {mean_disagreement:.4f}; checkpoint: {path}", flush=True)
+    print(
+        f"[dynamics] {epochs} epochs in {time.time() - start:.0f} s; elites {elites.tolist()} (holdout error "
+        f"{errors[elites].mean():.4f}); mean disagreement {mean_disagreement:.4f}; checkpoint: {path}",
+        flush=True,
+    )
     return path
 
 

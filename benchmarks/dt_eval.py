@@ -42,6 +42,7 @@ def main(bench: Bench):
     else:
         params = dt.create_state(args, obs_dim, action_dim, jax.random.PRNGKey(0)).actor.params
         obs_mean, obs_std = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
+    saved = {"actor": params, "obs_mean": obs_mean, "obs_std": obs_std}
     model, fast = dt.make_model(args, action_dim), dt.make_act(args, action_dim)
     paths = {"full context": fast._replace(predict=jax.jit(lambda p, *c: model.apply(p, *c)[:, -1])), "newest only": fast}
     steps, original = [0], gym.vector.SyncVectorEnv.step
@@ -53,11 +54,11 @@ def main(bench: Bench):
     gym.vector.SyncVectorEnv.step = counting
     rates, returns = {name: [] for name in paths}, {}
     for name, policy in paths.items():  # compile for this worker count, untimed
-        dt.evaluate(policy, params, obs_mean, obs_std, info, bench.workers, bench.workers, 0)
+        dt.evaluate(policy, saved, info, bench.workers, bench.workers, 0)
     for _ in range(bench.rounds):
         for name, policy in paths.items():
             steps[0], t0 = 0, time.time()
-            returns[name] = dt.evaluate(policy, params, obs_mean, obs_std, info, bench.episodes, bench.workers, 1)
+            returns[name] = dt.evaluate(policy, saved, info, bench.episodes, bench.workers, 1)
             rates[name].append(steps[0] / (time.time() - t0))
     gym.vector.SyncVectorEnv.step = original
     print(f"DT evaluation, {info.env_spec.id}, {bench.workers} workers, {bench.episodes} episodes "

@@ -44,8 +44,8 @@ def main(t: Table):
                 print(f"skipped {method} N={n}: the time budget is spent", flush=True)
                 continue
             bench = throughput.Bench(method=method, chunk_updates=max(1, int(CHUNK.get(method, 100) * t.scale)), chunks=2,
-                                     eval_episodes=t.eval_episodes)
-            rows.append((method, n, throughput.run(bench, ["--num_policies", str(n)])))
+                                     eval_episodes=t.eval_episodes, num_policies=n)
+            rows.append((method, n, throughput.run(bench, [])))
     print("\n| method | N | updates/s, each policy | policy-updates/s | vs N=1 | 1M updates, min | matmul GFLOP/s | of peak | env-steps/s sync / async |")
     print("|---|---|---|---|---|---|---|---|---|")
     single = {m: f["policy_updates_per_s"] for m, n, f in rows if n == 1}

@@ -5,10 +5,12 @@ measured f32 matmul peak, evaluation env-steps/s, peak memory.
     python benchmarks/throughput.py --method bc --dataset hopper-medium --chunks 5 --chunk_updates 1000
 
 Any method file plugs in: it only needs the shared blocks plus create_state / make_train_step /
-make_act, which every method file defines. Flags after `--` go to the method's own Args,
-e.g. `-- --batch_size 1024`.
+make_act, which every method file defines; N policies are packed into one program as the runner
+packs them (`--num_policies`). Flags after `--` go to the method's own Args, e.g.
+`-- --batch_size 1024`.
 """
 
+import dataclasses
 import resource
 import sys
 import time
@@ -21,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+from unifloral_kit import run as runner
 from unifloral_kit.methods import load_method
 
 @dataclass
@@ -32,6 +35,7 @@ class Bench:
     eval_episodes: int = 20  # episodes for the env-steps/s figure
     eval_workers: int = 20  # parallel evaluation environments
     eval_backends: tuple[str, ...] = ("sync", "async")  # evaluation backends to time (the first gives env_steps_per_s)
+    num_policies: int = 1  # N policies in one program (vmapped), as the runner packs them
 
 
 def run(bench: Bench, method_argv: list[str]):
@@ -40,38 +44,32 @@ def run(bench: Bench, method_argv: list[str]):
     args.dataset = bench.dataset or args.dataset
     data, info = m.load_dataset(args.dataset)
     obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]
-    n = args.num_policies  # N policies in one program (vmapped), as the method file packs them
-    states = [m.create_state(a, obs_dim, action_dim, jax.random.PRNGKey(a.seed)) for a in m.policy_args(args, {})]
-    treedef = jax.tree.structure(states[0])  # stacked as the method file packs them: step counts shared, unbatched
-    batched = [str(path[-1]) != ".step" for path, _ in jax.tree_util.tree_flatten_with_path(states[0])[0]]
-    axes = jax.tree.unflatten(treedef, [0 if b else None for b in batched])
-    state = jax.tree.unflatten(treedef, [jnp.stack(x) if b else x[0] for b, x in zip(batched, zip(*map(jax.tree.leaves, states)))]) \
-        if n > 1 else states[0]
-    data = jax.device_put(data)
-
-    @jax.jit
-    def train_chunk(state, data, rng):
-        train = lambda s, k: jax.lax.scan(m.make_train_step(args, data), s, jax.random.split(k, bench.chunk_updates))  # noqa: E731
-        return jax.vmap(train, in_axes=(axes, 0), out_axes=(axes, 0))(state, jax.random.split(rng, n)) if n > 1 else train(state, rng)
+    n = bench.num_policies
+    runs = runner.policy_args(args, n, {})
+    pack = runner.Pack([m.create_state(a, obs_dim, action_dim, jax.random.PRNGKey(a.seed)) for a in runs])
+    state, data = pack.state, jax.device_put(data)
+    chunk_args = dataclasses.replace(args, eval_interval=bench.chunk_updates)
+    train_chunk = runner.make_train_chunk(m, chunk_args, pack, {})
+    keys = lambda i: jax.random.split(jax.random.PRNGKey(i), n)  # noqa: E731
 
     t0 = time.time()
-    compiled = train_chunk.lower(state, data, jax.random.PRNGKey(1)).compile()
+    compiled = train_chunk.lower(state, data, keys(1), {}).compile()
     compile_time = time.time() - t0
-    state, _ = jax.block_until_ready(compiled(state, data, jax.random.PRNGKey(1)))  # warm-up
+    state, _ = jax.block_until_ready(compiled(state, data, keys(1), {}))  # warm-up
     times = []
     for i in range(bench.chunks):
         t0 = time.time()
-        state, _ = jax.block_until_ready(compiled(state, data, jax.random.PRNGKey(2 + i)))
+        state, _ = jax.block_until_ready(compiled(state, data, keys(2 + i), {}))
         times.append(time.time() - t0)
     steady = bench.chunk_updates / np.median(times)
-    flops = update_flops(m, args, states[0], data)
-    params = jax.tree.map(lambda x: x[0], state.actor.params) if n > 1 else state.actor.params
+    flops = update_flops(m, args, pack.policy(state, 0), data)
+    params = pack.policy(state, 0).actor.params
     peak = matmul_peak_flops()
     critic_steps = getattr(args, "critic_updates_per_step", 1) if getattr(state, "critic", {}) else 0
 
     act = m.make_act(args, action_dim)
-    zeros, ones = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
-    m.evaluate(act, params, zeros, ones, info, bench.eval_workers, bench.eval_workers, 0)  # compile for this worker count
+    policy = {"actor": params, "obs_mean": np.zeros(obs_dim, np.float32), "obs_std": np.ones(obs_dim, np.float32)}
+    m.evaluate(act, policy, info, bench.eval_workers, bench.eval_workers, 0)  # compile for this worker count
     env_rates, steps, originals = {}, [0], {c: c.step for c in (gym.vector.SyncVectorEnv, gym.vector.AsyncVectorEnv)}
 
     def counting(cls):
@@ -84,7 +82,7 @@ def run(bench: Bench, method_argv: list[str]):
         cls.step = counting(cls)
     for backend in bench.eval_backends:  # the same seeded episodes on each backend (subprocess start-up included)
         steps[0], t0 = 0, time.time()
-        m.evaluate(act, params, zeros, ones, info, bench.eval_episodes, bench.eval_workers, 0, backend)
+        m.evaluate(act, policy, info._replace(vector_backend=backend), bench.eval_episodes, bench.eval_workers, 0)
         env_rates[backend] = steps[0] / (time.time() - t0)
     for cls, step in originals.items():
         cls.step = step

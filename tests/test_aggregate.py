@@ -9,7 +9,8 @@ from rliable import library as rly
 from rliable import metrics
 
 from conftest import load_method
-from unifloral_kit import aggregate, bandit
+from unifloral_kit import aggregate, bandit, records
+from unifloral_kit.data import DatasetInfo
 from test_protocol import curves_for
 
 
@@ -62,11 +63,10 @@ def test_the_budget_axis_means_what_it_says(tmp_path):
 
 
 def write_record(bc, results, algorithm, dataset, returns, refs):
-    bc.ALGORITHM = algorithm
-    info = bc.DatasetInfo(dataset, gym.spec("InvertedPendulum-v5"), np.array([-3.0]), np.array([3.0]), *refs,
-                          np.array([10.0]))
-    bc.write_record(bc.Args(results_dir=str(results)), info, np.asarray(returns, float), {"actor": {"w": np.zeros(2)}},
-                    1.0, [], f"{algorithm}-{np.random.randint(1 << 30)}", None)
+    info = DatasetInfo(dataset, gym.spec("InvertedPendulum-v5"), np.array([-3.0]), np.array([3.0]), *refs,
+                       np.array([10.0]))
+    records.write_record(f"{algorithm}.py", bc.Args(results_dir=str(results)), info, np.asarray(returns, float),
+                         {"actor": {"w": np.zeros(2)}}, [], None, 1.0)
 
 
 def test_records_of_two_methods_on_three_datasets_one_unnormalised(tmp_path, capsys):

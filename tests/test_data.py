@@ -1,4 +1,4 @@
-"""The shared data layer (tested through bc.py; the block is identical in every method file)."""
+"""The dataset loader every method file calls (unifloral_kit.data.load_dataset)."""
 
 import time
 
@@ -8,16 +8,15 @@ import numpy as np
 import pytest
 from minari.dataset.minari_dataset import parse_dataset_id
 
-from conftest import _built, load_method
-
-bc = load_method("bc")
+from conftest import _built
+from unifloral_kit import data as kit
 
 RECOMMENDED = ["hopper-medium", "halfcheetah-medium-expert", "walker2d-medium-replay", "pen-human",
                "pen-cloned", "pen-expert", "kitchen-mixed", "maze2d-large", "antmaze-large-diverse"]
 
 
 def test_round_trip_done_and_next_obs(pendulum_mixed):
-    data, info = bc.load_dataset(pendulum_mixed)
+    data, info = kit.load_dataset(pendulum_mixed)
     episodes = _built[pendulum_mixed]
     assert len(data.obs) == sum(len(e["rewards"]) for e in episodes)
     lengths = [len(e["rewards"]) for e in episodes]
@@ -44,19 +43,19 @@ def test_round_trip_done_and_next_obs(pendulum_mixed):
 
 
 def test_alias_table_ids_are_valid_and_cover_the_recommended_nine():
-    for name, ids in bc.D4RL_TO_MINARI.items():
+    for name, ids in kit.D4RL_TO_MINARI.items():
         for i in (ids,) if isinstance(ids, str) else ids:
             namespace, dataset, version = parse_dataset_id(i)
             assert namespace and dataset and version is not None, (name, i)
-    assert set(RECOMMENDED) <= set(bc.D4RL_TO_MINARI)
-    assert bc.D4RL_TO_MINARI["antmaze-large-diverse"] == "D4RL/antmaze/large-diverse-v1"
-    assert bc.D4RL_TO_MINARI["halfcheetah-medium-expert"] == ("mujoco/halfcheetah/medium-v0", "mujoco/halfcheetah/expert-v0")
+    assert set(RECOMMENDED) <= set(kit.D4RL_TO_MINARI)
+    assert kit.D4RL_TO_MINARI["antmaze-large-diverse"] == "D4RL/antmaze/large-diverse-v1"
+    assert kit.D4RL_TO_MINARI["halfcheetah-medium-expert"] == ("mujoco/halfcheetah/medium-v0", "mujoco/halfcheetah/expert-v0")
 
 
 def test_absent_official_dataset_fails_fast_and_clearly(minari_root):
     start = time.time()
     with pytest.raises(SystemExit) as e:
-        bc.load_dataset("hopper-medium")
+        kit.load_dataset("hopper-medium")
     msg = str(e.value)
     assert time.time() - start < 60
     assert "mujoco/hopper/medium-v0" in msg and "hopper-medium" in msg
@@ -67,35 +66,35 @@ def test_absent_official_dataset_fails_fast_and_clearly(minari_root):
 
 def test_unknown_name_suggests_close_ones():
     with pytest.raises(SystemExit) as e:
-        bc.load_dataset("hoper-medium")
+        kit.load_dataset("hoper-medium")
     assert "Did you mean" in str(e.value) and "hopper-medium" in str(e.value)
 
 
 def test_dict_observations_flatten_in_the_same_order_as_the_live_env(dict_obs_dataset):
     dataset_id, env_id, kwargs, episodes = dict_obs_dataset
-    data, info = bc.load_dataset(dataset_id)
+    data, info = kit.load_dataset(dataset_id)
     env = gym.make(env_id, **kwargs)
     obs, _ = env.reset(seed=7)  # the fixture's first episode was reset with seed 7
-    flat = bc.flatten_obs({k: np.asarray(v)[None] if not isinstance(v, dict) else {kk: np.asarray(vv)[None] for kk, vv in v.items()}
+    flat = kit.flatten_obs({k: np.asarray(v)[None] if not isinstance(v, dict) else {kk: np.asarray(vv)[None] for kk, vv in v.items()}
                            for k, v in obs.items()})
     np.testing.assert_allclose(data.obs[0], flat[0], rtol=1e-6)
     # Sorted key order: achieved_goal, desired_goal, observation.
     first = episodes[0]["observations"]
-    manual = np.concatenate([bc.flatten_obs(first[k])[0] for k in sorted(first)])
+    manual = np.concatenate([kit.flatten_obs(first[k])[0] for k in sorted(first)])
     np.testing.assert_allclose(data.obs[0], manual, rtol=1e-6)
     # The vectorised evaluation env produces the same flat layout.
     envs = gym.vector.SyncVectorEnv([lambda: gym.make(info.env_spec)])
     vec_obs, _ = envs.reset(seed=[7])
-    np.testing.assert_allclose(bc.flatten_obs(vec_obs)[0], data.obs[0], rtol=1e-6)
+    np.testing.assert_allclose(kit.flatten_obs(vec_obs)[0], data.obs[0], rtol=1e-6)
 
 
 def test_normalised_score_matches_hand_computation(pendulum_expert, pendulum_unnormalised):
-    _, info = bc.load_dataset(pendulum_expert)
+    _, info = kit.load_dataset(pendulum_expert)
     assert (info.ref_min_score, info.ref_max_score) == (5.0, 200.0)
-    np.testing.assert_allclose(bc.normalised_score(np.array([5.0, 200.0, 102.5, 0.0]), info),
+    np.testing.assert_allclose(kit.normalised_score(np.array([5.0, 200.0, 102.5, 0.0]), info),
                                [0.0, 100.0, 50.0, -100 * 5 / 195])
-    _, info = bc.load_dataset(pendulum_unnormalised)
-    assert info.ref_min_score is None and bc.normalised_score(np.array([1.0]), info) is None
+    _, info = kit.load_dataset(pendulum_unnormalised)
+    assert info.ref_min_score is None and kit.normalised_score(np.array([1.0]), info) is None
 
 
 def test_nan_in_dataset_fails_loudly(minari_root):
@@ -104,7 +103,7 @@ def test_nan_in_dataset_fails_loudly(minari_root):
           "terminations": np.array([False, False, True]), "truncations": np.zeros(3, bool)}
     write_dataset("unifloral-test/invertedpendulum/nan-v0", [ep], "InvertedPendulum-v5", None, None, "bad")
     with pytest.raises(SystemExit, match="reward has 1 NaN/inf"):
-        bc.load_dataset("unifloral-test/invertedpendulum/nan-v0")
+        kit.load_dataset("unifloral-test/invertedpendulum/nan-v0")
 
 
 def test_unrecoverable_env_names_env_and_package(pendulum_random, minari_root, tmp_path):
@@ -123,7 +122,7 @@ def test_unrecoverable_env_names_env_and_package(pendulum_random, minari_root, t
         meta[key] = json.dumps(spec)
     (broken / "metadata.json").write_text(json.dumps(meta))
     with pytest.raises(SystemExit) as e:
-        bc.load_dataset("unifloral-test/invertedpendulum/brokenenv-v0")
+        kit.load_dataset("unifloral-test/invertedpendulum/brokenenv-v0")
     assert "SomeRobot-v9" in str(e.value) and "some-robot-pkg" in str(e.value)
 
 
@@ -142,7 +141,7 @@ def test_local_datasets_listed_by_minari(pendulum_expert):
 
 
 def test_next_action_is_the_following_dataset_action(pendulum_mixed):
-    data, info = bc.load_dataset(pendulum_mixed)
+    data, info = kit.load_dataset(pendulum_mixed)
     ends = np.append(np.flatnonzero(data.timestep[1:] == 0) + 1, len(data.timestep))
     inner = np.setdiff1d(np.arange(len(data.obs)), ends - 1)
     np.testing.assert_array_equal(data.next_action[inner], data.action[inner + 1])
@@ -151,4 +150,4 @@ def test_next_action_is_the_following_dataset_action(pendulum_mixed):
 
 def test_malformed_local_id_is_a_clear_error():
     with pytest.raises(SystemExit, match="is not of the form unifloral-local/<env>/<level>-v<version>"):
-        bc.load_dataset("unifloral-local/hopper-medium-v0")
+        kit.load_dataset("unifloral-local/hopper-medium-v0")

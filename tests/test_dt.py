@@ -88,6 +88,10 @@ def test_returns_to_go_and_windows_stay_inside_their_episode():
     np.testing.assert_allclose(counts[[0, 3]] / counts[[1, 2, 4]].mean(), 0.5, atol=0.05)
 
 
+def untrained(params):
+    return {"actor": params, "obs_mean": np.zeros(4, np.float32), "obs_std": np.ones(4, np.float32)}
+
+
 def test_each_worker_keeps_its_own_context(pendulum_random):
     """Two workers, episodes of different lengths: each context counts its own steps and restarts with its own episode."""
     _, info = dt.load_dataset(pendulum_random)
@@ -98,7 +102,7 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
         return rng.uniform(-1, 1, (len(rtg), 1))
 
     policy = dt.ContextPolicy(predict, context_len=4, reward_scale=0.01, target_return=50.0, target_multiple=None)
-    returns = dt.evaluate(policy, None, np.zeros(4, np.float32), np.ones(4, np.float32), info, 6, 2, seed=3)
+    returns = dt.evaluate(policy, untrained(None), info, 6, 2, seed=3)
     assert len(returns) == 6
     last_t = np.array([t[:, -1] for _, t, _, _ in seen])  # (calls, workers)
     starts = [np.flatnonzero(last_t[:, i] == 0) for i in range(2)]
@@ -134,8 +138,7 @@ def test_a_higher_target_return_gives_a_higher_return(pendulum_expert_and_weak, 
     mean_return = {}
     for target in (weak, 200.0):
         policy = dt.make_act(dt.Args(**SMALL, **FAST, target_return=target), 1)
-        mean_return[target] = dt.evaluate(policy, rec.params["actor"], rec.params["obs_mean"], rec.params["obs_std"],
-                                          info, 20, 10, seed=1).mean()
+        mean_return[target] = dt.evaluate(policy, rec.params, info, 20, 10, seed=1).mean()
     assert mean_return[200.0] > mean_return[weak] + 30, mean_return
 
 
@@ -154,7 +157,7 @@ def test_the_evaluation_forward_pass_equals_the_full_context(pendulum_expert):
         seen.append([np.array(c) for c in context])
         return fast.predict(p, *context)
 
-    dt.evaluate(fast._replace(predict=predict), params, np.zeros(4, np.float32), np.ones(4, np.float32), info, 10, 2, seed=0)
+    dt.evaluate(fast._replace(predict=predict), untrained(params), info, 10, 2, seed=0)
     assert len(seen) > 3 * args.context_len and any(c[4].all() for c in seen) and any(not c[4].all() for c in seen)
     for context in seen:
         np.testing.assert_allclose(fast.predict(params, *context), full(params, *context), atol=1e-5)

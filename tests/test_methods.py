@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from conftest import RELEASED_DIFF, REPO, diff_size, episode_mean_return, load_method
+from unifloral_kit import data as kit_data
+from unifloral_kit import run as runner
 from unifloral_kit.records import load_record
 from unifloral_kit.shared_blocks import extract_blocks, method_files
 
@@ -45,15 +47,17 @@ def untrained_policy(pendulum_random):
     data, info = bc.load_dataset(pendulum_random)
     args = bc.Args(hidden_dims=(16,))
     state = bc.create_state(args, data.obs.shape[1], data.action.shape[1], jax.random.PRNGKey(3))
-    return bc.make_act(args, 1), state.actor.params, np.zeros(4, np.float32), np.ones(4, np.float32), info
+    policy = {"actor": state.actor.params, "obs_mean": np.zeros(4, np.float32), "obs_std": np.ones(4, np.float32)}
+    return bc.make_act(args, 1), policy, info
 
 
 def test_evaluation_counts_exact_episodes_and_is_seeded(pendulum_random):
-    act, params, mean, std, info = untrained_policy(pendulum_random)
-    returns = bc.evaluate(act, params, mean, std, info, 7, 3, seed=11)
+    act, policy, info = untrained_policy(pendulum_random)
+    params = policy["actor"]
+    returns = bc.evaluate(act, policy, info, 7, 3, seed=11)
     assert len(returns) == 7
-    np.testing.assert_array_equal(returns, bc.evaluate(act, params, mean, std, info, 7, 3, seed=11))
-    assert not np.array_equal(returns, bc.evaluate(act, params, mean, std, info, 7, 3, seed=12))
+    np.testing.assert_array_equal(returns, bc.evaluate(act, policy, info, 7, 3, seed=11))
+    assert not np.array_equal(returns, bc.evaluate(act, policy, info, 7, 3, seed=12))
     # Worker 0 runs episodes 0..2 (quota 3 of 7): the same as a lone env reset once with the seed.
     env = gym.make(info.env_spec)
     manual = []
@@ -78,7 +82,7 @@ def test_record_round_trip_reproduces_the_evaluation(pendulum_expert, tmp_path):
     np.testing.assert_allclose(rec.scores, 100 * (rec.returns - 5.0) / 195.0)
     _, info = bc.load_dataset(pendulum_expert)
     p = rec.params
-    again = bc.evaluate(bc.make_act(args, 1), p["actor"], p["obs_mean"], p["obs_std"], info, 9, 4, 5 * 100_003)
+    again = bc.evaluate(bc.make_act(args, 1), p, info, 9, 4, 5 * 100_003)
     np.testing.assert_array_equal(again, rec.returns)
     # A second run never overwrites the first, and no temporary file is left behind.
     second = bc.main(args)
@@ -113,60 +117,86 @@ def test_help_lists_every_field_and_bad_flags_fail(method):
 ])
 def test_bad_budgets_fail_in_one_line_before_loading(overrides, message, tmp_path):
     with pytest.raises(SystemExit) as e:
-        td3_bc.main(td3_bc.Args(dataset="never-loaded", results_dir=str(tmp_path), **overrides))
+        runner.run(td3_bc, td3_bc.Args(dataset="never-loaded", results_dir=str(tmp_path), **overrides))
     assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_the_plain_file_refuses_a_budget_it_would_cut_short(tmp_path):
+    with pytest.raises(SystemExit, match="must be a multiple of --eval_interval"):
+        td3_bc.main(td3_bc.Args(dataset="never-loaded", num_updates=1000, eval_interval=300))
 
 
 def test_unwritable_results_dir_fails_before_loading(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     with pytest.raises(SystemExit, match="is not writable"):
-        bc.main(bc.Args(dataset="never-loaded", results_dir=str(blocker / "sub")))
+        runner.run(bc, bc.Args(dataset="never-loaded", results_dir=str(blocker / "sub")))
 
 
 def test_shared_blocks_are_identical_in_every_method_file():
     files = method_files()
     assert {"bc.py", "td3_bc.py"} <= {f.name for f in files}
     reference = extract_blocks(files[0].read_text())
-    assert set(reference) == {"imports", "data", "evaluation", "results", "training loop"}
+    assert set(reference) == {"imports", "evaluation", "training loop"}
+    assert "dynamics.py" not in {f.name for f in files}  # it trains the world model: no policy, no shared loop
     for f in files[1:]:
         blocks = extract_blocks(f.read_text())
-        # DT evaluates with a per-worker context of past steps, so only its evaluation is its own; dynamics.py trains
-        # the world model (no policy), so it shares only the imports and the data.
-        expected = {"dt": set(reference) - {"evaluation"}, "dynamics": {"imports", "data"}}.get(f.stem, set(reference))
+        # DT evaluates with a per-worker context of past steps, so only its evaluation is its own.
+        expected = {"dt": set(reference) - {"evaluation"}}.get(f.stem, set(reference))
         assert set(blocks) == expected, f.name
         for name in blocks:
             assert blocks[name] == reference[name], f"shared block '{name}' differs in {f.name}"
 
 
 def test_the_method_comes_first_and_the_shared_blocks_stay_short():
-    """Docstring, imports, Args, the method (networks ... make_act), then the shared plumbing: under 425 lines (259
-    before resuming from checkpoints and handling divergence moved into it, 342 before packed policies and subprocess evaluation)."""
-    for f in [f for f in method_files() if f.stem != "dynamics"]:
+    """Docstring, imports, Args, the method (networks ... make_act), then the shared evaluation and training loop:
+    at most 130 lines (422 when the dataset loader, the record writer and the runner's features were in every file)."""
+    for f in method_files():
         text = f.read_text()
         order = [text.index(s) for s in ("# ===", "class Args", "def create_state", "def make_train_step",
-                                         "def make_act", "# ============================================================ shared: data")]
+                                         "def make_act", "# === shared: training loop")]
         assert order == sorted(order), f.name
-        assert sum(block.count("\n") + 1 for block in extract_blocks(text).values()) < 425, f.name
+        assert shared_block_lines(text) <= 130, f.name
 
 
-@pytest.mark.parametrize("method", [f.stem for f in method_files()])
-def test_every_method_file_loads_data_through_its_own_block(method, pendulum_expert):
+def shared_block_lines(text: str) -> int:
+    return sum(block.count("\n") + 1 for block in extract_blocks(text).values())
+
+
+# Lines of the paper's released file for each method (BC's, TD3-BC's, ...): none of ours may be longer. DT has no
+# released file (450 is its budget); unifloral's 760 is the released 699 plus the switches the released file lacks.
+RELEASED_LINES = {"bc": 263, "td3_bc": 379, "iql": 371, "rebrac": 411, "sac_n": 395, "edac": 414, "cql": 427,
+                  "mopo": 451, "morel": 456, "combo": 481, "dynamics": 521, "dt": 450, "unifloral": 760}
+
+
+@pytest.mark.parametrize("method", sorted(RELEASED_LINES))
+def test_no_method_file_is_longer_than_the_released_one(method):
+    lines = (REPO / "algorithms" / f"{method}.py").read_text().count("\n")
+    assert lines <= RELEASED_LINES[method], f"{method}.py has {lines} lines, the released file {RELEASED_LINES[method]}"
+
+
+@pytest.mark.parametrize("method", [*(f.stem for f in method_files()), "dynamics"])
+def test_every_method_file_loads_data_through_the_package_loader(method, pendulum_expert):
     module = load_method(method)
+    assert module.load_dataset is kit_data.load_dataset
     data, info = module.load_dataset(pendulum_expert)
     assert data.obs.shape == (4000, 4) and info.ref_max_score == 200.0
     with pytest.raises(SystemExit, match="is not of the form"):
         module.load_dataset("unifloral-local/hopper-medium-v0")
 
 
-def test_method_files_import_third_party_packages_only():
-    """The one exception: the model-based files import the world model from dynamics.py."""
+def test_method_files_import_only_the_loader_and_the_record_writer_of_ours():
+    """Third-party packages, the dataset loader (and its Transitions) and the record writer; the model-based files and
+    unifloral also import the world model from dynamics.py."""
     local = {p.stem for p in REPO.iterdir()} | {p.stem for p in (REPO / "algorithms").iterdir()} | {"unifloral_kit", "tests"}
-    for f in method_files():
+    ours = {"from unifloral_kit.data import Transitions, load_dataset", "from unifloral_kit.records import write_record",
+            "from unifloral_kit.data import D4RL_TO_MINARI, load_dataset"}
+    for f in [*method_files(), REPO / "algorithms" / "dynamics.py"]:
         for line in f.read_text().splitlines():
             if line.startswith(("import ", "from ")):
                 top = line.split()[1].split(".")[0]
                 allowed = top == "dynamics" and f.stem in ("mopo", "morel", "combo", "unifloral")
+                allowed = allowed or line in ours
                 assert top not in local or top in sys.stdlib_module_names or allowed, (f.name, line)
 
 
@@ -199,9 +229,10 @@ def test_throughput_benchmark_runs_any_method_file(method, pendulum_random, caps
 
 def test_async_evaluation_gives_the_synchronous_returns(pendulum_random):
     """Subprocess workers (gymnasium's AsyncVectorEnv from a fork server) run the same seeded, fixed-quota episodes."""
-    act, params, mean, std, info = untrained_policy(pendulum_random)
-    sync = bc.evaluate(act, params, mean, std, info, 7, 3, seed=11, backend="sync")
-    np.testing.assert_array_equal(bc.evaluate(act, params, mean, std, info, 7, 3, seed=11, backend="async"), sync)
+    act, policy, info = untrained_policy(pendulum_random)
+    sync = bc.evaluate(act, policy, info, 7, 3, seed=11)
+    async_info = info._replace(vector_backend="async")
+    np.testing.assert_array_equal(bc.evaluate(act, policy, async_info, 7, 3, seed=11), sync)
 
 
 def test_the_copy_tool_spreads_one_files_shared_blocks_and_refuses_a_file_without_them(tmp_path, monkeypatch):
@@ -209,10 +240,10 @@ def test_the_copy_tool_spreads_one_files_shared_blocks_and_refuses_a_file_withou
 
     for f in ("bc.py", "td3_bc.py", "dt.py"):
         (tmp_path / f).write_text((REPO / "algorithms" / f).read_text())
-    edited = (tmp_path / "bc.py").read_text().replace("def sample_batch(", "def sample_batch_edited(")
+    edited = (tmp_path / "bc.py").read_text().replace("def history_entry(", "def history_entry_edited(")
     (tmp_path / "bc.py").write_text(edited)
     monkeypatch.setattr(shared_blocks, "ALGORITHMS", tmp_path)
     assert sorted(p.name for p in shared_blocks.sync_from(tmp_path / "bc.py")) == ["dt.py", "td3_bc.py"]
-    assert all("def sample_batch_edited(" in (tmp_path / f).read_text() for f in ("td3_bc.py", "dt.py"))
+    assert all("def history_entry_edited(" in (tmp_path / f).read_text() for f in ("td3_bc.py", "dt.py"))
     out = subprocess.run([sys.executable, "-m", "unifloral_kit.shared_blocks", "README.md"], cwd=REPO, capture_output=True, text=True)
     assert out.returncode == 1 and out.stderr.startswith("usage: python -m unifloral_kit.shared_blocks")

@@ -15,7 +15,9 @@ import pytest
 import yaml
 
 from conftest import REPO, episode_mean_return, load_method
+from unifloral_kit.data import Transitions
 from unifloral_kit.records import iter_records, load_record
+from unifloral_kit.run import Options, run
 from unifloral_kit.sweep import SweepArgs, sweep
 
 dyn, mopo, morel, combo = (load_method(m) for m in ("dynamics", "mopo", "morel", "combo"))
@@ -38,7 +40,7 @@ def linear_system(n=4000, seed=0):
     next_obs = obs @ A.T + action @ B.T
     reward = obs @ np.array([1.0, -0.5, 0.2]) + action @ np.array([0.3, 0.1])
     f = lambda x: np.asarray(x, np.float32)  # noqa: E731
-    return dyn.Transitions(f(obs), f(action), f(reward), f(next_obs), np.zeros(n, np.float32), f(action), np.zeros(n, np.float32))
+    return Transitions(f(obs), f(action), f(reward), f(next_obs), np.zeros(n, np.float32), f(action), np.zeros(n, np.float32))
 
 
 def test_dynamics_learns_a_linear_system():
@@ -212,8 +214,7 @@ def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random):
     rec = load_record(mopo.main(args))
     assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
     _, info = mopo.load_dataset(pendulum_random)  # the record alone (no world model) reproduces its evaluation
-    again = mopo.evaluate(mopo.make_act(args, 1), rec.params["actor"], rec.params["obs_mean"], rec.params["obs_std"], info,
-                          10, args.eval_workers, args.seed * 100_003)
+    again = mopo.evaluate(mopo.make_act(args, 1), rec.params, info, 10, args.eval_workers, args.seed * 100_003)
     np.testing.assert_array_equal(again, rec.returns)
 
 
@@ -236,21 +237,48 @@ def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_rand
     """The world model and the rollout buffer travel in the checkpoint: a run stopped by SIGTERM after its first
     checkpoint and resumed gives the record of a run never stopped (rollouts every 250 updates, chunks of 250)."""
     _, path = pendulum_model
-    run = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=750, eval_interval=250, eval_final_episodes=4)
-    flags = [x for k, v in run.items() for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))]
+    settings = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=750, eval_interval=250, eval_final_episodes=4)
+    flags = [x for k, v in settings.items() for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))]
     stopped = tmp_path / "stopped"
-    proc = subprocess.Popen([sys.executable, str(REPO / "algorithms/mopo.py"), *flags, "--results_dir", str(stopped),
-                             "--checkpoint_interval_s", "0"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-m", "unifloral_kit.run", "algorithms/mopo.py", *flags, "--results_dir",
+                             str(stopped), "--checkpoint_interval_s", "0"], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not list(stopped.glob(".inprogress/*/checkpoint.msgpack")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait() == 1 and "--resume_id" in proc.stderr.read() and not list(stopped.glob("*.npz"))
-    resumed = load_record(mopo.main(mopo.Args(**run, results_dir=str(stopped), resume=True)))
-    straight = load_record(mopo.main(mopo.Args(**run, results_dir=str(tmp_path / "straight"))))
+    resumed = load_record(run(mopo, mopo.Args(**settings, results_dir=str(stopped)), Options(resume=True)))
+    straight = load_record(mopo.main(mopo.Args(**settings, results_dir=str(tmp_path / "straight"))))
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(straight.params)))
     np.testing.assert_array_equal(resumed.returns, straight.returns)
     assert resumed.meta["history"] == straight.meta["history"]
+
+
+def test_mopo_packs_two_policies_each_the_run_started_alone(pendulum_model, pendulum_random, tmp_path):
+    """The world model and the rollout buffer are in MOPO's state: packed, each policy rolls out in its own buffer.
+    Policy 0 is the run started alone (float tolerance: the vmapped program may round sums differently)."""
+    _, path = pendulum_model
+    settings = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=500, eval_interval=250,
+                    eval_final_episodes=4)
+    packed = run(mopo, mopo.Args(**settings, results_dir=str(tmp_path / "packed")), Options(num_policies=2),
+                 {"penalty_coef": [1.0, 5.0]})
+    ours = [load_record(p) for p in packed]
+    alone = load_record(mopo.main(mopo.Args(**settings, results_dir=str(tmp_path / "alone"))))
+    assert [r.meta["args"]["penalty_coef"] for r in ours] == [1.0, 5.0] and ours[1].meta["args"]["seed"] == 1
+    for a, b in zip(jax.tree.leaves(ours[0].params), jax.tree.leaves(alone.params)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4 * max(np.abs(b).max(), 1e-6))
+
+
+def test_the_runner_with_one_policy_writes_mopos_record_as_the_file_does(pendulum_model, pendulum_random, tmp_path):
+    _, path = pendulum_model
+    settings = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=500, eval_interval=250,
+                    eval_final_episodes=4)
+    alone = load_record(mopo.main(mopo.Args(**settings, results_dir=str(tmp_path / "file"))))
+    ran = load_record(run(mopo, mopo.Args(**settings, results_dir=str(tmp_path / "runner"))))
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(alone.params), jax.tree.leaves(ran.params)))
+    np.testing.assert_array_equal(alone.returns, ran.returns)
+    assert alone.meta["history"] == ran.meta["history"]
 
 
 def test_dynamics_config_parses_with_its_args():

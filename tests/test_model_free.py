@@ -90,7 +90,7 @@ def test_edac_diversity_equals_brute_force_pairwise_computation():
     obs, action = jnp.asarray(r.normal(size=(5, 3)), jnp.float32), jnp.asarray(r.uniform(-1, 1, (5, 2)), jnp.float32)
     ensemble = edac.Ensemble((16, 16), num)
     params = ensemble.init(jax.random.PRNGKey(0), obs, action)
-    q, grads = edac.critic_action_gradients(ensemble.apply, params, obs, action, num)
+    q, grads = edac.action_gradients(ensemble.apply, params, obs, action)
     expected_grads, expected = brute_force_diversity(edac, params, obs, action, num)
     np.testing.assert_allclose(q, ensemble.apply(params, obs, action), rtol=1e-6)  # the Bellman forward comes with them
     np.testing.assert_allclose(grads, expected_grads, rtol=1e-4, atol=1e-6)

@@ -1,4 +1,5 @@
-"""Many policies in one compiled program (--num_policies, the sweep's --pack): each writes its single run's record."""
+"""Many policies in one compiled program (the runner's --num_policies, the sweep's --pack): each writes its single
+run's record."""
 
 import dataclasses
 import signal
@@ -12,6 +13,7 @@ from flax.traverse_util import flatten_dict
 
 from conftest import REPO, load_method
 from unifloral_kit.records import iter_records, load_record
+from unifloral_kit.run import Options, listed_values, policy_args, run
 from unifloral_kit.sweep import SweepArgs, sweep
 
 td3_bc = load_method("td3_bc")
@@ -23,15 +25,15 @@ def test_two_policies_in_one_program_are_two_separate_runs(pendulum_mixed, tmp_p
     """Seeds 5 and 6 (seed + i) and TD3-BC's alpha listed per policy. Each record has the arguments, history layout,
     evaluation returns and parameters (float tolerance: the vmapped program may round sums differently) of the run
     started alone with that seed and value."""
-    args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "packed"), seed=5, num_policies=2, **TINY)
-    packed = td3_bc.main(args, {"td3_alpha": [1.0, 4.0]})
+    args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "packed"), seed=5, **TINY)
+    packed = run(td3_bc, args, Options(num_policies=2), {"td3_alpha": [1.0, 4.0]})
     alone = [td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "alone"), seed=5 + i, td3_alpha=a, **TINY))
              for i, a in enumerate((1.0, 4.0))]
     assert len(packed) == 2 and len({p.name for p in packed}) == 2
     for p, q in zip(packed, alone):
         ours, theirs = load_record(p), load_record(q)
         assert {**ours.meta["args"], "results_dir": None} == {**theirs.meta["args"], "results_dir": None}
-        assert ours.meta["args"]["num_policies"] == 1 and ours.meta.keys() == theirs.meta.keys()
+        assert ours.meta.keys() == theirs.meta.keys()
         assert [h.keys() for h in ours.meta["history"]] == [h.keys() for h in theirs.meta["history"]]
         np.testing.assert_array_equal(ours.returns, theirs.returns)
         a, b = flatten_dict(ours.params["actor"]), flatten_dict(theirs.params["actor"])
@@ -40,16 +42,16 @@ def test_two_policies_in_one_program_are_two_separate_runs(pendulum_mixed, tmp_p
 
 
 def test_listed_settings_are_floats_or_the_seed_and_one_value_per_policy():
-    argv, varied = td3_bc.listed_values(["--td3_alpha", "1.0,2.5", "--seed", "3,9", "--batch_size", "64"])
+    argv, varied = listed_values(td3_bc.Args, ["--td3_alpha", "1.0,2.5", "--seed", "3,9", "--batch_size", "64"])
     assert argv == ["--td3_alpha", "1.0", "--seed", "3", "--batch_size", "64"] and varied == {"td3_alpha": [1.0, 2.5], "seed": [3, 9]}
-    runs = td3_bc.policy_args(td3_bc.Args(num_policies=2), varied)
-    assert [(r.seed, r.td3_alpha, r.num_policies) for r in runs] == [(3, 1.0, 1), (9, 2.5, 1)]
+    runs = policy_args(td3_bc.Args(), 2, varied)
+    assert [(r.seed, r.td3_alpha) for r in runs] == [(3, 1.0), (9, 2.5)]
     with pytest.raises(SystemExit, match="--batch_size cannot differ between the policies of one program"):
-        td3_bc.listed_values(["--batch_size", "64,128"])
+        listed_values(td3_bc.Args, ["--batch_size", "64,128"])
     with pytest.raises(SystemExit, match="--lr cannot differ between packed policies"):
-        td3_bc.policy_args(td3_bc.Args(num_policies=2), {"lr": [1e-3, 3e-4]})
+        policy_args(td3_bc.Args(), 2, {"lr": [1e-3, 3e-4]})
     with pytest.raises(SystemExit, match="--num_policies 3: every listed setting needs 3 values"):
-        td3_bc.policy_args(td3_bc.Args(num_policies=3), {"td3_alpha": [1.0, 2.5]})
+        policy_args(td3_bc.Args(), 3, {"td3_alpha": [1.0, 2.5]})
 
 
 def test_a_packed_sweep_writes_the_records_an_unpacked_one_would(sweep_config, tmp_path):
@@ -68,10 +70,10 @@ def test_a_packed_sweep_writes_the_records_an_unpacked_one_would(sweep_config, t
 def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_mixed, tmp_path):
     """The pack is killed after its first checkpoint; continued with the same arguments and listed values (the CLI's
     comma lists), both policies' records equal those of a pack never stopped."""
-    run = dict(TINY, num_updates=1200, eval_interval=100)
-    flags = [x for k, v in run.items() for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))]
+    run_args = dict(TINY, num_updates=1200, eval_interval=100)
+    flags = [x for k, v in run_args.items() for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))]
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, str(REPO / "algorithms/td3_bc.py"), "--dataset", pendulum_mixed, *flags,
+    proc = subprocess.Popen([sys.executable, "-m", "unifloral_kit.run", "algorithms/td3_bc.py", "--dataset", pendulum_mixed, *flags,
                              "--num_policies", "2", "--td3_alpha", "1.0,4.0", "--results_dir", str(killed),
                              "--checkpoint_interval_s", "0"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 180
@@ -81,8 +83,10 @@ def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_m
     proc.wait()
     assert list(killed.glob(".inprogress/*/checkpoint.msgpack")) and not list(killed.glob("*.npz"))
     listed = {"td3_alpha": [1.0, 4.0]}
-    resumed = td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(killed), resume=True, num_policies=2, **run), listed)
-    straight = td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "straight"), num_policies=2, **run), listed)
+    resumed = run(td3_bc, td3_bc.Args(dataset=pendulum_mixed, results_dir=str(killed), **run_args),
+                  Options(num_policies=2, resume=True), listed)
+    straight = run(td3_bc, td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "straight"), **run_args),
+                   Options(num_policies=2), listed)
     for p, q in zip(resumed, straight):
         ours, theirs = load_record(p), load_record(q)
         np.testing.assert_array_equal(ours.returns, theirs.returns)
@@ -94,7 +98,7 @@ def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_m
 def test_a_listed_float_the_program_branches_on_is_refused_before_training(pendulum_mixed, tmp_path):
     """unifloral.py compiles a term out when its coefficient is exactly 0, so diversity_coef 0,5 cannot share a program."""
     uni = load_method("unifloral")
-    args = uni.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), num_policies=2, batch_size=32,
+    args = uni.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), batch_size=32,
                     actor_hidden_dims=(16,), critic_hidden_dims=(16,))
     with pytest.raises(SystemExit, match="--diversity_coef: one of these decides the program's structure"):
-        uni.main(args, {"diversity_coef": [0.0, 5.0]})
+        run(uni, args, Options(num_policies=2), {"diversity_coef": [0.0, 5.0]})

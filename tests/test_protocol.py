@@ -9,7 +9,8 @@ import pytest
 import yaml
 
 from conftest import REPO, load_method
-from unifloral_kit import bandit
+from unifloral_kit import bandit, records
+from unifloral_kit.data import DatasetInfo
 from unifloral_kit.records import iter_records
 from unifloral_kit.sweep import ConfigError, SweepArgs, load_config, parse_method_args, sweep
 
@@ -104,12 +105,11 @@ def test_bootstrap_ci_contains_the_mean_and_shrinks_with_repeats():
 
 
 def write_record(bc, tmp_path, algorithm, dataset, returns):
-    bc.ALGORITHM = algorithm
-    info = bc.DatasetInfo(dataset, gym.spec("InvertedPendulum-v5"), np.array([-3.0]), np.array([3.0]), 0.0, 100.0,
-                          np.array([10]))
+    info = DatasetInfo(dataset, gym.spec("InvertedPendulum-v5"), np.array([-3.0]), np.array([3.0]), 0.0, 100.0,
+                       np.array([10]))
     args = bc.Args(results_dir=str(tmp_path))
-    return bc.write_record(args, info, np.asarray(returns, float), {"actor": {"w": np.zeros(2)}}, 1.0, [],
-                           f"{algorithm}-{np.random.randint(1 << 30)}", None)
+    return records.write_record(f"{algorithm}.py", args, info, np.asarray(returns, float),
+                                {"actor": {"w": np.zeros(2)}}, [], None, 1.0)
 
 
 def test_grouping_reads_content_and_skips_foreign_or_truncated_files(tmp_path, capsys):

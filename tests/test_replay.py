@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import load_method
+from conftest import REPO, load_method
 from unifloral_kit.records import load_record
 from unifloral_kit.replay import ReplayArgs, replay
 
@@ -54,3 +54,21 @@ def test_replay_errors_are_one_line(bc_record, tmp_path):
         with pytest.raises(SystemExit, match=message) as e:
             replay(ReplayArgs(record=str(path)))
         assert "\n" not in str(e.value)
+
+
+def test_a_record_written_before_the_runner_still_loads_everywhere(pendulum_expert, tmp_path, capsys):
+    """tests/fixtures/legacy-td3_bc-v1.npz was written by td3_bc.py when the runner's flags (num_policies, resume, ...)
+    were still in every method file: the bandit, the aggregates and replay read it, and replay reproduces its returns."""
+    import shutil
+
+    from unifloral_kit import bandit
+
+    legacy = REPO / "tests" / "fixtures" / "legacy-td3_bc-v1.npz"
+    rec = load_record(legacy)
+    assert "num_policies" in rec.meta["args"] and rec.meta["dataset"] == pendulum_expert
+    np.testing.assert_array_equal(replay(ReplayArgs(record=str(legacy)))["returns"], rec.returns)
+    shutil.copy(legacy, tmp_path / legacy.name)
+    groups = bandit.load_groups(tmp_path)
+    assert len(groups) == 1 and groups[0].algorithm == "td3_bc"
+    bandit.run(bandit.BanditArgs(results_dir=str(tmp_path), repeats=10, bootstrap=10, max_pulls=5, plots=False))
+    assert (tmp_path / "bandit" / "tuning_curves.csv").exists()

@@ -1,4 +1,5 @@
-"""Long runs survive: a killed run resumes bit-identically, SIGTERM checkpoints, divergence is recorded, seeds repeat."""
+"""Long runs survive (the runner): a killed run resumes bit-identically, SIGTERM checkpoints, divergence is recorded,
+seeds repeat; and the runner with one policy writes the record the plain file writes."""
 
 import re
 import signal
@@ -14,11 +15,15 @@ import pytest
 from conftest import REPO, load_method
 from unifloral_kit import bandit
 from unifloral_kit.records import iter_records, load_record
+from unifloral_kit.run import Options, run
 from unifloral_kit.sweep import SweepArgs, sweep
 
 td3_bc = load_method("td3_bc")
 RUN = dict(num_updates=1200, eval_interval=100, eval_episodes=2, eval_workers=2, eval_final_episodes=6, batch_size=32,
            hidden_dims=(32, 32))
+
+
+RUNNER = [sys.executable, "-m", "unifloral_kit.run", "algorithms/td3_bc.py"]
 
 
 def argv(**kw):
@@ -38,16 +43,15 @@ def same_params(a, b):
 
 def test_a_killed_run_resumes_and_finishes_bit_identically(pendulum_mixed, tmp_path):
     killed = tmp_path / "killed"
-    run = [sys.executable, str(REPO / "algorithms/td3_bc.py"),
-           *argv(dataset=pendulum_mixed, results_dir=killed, checkpoint_interval_s=0, **RUN)]
-    proc = subprocess.Popen(run, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    command = [*RUNNER, *argv(dataset=pendulum_mixed, results_dir=killed, checkpoint_interval_s=0, **RUN)]
+    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 180
     while not checkpoints(killed) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert checkpoints(killed) and not list(killed.glob("*.npz")), "the run should die between its checkpoints and its end"
-    resumed = load_record(td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(killed), resume=True, **RUN)))
+    resumed = load_record(run(td3_bc, td3_bc.Args(dataset=pendulum_mixed, results_dir=str(killed), **RUN), Options(resume=True)))
     straight = load_record(td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "straight"), **RUN)))
     assert same_params(resumed.params, straight.params)
     np.testing.assert_array_equal(resumed.returns, straight.returns)
@@ -56,8 +60,8 @@ def test_a_killed_run_resumes_and_finishes_bit_identically(pendulum_mixed, tmp_p
 
 
 def test_sigterm_saves_a_checkpoint_and_names_the_resume_command(pendulum_mixed, tmp_path):
-    run = [sys.executable, "-u", str(REPO / "algorithms/td3_bc.py"), *argv(dataset=pendulum_mixed, results_dir=tmp_path, **RUN)]
-    proc = subprocess.Popen(run, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    command = [sys.executable, "-u", *RUNNER[1:], *argv(dataset=pendulum_mixed, results_dir=tmp_path, **RUN)]
+    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in proc.stdout:  # the first evaluation: training (and its signal handling) has started
         if "100/1200 updates" in line:
             break
@@ -66,13 +70,12 @@ def test_sigterm_saves_a_checkpoint_and_names_the_resume_command(pendulum_mixed,
     assert proc.returncode != 0 and "checkpoint saved" in err, err
     run_id = re.search(r"--resume_id (\S+)", err).group(1)
     assert [p.parent.name for p in checkpoints(tmp_path)] == [run_id]
-    rec = load_record(td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), resume_id=run_id, **RUN)))
+    rec = load_record(run(td3_bc, td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), **RUN), Options(resume_id=run_id)))
     assert rec.meta["run_id"] == run_id and rec.meta["history"][-1]["updates"] == 1200 and not checkpoints(tmp_path)
 
 
 def test_resume_refuses_other_arguments_and_corrupt_checkpoints(pendulum_mixed, tmp_path):
-    proc = subprocess.Popen([sys.executable, str(REPO / "algorithms/td3_bc.py"),
-                             *argv(dataset=pendulum_mixed, results_dir=tmp_path, checkpoint_interval_s=0, **RUN)],
+    proc = subprocess.Popen([*RUNNER, *argv(dataset=pendulum_mixed, results_dir=tmp_path, checkpoint_interval_s=0, **RUN)],
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     while not checkpoints(tmp_path) and proc.poll() is None:
         time.sleep(0.02)
@@ -80,25 +83,52 @@ def test_resume_refuses_other_arguments_and_corrupt_checkpoints(pendulum_mixed, 
     proc.wait()
     run_id = checkpoints(tmp_path)[0].parent.name
     with pytest.raises(SystemExit, match=r"started with other arguments \(lr=0.0003\)") as e:
-        td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), resume_id=run_id, **{**RUN, "lr": 1e-3}))
+        run(td3_bc, td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), **{**RUN, "lr": 1e-3}), Options(resume_id=run_id))
     assert "\n" not in str(e.value)
     path = checkpoints(tmp_path)[0]
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(SystemExit, match="is missing or unreadable"):
-        td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), resume_id=run_id, **RUN))
+        run(td3_bc, td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), **RUN), Options(resume_id=run_id))
 
 
 def test_a_diverging_run_stops_and_records_its_last_finite_policy(pendulum_mixed, tmp_path, capsys):
     args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), lr=1e4, **RUN)
     rec = load_record(td3_bc.main(args))
     out = capsys.readouterr().out
-    assert rec.meta["diverged"] and 1 <= rec.meta["diverged_at"] <= 1200 and "diverged:" in out
+    assert rec.meta["diverged"] and 1 <= rec.meta["diverged_at"] <= 1200 and "diverged at update" in out
     assert np.isfinite(rec.returns).all() and len(rec.returns) == 6
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(rec.params))
     groups = bandit.load_groups(tmp_path)
     assert groups[0].diverged == 1
     bandit.run(bandit.BanditArgs(results_dir=str(tmp_path), repeats=10, bootstrap=10, max_pulls=5, plots=False))
     assert "1 diverged" in capsys.readouterr().out
+
+
+def test_a_diverging_packed_policy_is_frozen_while_the_other_trains_on(pendulum_mixed, tmp_path):
+    """gamma 5 makes policy 1's targets grow without bound; policy 0 (gamma 0.99) is the run started alone."""
+    args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "packed"), **RUN)
+    packed = [load_record(p) for p in run(td3_bc, args, Options(num_policies=2), {"gamma": [0.99, 5.0]})]
+    assert not packed[0].meta["diverged"] and packed[1].meta["diverged"]
+    assert len(packed[0].meta["history"]) == 12 > len(packed[1].meta["history"])
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(packed[1].params))
+    alone = load_record(td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "alone"), **RUN)))
+    np.testing.assert_array_equal(packed[0].returns, alone.returns)
+
+
+SAME = dict(num_updates=100, eval_interval=50, eval_episodes=2, eval_workers=2, eval_final_episodes=3, batch_size=16)
+
+
+@pytest.mark.parametrize("method", ["bc", "td3_bc", "iql", "sac_n", "dt", "unifloral"])
+def test_the_runner_with_one_policy_writes_the_record_the_file_writes(method, pendulum_mixed, tmp_path):
+    """Parameters bit for bit, the same returns and history (mopo's: tests/test_model_based.py)."""
+    module = load_method(method)
+    size = {"unifloral": dict(actor_hidden_dims=(16,), critic_hidden_dims=(16,))}.get(method, {"hidden_dims": (16,)})
+    size = SIZES.get(method, {}) if method == "dt" else {**size, **SIZES.get(method, {})}
+    make = lambda where: module.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / where), seed=3, **SAME, **size)
+    alone, ran = load_record(module.main(make("file"))), load_record(run(module, make("runner")))
+    assert same_params(alone.params, ran.params) and np.array_equal(alone.returns, ran.returns)
+    assert alone.meta["history"] == ran.meta["history"] and alone.meta["args"] == ran.meta["args"] | {
+        "results_dir": alone.meta["args"]["results_dir"]}
 
 
 TINY = dict(num_updates=100, eval_interval=50, eval_episodes=2, eval_workers=2, eval_final_episodes=3, batch_size=16)

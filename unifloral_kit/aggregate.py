@@ -21,7 +21,9 @@ import numpy as np
 
 DEFAULT_PULLS = (1, 10, 100)
 
-GAP_THRESHOLD = 100.0  # the optimality gap counts how far scores fall short of the expert's (score 100)
+GAP_THRESHOLD = (
+    100.0  # the optimality gap counts how far scores fall short of the expert's (score 100)
+)
 
 
 @contextlib.contextmanager
@@ -40,8 +42,12 @@ def metric_functions() -> dict:
     """name -> function of a (repeats x datasets) score matrix, from rliable."""
     from rliable import metrics
 
-    return {"IQM": metrics.aggregate_iqm, "median": metrics.aggregate_median, "mean": metrics.aggregate_mean,
-            "optimality gap": lambda x: metrics.aggregate_optimality_gap(x, gamma=GAP_THRESHOLD)}
+    return {
+        "IQM": metrics.aggregate_iqm,
+        "median": metrics.aggregate_median,
+        "mean": metrics.aggregate_mean,
+        "optimality gap": lambda x: metrics.aggregate_optimality_gap(x, gamma=GAP_THRESHOLD),
+    }
 
 
 def shared_datasets(normalised: dict) -> tuple[list[str], list[str]]:
@@ -54,7 +60,9 @@ def shared_datasets(normalised: dict) -> tuple[list[str], list[str]]:
         raw = [m for m in methods if normalised.get((m, d)) is False]
         missing = [m for m in methods if (m, d) not in normalised]
         if raw:
-            notes.append(f"{d}: left out of the aggregate (no reference scores for {', '.join(raw)}: raw returns)")
+            notes.append(
+                f"{d}: left out of the aggregate (no reference scores for {', '.join(raw)}: raw returns)"
+            )
         elif missing:
             notes.append(f"{d}: left out of the aggregate (no records of {', '.join(missing)})")
         else:
@@ -75,10 +83,19 @@ def interval_estimates(matrices: dict, reps: int, confidence: float, seed: int) 
 
     funcs = metric_functions()
     with seeded_bootstrap(seed):
-        point, interval = rly.get_interval_estimates(matrices, lambda x: np.array([f(x) for f in funcs.values()]),
-                                                     reps=reps, confidence_interval_size=confidence)
-    return {m: {name: (float(point[m][i]), float(interval[m][0, i]), float(interval[m][1, i]))
-                for i, name in enumerate(funcs)} for m in matrices}
+        point, interval = rly.get_interval_estimates(
+            matrices,
+            lambda x: np.array([f(x) for f in funcs.values()]),
+            reps=reps,
+            confidence_interval_size=confidence,
+        )
+    return {
+        m: {
+            name: (float(point[m][i]), float(interval[m][0, i]), float(interval[m][1, i]))
+            for i, name in enumerate(funcs)
+        }
+        for m in matrices
+    }
 
 
 def improvement_estimates(matrices: dict, reps: int, confidence: float, seed: int) -> dict:
@@ -87,13 +104,22 @@ def improvement_estimates(matrices: dict, reps: int, confidence: float, seed: in
     from rliable import library as rly
     from rliable import metrics
 
-    pairs = {f"{a}\t{b}": (matrices[a], matrices[b]) for a, b in itertools.permutations(sorted(matrices), 2)}
+    pairs = {
+        f"{a}\t{b}": (matrices[a], matrices[b])
+        for a, b in itertools.permutations(sorted(matrices), 2)
+    }
     if not pairs:
         return {}
     with seeded_bootstrap(seed):
-        point, interval = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
-                                                     confidence_interval_size=confidence)
-    return {tuple(k.split("\t")): (float(point[k]), *map(float, np.ravel(interval[k]))) for k in pairs}
+        point, interval = rly.get_interval_estimates(
+            pairs,
+            metrics.probability_of_improvement,
+            reps=reps,
+            confidence_interval_size=confidence,
+        )
+    return {
+        tuple(k.split("\t")): (float(point[k]), *map(float, np.ravel(interval[k]))) for k in pairs
+    }
 
 
 def interval_widths(est: np.ndarray) -> np.ndarray:
@@ -105,19 +131,31 @@ def interval_widths(est: np.ndarray) -> np.ndarray:
 def plot_intervals(estimates: dict, out_dir: Path) -> Path:
     """aggregate.png: one panel per metric, methods as rows, one colour per budget (estimate and interval)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     budgets, methods = sorted(estimates), sorted(next(iter(estimates.values())))
     names = list(metric_functions())
-    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 0.6 + 0.55 * len(methods) * len(budgets)),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        1,
+        len(names),
+        figsize=(3.6 * len(names), 0.6 + 0.55 * len(methods) * len(budgets)),
+        squeeze=False,
+    )
     for ax, name in zip(axes[0], names):
         for j, p in enumerate(budgets):
             y = np.arange(len(methods)) + (j - (len(budgets) - 1) / 2) * 0.8 / len(budgets)
             est = np.array([estimates[p][m][name] for m in methods])
-            ax.errorbar(est[:, 0], y, xerr=interval_widths(est), fmt="o", capsize=3,
-                        color=f"C{j}", label=f"{p} pull{'s' * (p > 1)}")
+            ax.errorbar(
+                est[:, 0],
+                y,
+                xerr=interval_widths(est),
+                fmt="o",
+                capsize=3,
+                color=f"C{j}",
+                label=f"{p} pull{'s' * (p > 1)}",
+            )
         ax.set_yticks(np.arange(len(methods)), methods if ax is axes[0, 0] else [""] * len(methods))
         ax.set_title(name + (" (lower is better)" if name == "optimality gap" else ""), fontsize=10)
         ax.set_xlabel("normalised score")
@@ -134,6 +172,7 @@ def plot_profiles(matrices: dict, pulls: int, reps: int, seed: int, out_dir: Pat
     """profiles-<pulls>.png: the fraction of (repeat, dataset) scores above each threshold, with rliable's
     bootstrap band, one curve per method."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from rliable import library as rly
@@ -145,8 +184,16 @@ def plot_profiles(matrices: dict, pulls: int, reps: int, seed: int, out_dir: Pat
         profiles, cis = rly.create_performance_profile(matrices, taus, reps=reps)
     fig, ax = plt.subplots(figsize=(6, 4))
     colours = {m: f"C{i}" for i, m in enumerate(sorted(matrices))}
-    plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=cis, colors=colours, ax=ax,
-                                         xlabel=r"normalised score $\tau$", labelsize="medium", ticklabelsize="small")
+    plot_utils.plot_performance_profiles(
+        profiles,
+        taus,
+        performance_profile_cis=cis,
+        colors=colours,
+        ax=ax,
+        xlabel=r"normalised score $\tau$",
+        labelsize="medium",
+        ticklabelsize="small",
+    )
     ax.set_ylabel(r"fraction of runs with score $> \tau$")
     ax.set_title(f"performance profiles after {pulls} pull{'s' * (pulls > 1)}")
     ax.legend([plt.Line2D([], [], color=c) for c in colours.values()], list(colours), fontsize=8)
@@ -160,6 +207,7 @@ def plot_profiles(matrices: dict, pulls: int, reps: int, seed: int, out_dir: Pat
 def plot_improvement(improvement: dict, out_dir: Path) -> Path:
     """improvement.png: P(method > other) with its interval, one row per ordered pair, one colour per budget."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -169,8 +217,15 @@ def plot_improvement(improvement: dict, out_dir: Path) -> Path:
     for j, p in enumerate(budgets):
         y = np.arange(len(pairs)) + (j - (len(budgets) - 1) / 2) * 0.8 / len(budgets)
         est = np.array([improvement[p][pair] for pair in pairs])
-        ax.errorbar(est[:, 0], y, xerr=interval_widths(est), fmt="o", capsize=3,
-                    color=f"C{j}", label=f"{p} pull{'s' * (p > 1)}")
+        ax.errorbar(
+            est[:, 0],
+            y,
+            xerr=interval_widths(est),
+            fmt="o",
+            capsize=3,
+            color=f"C{j}",
+            label=f"{p} pull{'s' * (p > 1)}",
+        )
     ax.axvline(0.5, color="grey", lw=0.8, ls="--")
     ax.set_yticks(np.arange(len(pairs)), [f"P({a} > {b})" for a, b in pairs])
     ax.set_xlim(0, 1)
@@ -183,16 +238,27 @@ def plot_improvement(improvement: dict, out_dir: Path) -> Path:
     return path
 
 
-def aggregate(curves: dict, normalised: dict, pulls: list[int], out_dir: Path, reps: int = 1000,
-              confidence: float = 0.95, seed: int = 0, plots: bool = True) -> dict:
+def aggregate(
+    curves: dict,
+    normalised: dict,
+    pulls: list[int],
+    out_dir: Path,
+    reps: int = 1000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    plots: bool = True,
+) -> dict:
     """Write aggregate.csv and improvement.csv (and their figures, and one profile figure per budget) for the bandit's
     curves. Returns the estimates ({pulls: {method: {metric: (est, lo, hi)}}}), the improvement probabilities, the
     datasets used, the notes on the datasets left out, and the paths written."""
     datasets, notes = shared_datasets(normalised)
     result = {"estimates": {}, "improvement": {}, "datasets": datasets, "notes": notes, "paths": []}
     if not datasets or not pulls:
-        result["notes"].append("no dataset is shared by every method with normalised scores: no aggregate written"
-                               if not datasets else "no budget within --max_pulls: no aggregate written")
+        result["notes"].append(
+            "no dataset is shared by every method with normalised scores: no aggregate written"
+            if not datasets
+            else "no budget within --max_pulls: no aggregate written"
+        )
         return result
     matrices = {p: score_matrices(curves, datasets, p) for p in pulls}
     for p in pulls:
@@ -209,13 +275,17 @@ def aggregate(curves: dict, normalised: dict, pulls: list[int], out_dir: Path, r
     imp_path = out_dir / "improvement.csv"
     with open(imp_path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["method", "other", "pulls", "probability", "ci_low", "ci_high", "datasets"])
+        writer.writerow(
+            ["method", "other", "pulls", "probability", "ci_low", "ci_high", "datasets"]
+        )
         for p, by_pair in result["improvement"].items():
             writer.writerows([a, b, p, *est, shared] for (a, b), est in by_pair.items())
     result["paths"] += [agg_path, imp_path]
     if plots:
         result["paths"].append(plot_intervals(result["estimates"], out_dir))
-        result["paths"] += [plot_profiles(matrices[p], p, min(reps, 200), seed, out_dir) for p in pulls]
+        result["paths"] += [
+            plot_profiles(matrices[p], p, min(reps, 200), seed, out_dir) for p in pulls
+        ]
         if any(result["improvement"].values()):
             result["paths"].append(plot_improvement(result["improvement"], out_dir))
     return result

@@ -41,7 +41,9 @@ class BanditArgs:
     bootstrap: int = 1000  # bootstrap resamples
     seed: int = 0  # seeds subsampling, pulls and bootstrap
     plots: bool = True  # write PNG plots (tuning curves, ranked policies, aggregates)
-    aggregate_pulls: tuple[int, ...] = DEFAULT_PULLS  # budgets for the aggregates across datasets (IQM, profiles, ...)
+    aggregate_pulls: tuple[int, ...] = (
+        DEFAULT_PULLS  # budgets for the aggregates across datasets (IQM, profiles, ...)
+    )
 
 
 class Group:
@@ -52,14 +54,16 @@ class Group:
         self.label = algorithm if group in (None, algorithm) else f"{algorithm} [{group}]"
         self.diverged = sum(bool(r.meta.get("diverged")) for r in records)
         args = [r.meta["args"] for r in records]
-        self.varying = sorted(k for k in set().union(*args) if len({json.dumps(a.get(k)) for a in args}) > 1)
+        self.varying = sorted(
+            k for k in set().union(*args) if len({json.dumps(a.get(k)) for a in args}) > 1
+        )
         self.normalised = all(r.meta["normalised"] for r in records)
         self.units = "normalised score" if self.normalised else "return (unnormalised)"
         episodes = [r.scores if self.normalised else r.returns for r in records]
         self.counts = np.array([len(e) for e in episodes])
         self.episodes = np.zeros((len(episodes), self.counts.max()))
         for i, e in enumerate(episodes):
-            self.episodes[i, :len(e)] = e
+            self.episodes[i, : len(e)] = e
         self.true_means = np.array([e.mean() for e in episodes])
         self.all_episodes = episodes
 
@@ -99,7 +103,9 @@ def ucb_curves(episodes, counts, true_means, policies, max_pulls, alpha, repeats
 def bootstrap_ci(curves, confidence, resamples, rng):
     """Percentile bootstrap of the mean over repeats, for every pull count at once."""
     repeats = len(curves)
-    weights = rng.multinomial(repeats, np.full(repeats, 1 / repeats), size=resamples)  # (resamples, repeats)
+    weights = rng.multinomial(
+        repeats, np.full(repeats, 1 / repeats), size=resamples
+    )  # (resamples, repeats)
     means = weights @ curves / repeats
     tail = 100 * (1 - confidence) / 2
     return np.percentile(means, tail, axis=0), np.percentile(means, 100 - tail, axis=0)
@@ -112,7 +118,10 @@ def load_groups(results_dir):
         records[(rec.meta["algorithm"], rec.meta["dataset"], rec.meta.get("group"))].append(rec)
     if not records:
         raise SystemExit(f"error: no result records under {results_dir}")
-    return [Group(a, d, g, rs) for (a, d, g), rs in sorted(records.items(), key=lambda kv: tuple(map(str, kv[0])))]
+    return [
+        Group(a, d, g, rs)
+        for (a, d, g), rs in sorted(records.items(), key=lambda kv: tuple(map(str, kv[0])))
+    ]
 
 
 def safe_name(text: str) -> str:
@@ -121,6 +130,7 @@ def safe_name(text: str) -> str:
 
 def plot_curves(rows_by_dataset, out_dir: Path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -146,6 +156,7 @@ def plot_curves(rows_by_dataset, out_dir: Path):
 def plot_summary(rows_by_dataset, out_dir: Path) -> Path:
     """The paper's main figure: one panel per dataset, one curve and band per method, log-scaled pulls, one legend."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -164,7 +175,7 @@ def plot_summary(rows_by_dataset, out_dir: Path) -> Path:
         ax.set_title(dataset, fontsize=9)
         ax.set_xlabel("online evaluations (pulls)")
         ax.set_ylabel(rows_by_dataset[dataset][0][0].units)
-    for ax in list(axes.flat)[len(datasets):]:
+    for ax in list(axes.flat)[len(datasets) :]:
         ax.axis("off")
     handles = [plt.Line2D([], [], color=colours[label]) for label in labels]
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), frameon=False)
@@ -189,8 +200,13 @@ def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100), iqm=
     for p, by_method in (iqm or {}).items():
         columns.append(("IQM", p))
         cells.update({(label, "IQM", p): est for label, est in by_method.items()})
-    lines = ["| method | " + " | ".join(f"{d} @ {p}" for d, p in columns) + " |", "|---" * (len(columns) + 1) + "|"]
-    best = {c: max(cells[(label, *c)][0] for label in labels if (label, *c) in cells) for c in columns}
+    lines = [
+        "| method | " + " | ".join(f"{d} @ {p}" for d, p in columns) + " |",
+        "|---" * (len(columns) + 1) + "|",
+    ]
+    best = {
+        c: max(cells[(label, *c)][0] for label in labels if (label, *c) in cells) for c in columns
+    }
     for label in labels:
         row = []
         for c in columns:
@@ -202,15 +218,25 @@ def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100), iqm=
             row.append(f"**{text}**" if m == best[c] else text)
         lines.append(f"| {label} | " + " | ".join(row) + " |")
     path = out_dir / "summary.md"
-    note = " IQM: interquartile mean over the shared datasets (rliable, stratified bootstrap)." if iqm else ""
-    path.write_text("Score of the policy the UCB bandit picks after N pulls (mean [95% CI]); best per column in bold."
-                    + note + "\n\n" + "\n".join(lines) + "\n")
+    note = (
+        " IQM: interquartile mean over the shared datasets (rliable, stratified bootstrap)."
+        if iqm
+        else ""
+    )
+    path.write_text(
+        "Score of the policy the UCB bandit picks after N pulls (mean [95% CI]); best per column in bold."
+        + note
+        + "\n\n"
+        + "\n".join(lines)
+        + "\n"
+    )
     return path
 
 
 def plot_ranked_policies(group: Group, out_dir: Path):
     """Each policy's mean, +-1 std band, min and max, sorted by mean: shows the distractors."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -240,39 +266,69 @@ def print_aggregate(agg: dict):
         print(f"note: {note}")
     if not agg["estimates"]:
         return
-    print(f"\nAcross {len(agg['datasets'])} dataset(s) ({', '.join(agg['datasets'])}); normalised score, "
-          f"rliable stratified bootstrap:")
+    print(
+        f"\nAcross {len(agg['datasets'])} dataset(s) ({', '.join(agg['datasets'])}); normalised score, "
+        f"rliable stratified bootstrap:"
+    )
     for p, by_method in agg["estimates"].items():
         for m, by_metric in by_method.items():
-            print(f"  {m} @ {p} pulls: " + "; ".join(f"{name} {e:.1f} [{lo:.1f}, {hi:.1f}]"
-                                                   for name, (e, lo, hi) in by_metric.items()))
+            print(
+                f"  {m} @ {p} pulls: "
+                + "; ".join(
+                    f"{name} {e:.1f} [{lo:.1f}, {hi:.1f}]"
+                    for name, (e, lo, hi) in by_metric.items()
+                )
+            )
         for (a, b), (e, lo, hi) in agg["improvement"][p].items():
             print(f"  P({a} > {b}) @ {p} pulls: {e:.2f} [{lo:.2f}, {hi:.2f}]")
 
 
 def run(args: BanditArgs):
-    if min(args.repeats, args.policies, args.max_pulls, args.bootstrap) <= 0 or not 0 < args.confidence < 1:
-        raise SystemExit("error: --repeats, --policies, --max_pulls, --bootstrap must be positive; 0 < --confidence < 1")
+    if (
+        min(args.repeats, args.policies, args.max_pulls, args.bootstrap) <= 0
+        or not 0 < args.confidence < 1
+    ):
+        raise SystemExit(
+            "error: --repeats, --policies, --max_pulls, --bootstrap must be positive; 0 < --confidence < 1"
+        )
     out_dir = Path(args.out_dir or Path(args.results_dir) / "bandit")
     out_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
     rows, by_dataset, table, curves_by_key, normalised = [], defaultdict(list), [], {}, {}
     groups = load_groups(args.results_dir)
-    print(f"[bandit] {len(groups)} group(s) under {args.results_dir} (algorithm, dataset, sweep group):")
+    print(
+        f"[bandit] {len(groups)} group(s) under {args.results_dir} (algorithm, dataset, sweep group):"
+    )
     for g in groups:
-        print(f"  {g.label} on {g.dataset}: {len(g.counts)} policies ({g.diverged} diverged, included); "
-              f"arguments that vary: {', '.join(g.varying) or 'none'}")
+        print(
+            f"  {g.label} on {g.dataset}: {len(g.counts)} policies ({g.diverged} diverged, included); "
+            f"arguments that vary: {', '.join(g.varying) or 'none'}"
+        )
     for g in groups:
         if len(g.counts) < args.policies:
-            print(f"warning: {g.label} on {g.dataset}: only {len(g.counts)} policies (< K={args.policies}); "
-                  f"every bandit run uses all of them", file=sys.stderr)
-        curves, _, _ = ucb_curves(g.episodes, g.counts, g.true_means, args.policies, args.max_pulls, args.ucb_alpha,
-                            args.repeats, rng)
+            print(
+                f"warning: {g.label} on {g.dataset}: only {len(g.counts)} policies (< K={args.policies}); "
+                f"every bandit run uses all of them",
+                file=sys.stderr,
+            )
+        curves, _, _ = ucb_curves(
+            g.episodes,
+            g.counts,
+            g.true_means,
+            args.policies,
+            args.max_pulls,
+            args.ucb_alpha,
+            args.repeats,
+            rng,
+        )
         curves_by_key[g.label, g.dataset], normalised[g.label, g.dataset] = curves, g.normalised
         mean = curves.mean(0)
         low, high = bootstrap_ci(curves, args.confidence, args.bootstrap, rng)
         by_dataset[g.dataset].append((g, mean, low, high))
-        rows += [(g.algorithm, g.group, g.dataset, t + 1, mean[t], low[t], high[t], g.units) for t in range(args.max_pulls)]
+        rows += [
+            (g.algorithm, g.group, g.dataset, t + 1, mean[t], low[t], high[t], g.units)
+            for t in range(args.max_pulls)
+        ]
         at = [p for p in TABLE_PULLS if p < args.max_pulls] + [args.max_pulls]
         table.append((g, len(g.counts), [(p, mean[p - 1], low[p - 1], high[p - 1]) for p in at]))
         if args.plots:
@@ -280,22 +336,45 @@ def run(args: BanditArgs):
     csv_path = out_dir / "tuning_curves.csv"
     with open(csv_path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["algorithm", "group", "dataset", "pulls", "mean", "ci_low", "ci_high", "units"])
+        writer.writerow(
+            ["algorithm", "group", "dataset", "pulls", "mean", "ci_low", "ci_high", "units"]
+        )
         writer.writerows(rows)
-    plots = (plot_curves(by_dataset, out_dir) + [plot_summary(by_dataset, out_dir)]) if args.plots else []
+    plots = (
+        (plot_curves(by_dataset, out_dir) + [plot_summary(by_dataset, out_dir)])
+        if args.plots
+        else []
+    )
     budgets = sorted({p for p in args.aggregate_pulls if 0 < p <= args.max_pulls})
-    agg = aggregate(curves_by_key, normalised, budgets, out_dir, args.bootstrap, args.confidence, args.seed, args.plots)
-    iqm = {p: {m: est["IQM"] for m, est in by_method.items()} for p, by_method in agg["estimates"].items()}
+    agg = aggregate(
+        curves_by_key,
+        normalised,
+        budgets,
+        out_dir,
+        args.bootstrap,
+        args.confidence,
+        args.seed,
+        args.plots,
+    )
+    iqm = {
+        p: {m: est["IQM"] for m, est in by_method.items()}
+        for p, by_method in agg["estimates"].items()
+    }
     summary = write_summary_table(by_dataset, out_dir, iqm=iqm)
-    print(f"UCB tuning budget: {args.repeats} repeats, K={args.policies}, alpha={args.ucb_alpha}, "
-          f"{int(args.confidence * 100)}% bootstrap CI")
+    print(
+        f"UCB tuning budget: {args.repeats} repeats, K={args.policies}, alpha={args.ucb_alpha}, "
+        f"{int(args.confidence * 100)}% bootstrap CI"
+    )
     for g, n, entries in table:
         print(f"\n{g.label} on {g.dataset} ({n} policies; {g.units})")
         print("  " + "  ".join(f"{'N=' + str(p):>20}" for p, *_ in entries))
         print("  " + "  ".join(f"{m:7.1f} [{lo:5.1f},{hi:5.1f}]" for _, m, lo, hi in entries))
     print_aggregate(agg)
-    print(f"\nCSV: {csv_path}\ntable: {summary}" + "".join(f"\nplot: {p}" for p in plots)
-          + "".join(f"\naggregate: {p}" for p in agg["paths"]))
+    print(
+        f"\nCSV: {csv_path}\ntable: {summary}"
+        + "".join(f"\nplot: {p}" for p in plots)
+        + "".join(f"\naggregate: {p}" for p in agg["paths"])
+    )
     return csv_path
 
 

@@ -9,10 +9,16 @@ ALGORITHMS = Path(__file__).resolve().parents[1] / "algorithms"
 
 def load_method(name_or_path):
     """`load_method("td3_bc")` or `load_method("path/to/file.py")` -> the module, with its Args, main, ..."""
-    path = Path(name_or_path) if str(name_or_path).endswith(".py") else ALGORITHMS / f"{name_or_path}.py"
+    path = (
+        Path(name_or_path)
+        if str(name_or_path).endswith(".py")
+        else ALGORITHMS / f"{name_or_path}.py"
+    )
     if not path.exists():
         raise SystemExit(f"error: no method file {path}")
-    if str(path.resolve().parent) not in sys.path:  # as when run as a script: mopo.py imports dynamics.py beside it
+    if (
+        str(path.resolve().parent) not in sys.path
+    ):  # as when run as a script: mopo.py imports dynamics.py beside it
         sys.path.insert(0, str(path.resolve().parent))
     spec = importlib.util.spec_from_file_location(f"method_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
@@ -22,15 +28,25 @@ def load_method(name_or_path):
 
 
 CONFIGS = ALGORITHMS.parent / "configs"
-UNIFLORAL_NAMES = {"td3_alpha": "actor_q_coef", "beta": "awr_temperature", "expectile": "value_expectile",
-                   "exp_adv_clip": "awr_exp_adv_clip", "eta": "diversity_coef"}  # standalone name -> unifloral switch
+UNIFLORAL_NAMES = {
+    "td3_alpha": "actor_q_coef",
+    "beta": "awr_temperature",
+    "expectile": "value_expectile",
+    "exp_adv_clip": "awr_exp_adv_clip",
+    "eta": "diversity_coef",
+}  # standalone name -> unifloral switch
 
 
 def unifloral_config_args(name: str, **values):
     """unifloral.py's Args from configs/unifloral/<name>.yaml's fixed settings plus `values` (for the swept ones)."""
     import yaml
+
     spec = yaml.safe_load((CONFIGS / "unifloral" / f"{name}.yaml").read_text())["parameters"]
-    fixed = {k: tuple(s["value"]) if isinstance(s["value"], list) else s["value"] for k, s in spec.items() if "value" in s}
+    fixed = {
+        k: tuple(s["value"]) if isinstance(s["value"], list) else s["value"]
+        for k, s in spec.items()
+        if "value" in s
+    }
     return load_method("unifloral").Args(**{**fixed, **values})
 
 
@@ -38,9 +54,10 @@ def unifloral_args(name: str, standalone):
     """The config `name` carrying a standalone run's method settings (its Args from `lr` on), in unifloral's names:
     the unified run that reproduces that standalone run."""
     import dataclasses
+
     fields = [f.name for f in dataclasses.fields(standalone)]
     values = {"num_updates": standalone.num_updates}
-    for field in fields[fields.index("lr"):]:
+    for field in fields[fields.index("lr") :]:
         v = getattr(standalone, field)
         if field == "hidden_dims":
             values.update(actor_hidden_dims=v, critic_hidden_dims=v)

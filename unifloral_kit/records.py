@@ -1,4 +1,5 @@
-"""Read result records: one `.npz` per training run, written by every method file.
+"""Result records: one `.npz` per training run, written by `write_record` (every method file calls
+it) and read by `load_record` (the bandit, aggregates and replay).
 
 A record holds
   meta     JSON: format, algorithm, dataset (Minari id), dataset_arg, group (sweep group or None),
@@ -16,7 +17,11 @@ A record holds
     rec.meta["algorithm"], rec.returns.mean(), rec.params["actor"]
 """
 
+import dataclasses
 import json
+import os
+import time
+import uuid
 import warnings
 import zipfile
 from pathlib import Path
@@ -46,6 +51,17 @@ def unflatten(flat: dict[str, np.ndarray]) -> dict:
     return tree
 
 
+def flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
+    """Nested dicts (flax params) -> {"a/b/c": array}: the inverse of `unflatten`."""
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) or hasattr(value, "items"):
+            flat.update(flatten(value, f"{prefix}{key}/"))
+        else:
+            flat[f"{prefix}{key}"] = np.asarray(value)
+    return flat
+
+
 def load_record(path) -> Record:
     """Load one record; raises ValueError for a file that is not a complete record."""
     path = Path(path)
@@ -54,9 +70,13 @@ def load_record(path) -> Record:
             meta = json.loads(str(f["meta"]))
             returns = f["returns"]
             scores = f["scores"] if "scores" in f.files else None
-            params = unflatten({k[len("params/"):]: f[k] for k in f.files if k.startswith("params/")})
+            params = unflatten(
+                {k[len("params/") :]: f[k] for k in f.files if k.startswith("params/")}
+            )
     except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise ValueError(f"{path} is not a readable result record ({type(e).__name__}: {e})") from None
+        raise ValueError(
+            f"{path} is not a readable result record ({type(e).__name__}: {e})"
+        ) from None
     if meta.get("format") != RECORD_FORMAT:
         raise ValueError(f"{path}: unknown record format {meta.get('format')!r}")
     if meta["normalised"] != (scores is not None) or len(returns) != meta["num_episodes"]:
@@ -71,3 +91,60 @@ def iter_records(results_dir) -> Iterator[Record]:
             yield load_record(path)
         except ValueError as e:
             warnings.warn(f"skipping {e}", stacklevel=2)
+
+
+def write_record(
+    method_file,
+    args,
+    info,
+    returns,
+    params: dict,
+    history: list,
+    diverged_at: int | None,
+    wall_time_s: float,
+    run_id: str | None = None,
+) -> Path:
+    """Write one run's record into `args.results_dir` and return its path: one self-describing .npz,
+    written atomically (a temporary file, fsync, then a hard link that fails rather than replace
+    another run's record). `method_file` names the algorithm (its stem); `args` is the method's Args
+    (its results_dir, dataset and group are read); `info` the DatasetInfo of `load_dataset`;
+    `params` the final policy's parameters ({"actor": ..., "obs_mean": ..., "obs_std": ...})."""
+    algorithm = Path(method_file).stem
+    run_id = run_id or f"{algorithm}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:8]}"
+    scores = info.score(returns)
+    meta = {
+        "format": RECORD_FORMAT,
+        "algorithm": algorithm,
+        "dataset": info.dataset_id,
+        "dataset_arg": args.dataset,
+        "group": args.group,
+        "run_id": run_id,
+        "args": dataclasses.asdict(args),
+        "env_id": info.env_spec.id,
+        "normalised": scores is not None,
+        "ref_min_score": info.ref_min_score,
+        "ref_max_score": info.ref_max_score,
+        "num_episodes": len(returns),
+        "mean_return": float(np.mean(returns)),
+        "mean_score": None if scores is None else float(np.mean(scores)),
+        "wall_time_s": wall_time_s,
+        "history": history,
+        "diverged": diverged_at is not None,
+        "diverged_at": diverged_at,
+    }
+    flat = flatten(params)
+    arrays = {
+        "returns": np.asarray(returns),
+        **({} if scores is None else {"scores": scores}),
+        **{f"params/{k}": np.asarray(v) for k, v in flat.items()},
+    }
+    results = Path(args.results_dir)
+    results.mkdir(parents=True, exist_ok=True)
+    tmp, final = results / f".{run_id}.tmp", results / f"{run_id}.npz"
+    with open(tmp, "wb") as f:
+        np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.link(tmp, final)  # fails rather than overwrite an existing record
+    os.unlink(tmp)
+    return final

@@ -37,6 +37,9 @@ class ReplayArgs:
     fps: int = 30  # frames per second of the video
 
 
+RUNNER_FLAGS = ("eval_backend", "checkpoint_interval_s", "resume", "resume_id", "num_policies")
+
+
 def final_evaluation_seed(args) -> int:
     """The seed every method's training loop uses for the final evaluation."""
     return args.seed * 100_003
@@ -49,10 +52,15 @@ def pick_gl_backend() -> str:
     probe = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
     for backend in ("egl", "osmesa"):
         env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
-        if subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True).returncode == 0:
+        if (
+            subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True).returncode
+            == 0
+        ):
             return backend
-    raise SystemExit("error: no offscreen OpenGL renderer for MuJoCo (EGL and OSMesa both failed): install OSMesa "
-                     "(Debian/Ubuntu: apt-get install libosmesa6) or GPU EGL drivers, or set MUJOCO_GL yourself")
+    raise SystemExit(
+        "error: no offscreen OpenGL renderer for MuJoCo (EGL and OSMesa both failed): install OSMesa "
+        "(Debian/Ubuntu: apt-get install libosmesa6) or GPU EGL drivers, or set MUJOCO_GL yourself"
+    )
 
 
 def load_policy(path):
@@ -64,21 +72,29 @@ def load_policy(path):
         raise SystemExit(f"error: {e}{hint}") from None
     program = ALGORITHMS / f"{rec.meta['algorithm']}.py"
     if not program.exists():
-        raise SystemExit(f"error: {path} was written by {rec.meta['algorithm']}, but {program} does not exist; "
-                         f"check out the version of the code that trained it")
+        raise SystemExit(
+            f"error: {path} was written by {rec.meta['algorithm']}, but {program} does not exist; "
+            f"check out the version of the code that trained it"
+        )
     from unifloral_kit.methods import load_method
     from unifloral_kit.sweep import parse_method_args
 
     method = load_method(program)
     fields = {f.name for f in dataclasses.fields(method.Args)}
-    unknown = sorted(set(rec.meta["args"]) - fields)
+    # Records from before the runner carried its flags among the method's: they do not change a policy.
+    saved = {k: v for k, v in rec.meta["args"].items() if k not in RUNNER_FLAGS}
+    unknown = sorted(set(saved) - fields)
     if unknown:
-        raise SystemExit(f"error: {path} holds arguments {unknown} that {program.name} no longer has: the record is "
-                         f"from an older version of the method; check out that version to replay it")
+        raise SystemExit(
+            f"error: {path} holds arguments {unknown} that {program.name} no longer has: the record is "
+            f"from an older version of the method; check out that version to replay it"
+        )
     try:
-        args = parse_method_args(method.Args, rec.meta["args"])
+        args = parse_method_args(method.Args, saved)
     except ValueError as e:
-        raise SystemExit(f"error: {path}: its arguments no longer parse with {program.name}: {e}") from None
+        raise SystemExit(
+            f"error: {path}: its arguments no longer parse with {program.name}: {e}"
+        ) from None
     _, info = method.load_dataset(args.dataset)
     return rec, method, args, info
 
@@ -91,7 +107,11 @@ def frame_recorder(path: str, episodes: int, fps: int):
     class FrameRecorder(gym.Wrapper):
         def __init__(self, env):
             super().__init__(env)
-            self.writer, self.done_episodes, self.lengths = imageio.get_writer(path, fps=fps, macro_block_size=1), 0, []
+            self.writer, self.done_episodes, self.lengths = (
+                imageio.get_writer(path, fps=fps, macro_block_size=1),
+                0,
+                [],
+            )
 
         def record(self):
             if self.done_episodes < episodes:
@@ -118,26 +138,34 @@ def frame_recorder(path: str, episodes: int, fps: int):
     return FrameRecorder
 
 
-def record_video(method, act, rec, info, path: str, episodes: int, seed: int, size, fps: int) -> list[int]:
+def record_video(
+    method, act, rec, info, path: str, episodes: int, seed: int, size, fps: int
+) -> list[int]:
     """Worker 0's first `episodes` episodes (same resets as in the evaluation) through the method's own evaluate."""
     import warnings
 
     import gymnasium as gym
 
-    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")  # imageio starts ffmpeg; JAX only warns
+    warnings.filterwarnings(
+        "ignore", message=r"os\.fork\(\) was called"
+    )  # imageio starts ffmpeg; JAX only warns
     try:
         recorder = frame_recorder(path, episodes, fps)
     except ImportError:
-        raise SystemExit('error: --video needs imageio and imageio-ffmpeg: pip install -e ".[video]"') from None
+        raise SystemExit(
+            'error: --video needs imageio and imageio-ffmpeg: pip install -e ".[video]"'
+        ) from None
     spec = info.env_spec
 
     def make(**kwargs):
         return recorder(gym.make(spec, render_mode="rgb_array", width=size[0], height=size[1]))
 
-    gym.register(id="UnifloralReplay-v0", entry_point=make, max_episode_steps=None, disable_env_checker=True)
+    gym.register(
+        id="UnifloralReplay-v0", entry_point=make, max_episode_steps=None, disable_env_checker=True
+    )
     try:
-        method.evaluate(act, rec.params["actor"], rec.params["obs_mean"], rec.params["obs_std"],
-                        info._replace(env_spec=gym.spec("UnifloralReplay-v0")), episodes, 1, seed)
+        replay_info = info._replace(env_spec=gym.spec("UnifloralReplay-v0"))
+        method.evaluate(act, rec.params, replay_info, episodes, 1, seed)
     finally:
         gym.registry.pop("UnifloralReplay-v0", None)
     return recorder.lengths
@@ -145,27 +173,44 @@ def record_video(method, act, rec, info, path: str, episodes: int, seed: int, si
 
 def replay(args: ReplayArgs) -> dict:
     if args.video:
-        os.environ["MUJOCO_GL"] = os.environ["PYOPENGL_PLATFORM"] = pick_gl_backend()  # before MuJoCo is imported
+        os.environ["MUJOCO_GL"] = os.environ["PYOPENGL_PLATFORM"] = (
+            pick_gl_backend()
+        )  # before MuJoCo is imported
     rec, method, run_args, info = load_policy(args.record)
     episodes = rec.meta["num_episodes"] if args.episodes is None else args.episodes
-    if episodes <= 0 or args.video_episodes <= 0 or (args.workers is not None and args.workers <= 0):
+    if (
+        episodes <= 0
+        or args.video_episodes <= 0
+        or (args.workers is not None and args.workers <= 0)
+    ):
         raise SystemExit("error: --episodes, --video_episodes and --workers must be positive")
     seed = final_evaluation_seed(run_args) if args.seed is None else args.seed
     act = method.make_act(run_args, len(info.action_low))
-    returns = method.evaluate(act, rec.params["actor"], rec.params["obs_mean"], rec.params["obs_std"], info, episodes,
-                              args.workers or run_args.eval_workers, seed)
-    scores = method.normalised_score(returns, info)
-    print(f"[replay] {rec.meta['algorithm']} on {info.dataset_id} ({Path(args.record).name}), seed {seed}: "
-          f"{len(returns)} episodes, return {returns.mean():.1f} +- {returns.std():.1f}"
-          + (f", score {scores.mean():.1f} +- {scores.std():.1f}" if scores is not None else " (unnormalised)"))
+    returns = method.evaluate(
+        act, rec.params, info, episodes, args.workers or run_args.eval_workers, seed
+    )
+    scores = info.score(returns)
+    print(
+        f"[replay] {rec.meta['algorithm']} on {info.dataset_id} ({Path(args.record).name}), seed {seed}: "
+        f"{len(returns)} episodes, return {returns.mean():.1f} +- {returns.std():.1f}"
+        + (
+            f", score {scores.mean():.1f} +- {scores.std():.1f}"
+            if scores is not None
+            else " (unnormalised)"
+        )
+    )
     same_run = episodes == rec.meta["num_episodes"] and seed == final_evaluation_seed(run_args)
     if same_run and (args.workers or run_args.eval_workers) == run_args.eval_workers:
         match = np.array_equal(returns, rec.returns)
         print(f"[replay] saved returns reproduced exactly: {match}")
     lengths = None
     if args.video:
-        lengths = record_video(method, act, rec, info, args.video, args.video_episodes, seed, args.video_size, args.fps)
-        print(f"[replay] video: {args.video} ({len(lengths)} episodes, {sum(n + 1 for n in lengths)} frames at {args.fps} fps)")
+        lengths = record_video(
+            method, act, rec, info, args.video, args.video_episodes, seed, args.video_size, args.fps
+        )
+        print(
+            f"[replay] video: {args.video} ({len(lengths)} episodes, {sum(n + 1 for n in lengths)} frames at {args.fps} fps)"
+        )
     return {"returns": returns, "scores": scores, "video_episode_lengths": lengths}
 
 

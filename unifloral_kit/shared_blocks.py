@@ -1,6 +1,6 @@
 """The blocks every method file shares verbatim, between `# === shared: NAME ===` markers.
 
-    python -m unifloral_kit.shared_blocks algorithms/bc.py   # copy bc.py's shared blocks into every other method file
+python -m unifloral_kit.shared_blocks algorithms/bc.py   # copy bc.py's shared blocks into every other method file
 """
 
 import re
@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 
 ALGORITHMS = Path(__file__).resolve().parents[1] / "algorithms"
-BLOCK = re.compile(r"^# =+ shared: (?P<name>[\w ]+?) =+\n.*?^# =+ end shared: (?P=name)\b.*?$", re.S | re.M)
+BLOCK = re.compile(
+    r"^# =+ shared: (?P<name>[\w ]+?) =+\n.*?^# =+ end shared: (?P=name)\b.*?$", re.S | re.M
+)
 
 
 def extract_blocks(text: str) -> dict[str, str]:
@@ -31,8 +33,12 @@ def sync_from(source: Path) -> list[Path]:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2 or not extract_blocks(Path(sys.argv[1]).read_text() if Path(sys.argv[1]).is_file() else ""):
-        raise SystemExit("usage: python -m unifloral_kit.shared_blocks algorithms/<method>.py (a method file whose shared "
-                         "blocks are copied into every other)")
+    if len(sys.argv) != 2 or not extract_blocks(
+        Path(sys.argv[1]).read_text() if Path(sys.argv[1]).is_file() else ""
+    ):
+        raise SystemExit(
+            "usage: python -m unifloral_kit.shared_blocks algorithms/<method>.py (a method file whose shared "
+            "blocks are copied into every other)"
+        )
     for p in sync_from(Path(sys.argv[1])):
         print(f"updated {p}")

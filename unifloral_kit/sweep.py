@@ -42,21 +42,29 @@ REPO = Path(__file__).resolve().parents[1]
 
 @dataclass
 class SweepArgs:
-    config: tyro.conf.Positional[str]  # wandb-format sweep YAML, e.g. configs/algorithms/td3_bc.yaml
+    config: tyro.conf.Positional[
+        str
+    ]  # wandb-format sweep YAML, e.g. configs/algorithms/td3_bc.yaml
     dataset: str | None = None  # overrides the config's dataset
     runs: int = 8  # P: configurations to sample and train
     workers: int = 1  # W: runs in parallel
     results_dir: str = "results"  # where every run writes its record
     sweep_seed: int = 0  # seeds the sampling of configurations and run seeds
     set: tuple[str, ...] = ()  # fixed overrides KEY=VALUE for every run, e.g. num_updates=5000
-    group: str | None = None  # sweep group written into every record (the bandit compares one group); default: the config's stem
-    executor: Literal["subprocess", "local", "slurm"] = "subprocess"  # here, W at a time; or a submitit job array
+    group: str | None = (
+        None  # sweep group written into every record (the bandit compares one group); default: the config's stem
+    )
+    executor: Literal["subprocess", "local", "slurm"] = (
+        "subprocess"  # here, W at a time; or a submitit job array
+    )
     slurm_partition: str | None = None  # --executor slurm: the partition to submit to
     slurm_time: int = 240  # --executor slurm/local: minutes per run before it is killed
     slurm_gpus: int = 0  # GPUs per run
     slurm_cpus: int = 4  # CPU cores per run
     slurm_mem_gb: int = 16  # memory per run
-    wait: bool | None = None  # wait for submitted jobs to finish (default: yes for local, no for slurm)
+    wait: bool | None = (
+        None  # wait for submitted jobs to finish (default: yes for local, no for slurm)
+    )
     dynamics_config: str = "configs/dynamics.yaml"  # model-based methods: settings of the world model trained if missing
     pack: int = 1  # up to this many runs share one program (--num_policies) when only their seeds and floats differ
 
@@ -76,7 +84,9 @@ def parse_method_args(Args, assignments: dict):
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-            return tyro.cli(Args, args=argv, config=(tyro.conf.FlagConversionOff,), use_underscores=True)
+            return tyro.cli(
+                Args, args=argv, config=(tyro.conf.FlagConversionOff,), use_underscores=True
+            )
     except SystemExit:
         lines = [ln.strip(" │╭╰─") for ln in err.getvalue().splitlines()]
         raise ValueError(" ".join(ln for ln in lines if ln)[:400]) from None
@@ -90,11 +100,15 @@ def load_config(path: str, dataset: str | None, overrides: tuple[str, ...]):
         raise ConfigError(f"error: cannot read sweep config {path}: {e}")
     if not isinstance(cfg, dict) or "program" not in cfg:
         raise ConfigError(f"error: {path} has no 'program' (the method file to run)")
-    program = (REPO / cfg["program"]) if not Path(cfg["program"]).is_absolute() else Path(cfg["program"])
+    program = (
+        (REPO / cfg["program"]) if not Path(cfg["program"]).is_absolute() else Path(cfg["program"])
+    )
     if not program.exists():
         raise ConfigError(f"error: {path}: program {cfg['program']} does not exist")
     if cfg.get("method", "random") != "random":
-        raise ConfigError(f"error: {path}: method {cfg['method']!r} is not supported locally (use random)")
+        raise ConfigError(
+            f"error: {path}: method {cfg['method']!r} is not supported locally (use random)"
+        )
     fixed, swept = {}, {}
     for key, spec in (cfg.get("parameters") or {}).items():
         if isinstance(spec, dict) and "value" in spec:
@@ -102,7 +116,9 @@ def load_config(path: str, dataset: str | None, overrides: tuple[str, ...]):
         elif isinstance(spec, dict) and isinstance(spec.get("values"), list) and spec["values"]:
             swept[key] = spec["values"]
         else:
-            raise ConfigError(f"error: {path}: parameter {key!r} needs 'value' or a non-empty 'values' list")
+            raise ConfigError(
+                f"error: {path}: parameter {key!r} needs 'value' or a non-empty 'values' list"
+            )
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"error: --set {item!r} is not KEY=VALUE")
@@ -115,8 +131,10 @@ def load_config(path: str, dataset: str | None, overrides: tuple[str, ...]):
     fields = {f.name for f in dataclasses.fields(Args)}
     unknown = sorted((set(fixed) | set(swept)) - fields)
     if unknown:
-        raise ConfigError(f"error: {path}: unknown parameter(s) {unknown} for {program.name} "
-                          f"(its Args fields: {', '.join(sorted(fields))})")
+        raise ConfigError(
+            f"error: {path}: unknown parameter(s) {unknown} for {program.name} "
+            f"(its Args fields: {', '.join(sorted(fields))})"
+        )
     if "seed" not in swept:
         raise ConfigError(f"error: {path}: 'seed' must be a swept value (values: [...])")
     for key, values in [(k, [v]) for k, v in fixed.items()] + list(swept.items()):
@@ -124,7 +142,9 @@ def load_config(path: str, dataset: str | None, overrides: tuple[str, ...]):
             try:
                 parse_method_args(Args, {key: v})
             except ValueError as e:
-                raise ConfigError(f"error: {path}: {key}={v!r} is not accepted by {program.name}: {e}")
+                raise ConfigError(
+                    f"error: {path}: {key}={v!r} is not accepted by {program.name}: {e}"
+                )
     return program, Args, fixed, swept
 
 
@@ -132,7 +152,9 @@ def sample_runs(fixed: dict, swept: dict, runs: int, sweep_seed: int) -> list[di
     """Run i depends on (sweep_seed, i) only, so a larger --runs extends a sweep instead of redrawing it."""
     seeds = np.random.default_rng(sweep_seed).permutation(swept["seed"])
     if runs > len(seeds):
-        raise ConfigError(f"error: {runs} runs need {runs} distinct seeds; the config lists {len(seeds)}")
+        raise ConfigError(
+            f"error: {runs} runs need {runs} distinct seeds; the config lists {len(seeds)}"
+        )
     out = []
     for i in range(runs):
         rng = np.random.default_rng([sweep_seed, i])
@@ -144,7 +166,9 @@ def sample_runs(fixed: dict, swept: dict, runs: int, sweep_seed: int) -> list[di
 def run_key(algorithm: str, parsed_args: dict, keys) -> str:
     """Identity of a run: its algorithm and the values of the sweep's parameters, as parsed by the method."""
     subset = {k: parsed_args[k] for k in sorted(keys)}
-    return hashlib.sha1(json.dumps([algorithm, subset], sort_keys=True, default=list).encode()).hexdigest()[:16]
+    return hashlib.sha1(
+        json.dumps([algorithm, subset], sort_keys=True, default=list).encode()
+    ).hexdigest()[:16]
 
 
 def canonical(args_obj) -> dict:
@@ -157,52 +181,92 @@ def check_group(results_dir: Path, algorithm: str, group: str, planned: dict, sw
     mine = {k: v for k, v in planned.items() if k not in ignore}
     for rec in iter_records(results_dir) if results_dir.exists() else ():
         theirs = {k: v for k, v in rec.meta["args"].items() if k not in ignore}
-        if (rec.meta["algorithm"], rec.meta.get("group"), theirs.get("dataset")) == (algorithm, group, mine["dataset"]) \
-                and theirs != mine:
+        if (rec.meta["algorithm"], rec.meta.get("group"), theirs.get("dataset")) == (
+            algorithm,
+            group,
+            mine["dataset"],
+        ) and theirs != mine:
             diff = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
-            shown = ", ".join(f"{k}={theirs.get(k)!r} there, {mine.get(k)!r} here" for k in diff[:3])
-            raise ConfigError(f"error: {results_dir} already holds {algorithm} records of group '{group}' on "
-                              f"{mine['dataset']} with other fixed arguments ({shown}); pass --group NAME for a new group")
+            shown = ", ".join(
+                f"{k}={theirs.get(k)!r} there, {mine.get(k)!r} here" for k in diff[:3]
+            )
+            raise ConfigError(
+                f"error: {results_dir} already holds {algorithm} records of group '{group}' on "
+                f"{mine['dataset']} with other fixed arguments ({shown}); pass --group NAME for a new group"
+            )
 
 
-# Started in place of the method file: it asks the kernel for SIGTERM when the runner dies (kill -9 included; Linux's
-# PR_SET_PDEATHSIG, kept across exec), then becomes the method. A run answers SIGTERM with a checkpoint and exits, so
-# a rerun of the runner resumes it instead of racing an orphan that would write a second record.
-WITH_PARENT = ("import ctypes, os, signal, sys; getattr(ctypes.CDLL(None), 'prctl', lambda *a: 0)(1, signal.SIGTERM); "
-               "os.getppid() == int(sys.argv[1]) or sys.exit('the sweep runner is gone'); "
-               "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])")
+# Started in place of the run's process: it asks the kernel for SIGTERM when the sweep runner dies (kill -9
+# included; Linux's PR_SET_PDEATHSIG, kept across exec), then becomes `python -m unifloral_kit.run <method file> ...`.
+# A run answers SIGTERM with a checkpoint and exits, so a rerun of the sweep resumes it instead of racing an orphan
+# that would write a second record.
+WITH_PARENT = (
+    "import ctypes, os, signal, sys; getattr(ctypes.CDLL(None), 'prctl', lambda *a: 0)(1, signal.SIGTERM); "
+    "os.getppid() == int(sys.argv[1]) or sys.exit('the sweep runner is gone'); "
+    "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])"
+)
 
 
 def execute(program: Path, assignments: dict, results_dir: Path, log: Path) -> int:
     argv = [x for k, v in assignments.items() for x in (f"--{k}", *cli_value(v).split(" "))]
     with open(log, "w") as f:
-        return subprocess.run([sys.executable, "-c", WITH_PARENT, str(os.getpid()), str(program), *argv,
-                               "--results_dir", str(results_dir), "--resume", "True"],
-                              stdout=f, stderr=subprocess.STDOUT, cwd=REPO).returncode
+        return subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                WITH_PARENT,
+                str(os.getpid()),
+                "-m",
+                "unifloral_kit.run",
+                str(program),
+                *argv,
+                "--results_dir",
+                str(results_dir),
+                "--resume",
+                "True",
+            ],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            cwd=REPO,
+        ).returncode
 
 
 def pack_runs(todo: list, pack: int, Args) -> list:
     """Jobs of up to `pack` runs: (log key, the job's assignments, its runs). Runs share a job when every setting but
     the seed and the swept floats (learning rates aside: they are built into the optimiser) is the same; those become
-    comma lists, one value per policy (the method's --num_policies)."""
-    if pack <= 1 or "num_policies" not in {f.name for f in dataclasses.fields(Args)}:
+    comma lists, one value per policy (the runner's --num_policies)."""
+    if pack <= 1:
         return [(key, a, [(key, a)]) for key, a in todo]
     types = {f.name: f.type for f in dataclasses.fields(Args)}
     listed = lambda k: k == "seed" or (types.get(k) is float and "lr" not in k.split("_"))  # noqa: E731
     groups: dict = {}
     for key, a in todo:
-        groups.setdefault(json.dumps({k: v for k, v in a.items() if not listed(k)}, sort_keys=True, default=list), []).append((key, a))
+        groups.setdefault(
+            json.dumps({k: v for k, v in a.items() if not listed(k)}, sort_keys=True, default=list),
+            [],
+        ).append((key, a))
     jobs = []
     for members in groups.values():
         for i in range(0, len(members), pack):
-            part = members[i:i + pack]
+            part = members[i : i + pack]
             first = part[0][1]
-            merged = {k: (",".join(str(m[1][k]) for m in part) if listed(k) and len(part) > 1 else v) for k, v in first.items()}
-            jobs.append((part[0][0] if len(part) == 1 else f"pack-{part[0][0]}", {**merged, **({"num_policies": len(part)} if len(part) > 1 else {})}, part))
+            merged = {
+                k: (",".join(str(m[1][k]) for m in part) if listed(k) and len(part) > 1 else v)
+                for k, v in first.items()
+            }
+            jobs.append(
+                (
+                    part[0][0] if len(part) == 1 else f"pack-{part[0][0]}",
+                    {**merged, **({"num_policies": len(part)} if len(part) > 1 else {})},
+                    part,
+                )
+            )
     return jobs
 
 
-def submit(args: SweepArgs, program: Path, algorithm: str, todo: list, results_dir: Path, skipped: int) -> dict:
+def submit(
+    args: SweepArgs, program: Path, algorithm: str, todo: list, results_dir: Path, skipped: int
+) -> dict:
     """The runs as one submitit job array (SLURM, or local processes); each task runs one method file into the shared
     results directory, which is safe: records are written atomically under unique names."""
     import submitit
@@ -210,21 +274,35 @@ def submit(args: SweepArgs, program: Path, algorithm: str, todo: list, results_d
     if args.executor == "slurm" and not args.slurm_partition:
         raise ConfigError("error: --executor slurm needs --slurm_partition")
     if args.executor == "slurm" and not (shutil.which("srun") and shutil.which("sbatch")):
-        raise ConfigError("error: --executor slurm needs SLURM's srun and sbatch, which this machine does not have; off a "
-                          "cluster use --executor subprocess (W runs at a time here) or --executor local (submitit's local executor)")
+        raise ConfigError(
+            "error: --executor slurm needs SLURM's srun and sbatch, which this machine does not have; off a "
+            "cluster use --executor subprocess (W runs at a time here) or --executor local (submitit's local executor)"
+        )
     results_dir = results_dir.resolve()
     logs = [results_dir / "logs" / f"{algorithm}-{key}.log" for key, _ in todo]
     if not todo:
         print("[sweep] nothing to submit")
         return {"done": 0, "skipped": skipped, "failed": [], "jobs": []}
     executor = submitit.AutoExecutor(folder=results_dir / "submitit" / "%j", cluster=args.executor)
-    executor.update_parameters(timeout_min=args.slurm_time, name=f"{algorithm}-sweep", cpus_per_task=args.slurm_cpus,
-                               gpus_per_node=args.slurm_gpus, mem_gb=args.slurm_mem_gb)
+    executor.update_parameters(
+        timeout_min=args.slurm_time,
+        name=f"{algorithm}-sweep",
+        cpus_per_task=args.slurm_cpus,
+        gpus_per_node=args.slurm_gpus,
+        mem_gb=args.slurm_mem_gb,
+    )
     if args.executor == "slurm":
-        executor.update_parameters(slurm_partition=args.slurm_partition, slurm_array_parallelism=args.workers)
-    jobs = executor.map_array(execute, [program] * len(todo), [a for _, a in todo], [results_dir] * len(todo), logs)
-    print(f"[sweep] submitted {len(jobs)} runs to {args.executor}: job ids {', '.join(j.job_id for j in jobs)}; "
-          f"logs in {results_dir / 'logs'}; rerun this command to skip the finished ones", flush=True)
+        executor.update_parameters(
+            slurm_partition=args.slurm_partition, slurm_array_parallelism=args.workers
+        )
+    jobs = executor.map_array(
+        execute, [program] * len(todo), [a for _, a in todo], [results_dir] * len(todo), logs
+    )
+    print(
+        f"[sweep] submitted {len(jobs)} runs to {args.executor}: job ids {', '.join(j.job_id for j in jobs)}; "
+        f"logs in {results_dir / 'logs'}; rerun this command to skip the finished ones",
+        flush=True,
+    )
     if not (args.wait if args.wait is not None else args.executor == "local"):
         return {"done": 0, "skipped": skipped, "failed": [], "jobs": [j.job_id for j in jobs]}
     done, failed = 0, []
@@ -233,12 +311,22 @@ def submit(args: SweepArgs, program: Path, algorithm: str, todo: list, results_d
             ok = job.result() == 0
         except Exception as e:  # the job itself died (time limit, node failure, ...)
             ok = False
-            print(f"[sweep] job {job.job_id} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+            print(
+                f"[sweep] job {job.job_id} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+            )
         done += ok
         if not ok:
             failed.append(log)
-    print(f"[sweep] summary: {done} done, {skipped} skipped, {len(failed)} failed" + "".join(f"\n  failed: {p}" for p in failed))
-    return {"done": done, "skipped": skipped, "failed": [str(p) for p in failed], "jobs": [j.job_id for j in jobs]}
+    print(
+        f"[sweep] summary: {done} done, {skipped} skipped, {len(failed)} failed"
+        + "".join(f"\n  failed: {p}" for p in failed)
+    )
+    return {
+        "done": done,
+        "skipped": skipped,
+        "failed": [str(p) for p in failed],
+        "jobs": [j.job_id for j in jobs],
+    }
 
 
 def ensure_dynamics(args: SweepArgs, dataset: str, results_dir: Path) -> str:
@@ -251,19 +339,36 @@ def ensure_dynamics(args: SweepArgs, dataset: str, results_dir: Path) -> str:
         return str(path)
     try:
         cfg = yaml.safe_load(Path(args.dynamics_config).read_text()) or {}
-        settings = {k: v["value"] for k, v in (cfg.get("parameters") or {}).items()
-                    if k not in ("dataset", "results_dir", "checkpoint", "overwrite")}  # where it goes is the sweep's
+        settings = {
+            k: v["value"]
+            for k, v in (cfg.get("parameters") or {}).items()
+            if k not in ("dataset", "results_dir", "checkpoint", "overwrite")
+        }  # where it goes is the sweep's
     except (OSError, yaml.YAMLError, TypeError, KeyError) as e:
-        raise ConfigError(f"error: cannot read --dynamics_config {args.dynamics_config} ({type(e).__name__}: {e}); "
-                          f"its parameters need a 'value' each")
-    log = results_dir / "logs" / f"dynamics-{dyn.resolve_dataset_id(dataset).replace('/', '__')}.log"
-    argv = [x for k, v in {"dataset": dataset, **settings, "results_dir": str(results_dir)}.items()
-            for x in (f"--{k}", *cli_value(v).split(" "))]
-    print(f"[sweep] no world model for {dataset} in {results_dir / 'dynamics'}: training one first "
-          f"(python algorithms/dynamics.py {' '.join(argv)}); log: {log}", flush=True)
+        raise ConfigError(
+            f"error: cannot read --dynamics_config {args.dynamics_config} ({type(e).__name__}: {e}); "
+            f"its parameters need a 'value' each"
+        )
+    log = (
+        results_dir / "logs" / f"dynamics-{dyn.resolve_dataset_id(dataset).replace('/', '__')}.log"
+    )
+    argv = [
+        x
+        for k, v in {"dataset": dataset, **settings, "results_dir": str(results_dir)}.items()
+        for x in (f"--{k}", *cli_value(v).split(" "))
+    ]
+    print(
+        f"[sweep] no world model for {dataset} in {results_dir / 'dynamics'}: training one first "
+        f"(python algorithms/dynamics.py {' '.join(argv)}); log: {log}",
+        flush=True,
+    )
     with open(log, "w") as f:
-        if subprocess.run([sys.executable, str(REPO / "algorithms/dynamics.py"), *argv], stdout=f,
-                          stderr=subprocess.STDOUT, cwd=REPO).returncode:
+        if subprocess.run(
+            [sys.executable, str(REPO / "algorithms/dynamics.py"), *argv],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            cwd=REPO,
+        ).returncode:
             raise ConfigError(f"error: training the world model for {dataset} failed; see {log}")
     return str(dyn.newest_checkpoint(str(results_dir), dyn.resolve_dataset_id(dataset)))
 
@@ -273,24 +378,44 @@ def sweep(args: SweepArgs) -> dict:
         raise ConfigError("error: --runs and --workers must be positive")
     program, Args, fixed, swept = load_config(args.config, args.dataset, args.set)
     if "results_dir" in fixed:
-        raise ConfigError("error: set the results directory with the runner's --results_dir, not in the config")
+        raise ConfigError(
+            "error: set the results directory with the runner's --results_dir, not in the config"
+        )
     fixed["group"] = args.group or fixed.get("group") or Path(args.config).stem
     keys = set(fixed) | set(swept)
     results_dir = Path(args.results_dir)
     algorithm = program.stem
     names = {f.name for f in dataclasses.fields(Args)}
-    model_based = fixed.get("model_based", "model_based" not in names) is True  # unifloral.py: only with --model_based True
-    if "dynamics" in names and model_based and "dynamics" not in swept and fixed.get("dynamics") is None:
+    model_based = (
+        fixed.get("model_based", "model_based" not in names) is True
+    )  # unifloral.py: only with --model_based True
+    if (
+        "dynamics" in names
+        and model_based
+        and "dynamics" not in swept
+        and fixed.get("dynamics") is None
+    ):
         if "dataset" not in fixed:
-            raise ConfigError(f"error: {args.config}: a model-based sweep needs one fixed dataset (its world model's)")
+            raise ConfigError(
+                f"error: {args.config}: a model-based sweep needs one fixed dataset (its world model's)"
+            )
         (results_dir / "logs").mkdir(parents=True, exist_ok=True)
         fixed["dynamics"] = ensure_dynamics(args, fixed["dataset"], results_dir)
         keys.add("dynamics")
     runs = sample_runs(fixed, swept, args.runs, args.sweep_seed)
-    check_group(results_dir, algorithm, fixed["group"], canonical(parse_method_args(Args, runs[0])), set(swept))
+    check_group(
+        results_dir,
+        algorithm,
+        fixed["group"],
+        canonical(parse_method_args(Args, runs[0])),
+        set(swept),
+    )
     (results_dir / "logs").mkdir(parents=True, exist_ok=True)
-    existing = {run_key(algorithm, r.meta["args"], keys) for r in iter_records(results_dir)
-                if r.meta["algorithm"] == algorithm and keys <= set(r.meta["args"])}
+    existing = {
+        run_key(algorithm, r.meta["args"], keys)
+        for r in iter_records(results_dir)
+        if r.meta["algorithm"] == algorithm and keys <= set(r.meta["args"])
+    }
     todo, skipped = [], 0
     for assignments in runs:
         key = run_key(algorithm, canonical(parse_method_args(Args, assignments)), keys)
@@ -299,14 +424,21 @@ def sweep(args: SweepArgs) -> dict:
         else:
             todo.append((key, assignments))
     jobs = pack_runs(todo, args.pack, Args)
-    print(f"[sweep] {algorithm}: {args.runs} runs sampled, {skipped} already have records, {len(todo)} to run "
-          f"({len(jobs)} programs, {args.workers} at a time) -> {results_dir}", flush=True)
+    print(
+        f"[sweep] {algorithm}: {args.runs} runs sampled, {skipped} already have records, {len(todo)} to run "
+        f"({len(jobs)} programs, {args.workers} at a time) -> {results_dir}",
+        flush=True,
+    )
     if args.executor != "subprocess":
         return submit(args, program, algorithm, [(k, a) for k, a, _ in jobs], results_dir, skipped)
     done, failed, start = 0, [], time.time()
     with cf.ThreadPoolExecutor(args.workers) as pool:
-        futures = {pool.submit(execute, program, a, results_dir, results_dir / "logs" / f"{algorithm}-{k}.log"): (k, runs)
-                   for k, a, runs in jobs}
+        futures = {
+            pool.submit(
+                execute, program, a, results_dir, results_dir / "logs" / f"{algorithm}-{k}.log"
+            ): (k, runs)
+            for k, a, runs in jobs
+        }
         for fut in cf.as_completed(futures):
             job, runs = futures[fut]
             log = results_dir / "logs" / f"{algorithm}-{job}.log"
@@ -314,17 +446,30 @@ def sweep(args: SweepArgs) -> dict:
                 done += len(runs)
             else:
                 failed += [log] * len(runs)
-                for key, assignments in runs:  # a packed program's failure is every one of its runs'
-                    print(f"[sweep] FAILED run {key} (seed {assignments['seed']}): see {log}", flush=True)
+                for (
+                    key,
+                    assignments,
+                ) in runs:  # a packed program's failure is every one of its runs'
+                    print(
+                        f"[sweep] FAILED run {key} (seed {assignments['seed']}): see {log}",
+                        flush=True,
+                    )
             finished = done + len(failed)
             rate = (time.time() - start) / finished
-            print(f"[sweep] {finished}/{len(todo)} finished ({len(failed)} failed), "
-                  f"ETA {rate * (len(todo) - finished) / 60:.1f} min", flush=True)
-    print(f"[sweep] summary: {done} done, {skipped} skipped, {len(failed)} failed" +
-          "".join(f"\n  failed: {p}" for p in failed))
+            print(
+                f"[sweep] {finished}/{len(todo)} finished ({len(failed)} failed), "
+                f"ETA {rate * (len(todo) - finished) / 60:.1f} min",
+                flush=True,
+            )
+    print(
+        f"[sweep] summary: {done} done, {skipped} skipped, {len(failed)} failed"
+        + "".join(f"\n  failed: {p}" for p in failed)
+    )
     return {"done": done, "skipped": skipped, "failed": [str(p) for p in failed]}
 
 
 if __name__ == "__main__":
-    summary = sweep(tyro.cli(SweepArgs, config=(tyro.conf.FlagConversionOff,), use_underscores=True))
+    summary = sweep(
+        tyro.cli(SweepArgs, config=(tyro.conf.FlagConversionOff,), use_underscores=True)
+    )
     sys.exit(1 if summary["failed"] else 0)

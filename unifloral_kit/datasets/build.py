@@ -49,10 +49,14 @@ class Args:
     ref_episodes: int = 100  # episodes for ref_min_score (random) and ref_max_score (expert)
     levels: tuple[str, ...] = LEVELS  # datasets to write
     from_weights: str | None = None  # folder of saved behaviour policies: collect without training
-    weights_dir: str = "unifloral_kit/datasets/weights"  # where trained behaviour policies are saved
+    weights_dir: str = (
+        "unifloral_kit/datasets/weights"  # where trained behaviour policies are saved
+    )
     version: int = 0  # dataset version suffix (-v0)
     overwrite: bool = False  # replace existing local datasets of the same id
-    dataset_id: str | None = None  # build just this local id from the saved weights, offline (what method files ask for)
+    dataset_id: str | None = (
+        None  # build just this local id from the saved weights, offline (what method files ask for)
+    )
 
 
 def env_name(env_id: str) -> str:
@@ -83,13 +87,21 @@ def rollout_episodes(env, policy, min_steps: int, seed: int, label: str | None =
     while total < min_steps:
         obs, _ = env.reset(seed=seed if first else None)
         obs, first = copy.deepcopy(obs), False
-        ep = {"observations": [obs], "actions": [], "rewards": [], "terminations": [], "truncations": []}
+        ep = {
+            "observations": [obs],
+            "actions": [],
+            "rewards": [],
+            "terminations": [],
+            "truncations": [],
+        }
         while True:
             action = np.asarray(policy(obs, rng), dtype=env.action_space.dtype)
             obs, reward, terminated, truncated, _ = env.step(action)
             obs = copy.deepcopy(obs)  # some envs (FrankaKitchen) reuse their observation arrays
-            for k, v in zip(("observations", "actions", "rewards", "terminations", "truncations"),
-                            (obs, action, reward, terminated, truncated)):
+            for k, v in zip(
+                ("observations", "actions", "rewards", "terminations", "truncations"),
+                (obs, action, reward, terminated, truncated),
+            ):
                 ep[k].append(v)
             if terminated or truncated:
                 break
@@ -97,9 +109,12 @@ def rollout_episodes(env, policy, min_steps: int, seed: int, label: str | None =
         total += len(ep["rewards"])
         if label and total - shown >= 20_000 and total < min_steps:
             shown, rate = total, total / (time.time() - start)
-            print(f"[build] {label}: {total}/{min_steps} steps, mean return "
-                  f"{np.mean([e['rewards'].sum() for e in episodes]):.1f}, {rate:.0f} steps/s, "
-                  f"ETA {(min_steps - total) / rate:.0f} s", flush=True)
+            print(
+                f"[build] {label}: {total}/{min_steps} steps, mean return "
+                f"{np.mean([e['rewards'].sum() for e in episodes]):.1f}, {rate:.0f} steps/s, "
+                f"ETA {(min_steps - total) / rate:.0f} s",
+                flush=True,
+            )
     return episodes
 
 
@@ -125,37 +140,66 @@ def buffer_episodes(buffer, end: int):
         sl = slice(start, stop)
         trunc = buffer.truncated[sl].copy()
         trunc[-1] |= not buffer.terminated[stop - 1]
-        episodes.append({
-            "observations": np.concatenate([buffer.obs[sl], buffer.next_obs[stop - 1:stop]]),
-            "actions": buffer.action[sl], "rewards": buffer.reward[sl],
-            "terminations": buffer.terminated[sl].astype(bool), "truncations": trunc,
-        })
+        episodes.append(
+            {
+                "observations": np.concatenate([buffer.obs[sl], buffer.next_obs[stop - 1 : stop]]),
+                "actions": buffer.action[sl],
+                "rewards": buffer.reward[sl],
+                "terminations": buffer.terminated[sl].astype(bool),
+                "truncations": trunc,
+            }
+        )
         start = stop
     return episodes
 
 
-def write_dataset(dataset_id_: str, episodes, env_id: str, ref_min: float | None, ref_max: float | None,
-                  description: str, overwrite: bool = False, env_kwargs: dict | None = None):
+def write_dataset(
+    dataset_id_: str,
+    episodes,
+    env_id: str,
+    ref_min: float | None,
+    ref_max: float | None,
+    description: str,
+    overwrite: bool = False,
+    env_kwargs: dict | None = None,
+):
     """Write episodes with minari's own writer (create_dataset_from_buffers)."""
     import minari
     from minari.data_collector.episode_buffer import EpisodeBuffer
 
     if dataset_id_ in minari.list_local_datasets():
         if not overwrite:
-            raise SystemExit(f"{dataset_id_} already exists locally; pass --overwrite to replace it.")
+            raise SystemExit(
+                f"{dataset_id_} already exists locally; pass --overwrite to replace it."
+            )
         minari.delete_dataset(dataset_id_)
     env = gym.make(env_id, **(env_kwargs or {}))
-    buffers = [EpisodeBuffer(id=i, observations=ep["observations"], actions=ep["actions"],
-                             rewards=ep["rewards"], terminations=ep["terminations"],
-                             truncations=ep["truncations"], infos={})
-               for i, ep in enumerate(episodes)]
+    buffers = [
+        EpisodeBuffer(
+            id=i,
+            observations=ep["observations"],
+            actions=ep["actions"],
+            rewards=ep["rewards"],
+            terminations=ep["terminations"],
+            truncations=ep["truncations"],
+            infos={},
+        )
+        for i, ep in enumerate(episodes)
+    ]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # minari warns about optional metadata (emails, permalinks)
         return minari.create_dataset_from_buffers(
-            dataset_id=dataset_id_, buffer=buffers, env=env, eval_env=env.spec,
-            algorithm_name="unifloral dataset_builder (SAC behaviour policy)", author="unifloral",
-            ref_min_score=ref_min, ref_max_score=ref_max,
-            num_episodes_average_score=100, description=description)
+            dataset_id=dataset_id_,
+            buffer=buffers,
+            env=env,
+            eval_env=env.spec,
+            algorithm_name="unifloral dataset_builder (SAC behaviour policy)",
+            author="unifloral",
+            ref_min_score=ref_min,
+            ref_max_score=ref_max,
+            num_episodes_average_score=100,
+            description=description,
+        )
 
 
 # ----------------------------------------------------------------------------- SAC training
@@ -188,12 +232,19 @@ def train_behaviour_policy(args: Args):
             state, _ = sac.update(state, buffer.sample(np_rng, 256), k)
         if step % args.eval_every == 0:
             actor = jax.device_get(state.actor)
-            policy = lambda o, _rng, p=actor: np.asarray(sac.act_deterministic(p, o[None].astype(np.float32))[0])
-            last_eval = float(episode_returns(eval_env, policy, args.eval_episodes, 10_000 + step).mean())
+            policy = lambda o, _rng, p=actor: np.asarray(
+                sac.act_deterministic(p, o[None].astype(np.float32))[0]
+            )
+            last_eval = float(
+                episode_returns(eval_env, policy, args.eval_episodes, 10_000 + step).mean()
+            )
             snapshots.append({"step": step, "return": last_eval, "params": actor})
             rate = step / (time.time() - start)
-            print(f"[sac {args.env_id}] step {step}/{args.total_steps}  eval return {last_eval:8.1f}  "
-                  f"{rate:6.0f} steps/s  ETA {(args.total_steps - step) / rate / 60:5.1f} min", flush=True)
+            print(
+                f"[sac {args.env_id}] step {step}/{args.total_steps}  eval return {last_eval:8.1f}  "
+                f"{rate:6.0f} steps/s  ETA {(args.total_steps - step) / rate / 60:5.1f} min",
+                flush=True,
+            )
     return sac, snapshots, buffer, (args.total_steps / (time.time() - start))
 
 
@@ -214,14 +265,20 @@ def load_weights(folder: Path):
         meta = json.loads((folder / "meta.json").read_text())
         sac = SAC(meta["obs_dim"], meta["action_dim"])
         template = sac.init(jax.random.PRNGKey(0)).actor
-        params = {lvl: flax.serialization.from_bytes(template, (folder / f"{lvl}.msgpack").read_bytes())
-                  for lvl in ("medium", "expert")}
+        params = {
+            lvl: flax.serialization.from_bytes(template, (folder / f"{lvl}.msgpack").read_bytes())
+            for lvl in ("medium", "expert")
+        }
         shapes = jax.tree.map(np.shape, params["expert"]) == jax.tree.map(np.shape, template)
     except Exception as e:  # missing file, bad JSON, truncated msgpack, wrong tree
-        raise SystemExit(f"error: behaviour-policy weights in {folder} are unreadable or do not match its "
-                         f"meta.json ({type(e).__name__}: {e}); rebuild them without --from_weights")
+        raise SystemExit(
+            f"error: behaviour-policy weights in {folder} are unreadable or do not match its "
+            f"meta.json ({type(e).__name__}: {e}); rebuild them without --from_weights"
+        )
     if not shapes:
-        raise SystemExit(f"error: behaviour-policy weights in {folder} do not match the obs/action sizes in its meta.json")
+        raise SystemExit(
+            f"error: behaviour-policy weights in {folder} do not match the obs/action sizes in its meta.json"
+        )
     return sac, meta, params
 
 
@@ -230,15 +287,25 @@ def from_dataset_id(args: Args) -> Args:
     """`unifloral-local/<env>/<level>-v<N>` -> the offline rebuild from the weights shipped for <env>, or a one-line reason."""
     match = re.fullmatch(rf"{LOCAL_NAMESPACE}/(\w+)/([\w-]+)-v(\d+)", args.dataset_id)
     if not match:
-        raise SystemExit(f"error: '{args.dataset_id}' is not of the form {LOCAL_NAMESPACE}/<env>/<level>-v<version>")
+        raise SystemExit(
+            f"error: '{args.dataset_id}' is not of the form {LOCAL_NAMESPACE}/<env>/<level>-v<version>"
+        )
     env, level, version = match.groups()
     weights = sorted(Path(args.weights_dir).glob(f"{env}-v*"))
-    env_id = json.loads((weights[-1] / "meta.json").read_text())["env_id"] if weights else KNOWN_ENV_IDS.get(env, "<env id>")
+    env_id = (
+        json.loads((weights[-1] / "meta.json").read_text())["env_id"]
+        if weights
+        else KNOWN_ENV_IDS.get(env, "<env id>")
+    )
     if not weights or level == "medium-replay":
-        raise SystemExit(f"error: '{args.dataset_id}' is not in the local Minari root and no saved behaviour policy can "
-                         f"make it; build it offline with: python -m unifloral_kit.datasets.build --env_id {env_id} --levels {level}")
+        raise SystemExit(
+            f"error: '{args.dataset_id}' is not in the local Minari root and no saved behaviour policy can "
+            f"make it; build it offline with: python -m unifloral_kit.datasets.build --env_id {env_id} --levels {level}"
+        )
     print(f"[build] {args.dataset_id} from {weights[-1]} (offline, no training)", flush=True)
-    return dataclasses.replace(args, env_id=env_id, levels=(level,), version=int(version), from_weights=str(weights[-1]))
+    return dataclasses.replace(
+        args, env_id=env_id, levels=(level,), version=int(version), from_weights=str(weights[-1])
+    )
 
 
 @contextlib.contextmanager
@@ -246,6 +313,7 @@ def exclusive(dataset_id_: str):
     """Held while one process builds a dataset id: a second process asking for it (two sweep workers on first use)
     waits here instead of building it again or failing on the first one's copy."""
     import minari
+
     root = Path(minari.storage.get_dataset_path())
     root.mkdir(parents=True, exist_ok=True)
     with open(root / f".{dataset_id_.replace('/', '__')}.lock", "w") as lock:
@@ -256,9 +324,13 @@ def exclusive(dataset_id_: str):
 def build(args: Args):
     if args.dataset_id:  # what a method file asks for: build it unless another process just has
         import minari
+
         with exclusive(args.dataset_id):
             if not args.overwrite and args.dataset_id in minari.list_local_datasets():
-                print(f"[build] {args.dataset_id} was built by another process meanwhile; using it", flush=True)
+                print(
+                    f"[build] {args.dataset_id} was built by another process meanwhile; using it",
+                    flush=True,
+                )
                 return
             return build_levels(from_dataset_id(args))
     return build_levels(args)
@@ -272,11 +344,15 @@ def build_levels(args: Args):
     if args.from_weights:
         folder = Path(args.from_weights)
         if not (folder / "meta.json").exists():
-            raise SystemExit(f"no behaviour-policy weights at {folder} (expected meta.json, medium/expert.msgpack)")
+            raise SystemExit(
+                f"no behaviour-policy weights at {folder} (expected meta.json, medium/expert.msgpack)"
+            )
         sac, meta, params = load_weights(folder)
         if "medium-replay" in args.levels:
-            raise SystemExit("medium-replay needs SAC's replay buffer, which saved weights do not hold; "
-                             "drop it from --levels or train without --from_weights")
+            raise SystemExit(
+                "medium-replay needs SAC's replay buffer, which saved weights do not hold; "
+                "drop it from --levels or train without --from_weights"
+            )
         print(f"[build] behaviour policies from {folder} (no training)")
     else:
         sac, snapshots, buffer, sac_rate = train_behaviour_policy(args)
@@ -285,20 +361,39 @@ def build_levels(args: Args):
         params = {"medium": medium["params"], "expert": expert["params"]}
         env = gym.make(args.env_id)
         t0 = time.time()
-        expert_policy = lambda o, _rng: np.asarray(sac.act_deterministic(params["expert"], o[None].astype(np.float32))[0])
+        expert_policy = lambda o, _rng: np.asarray(
+            sac.act_deterministic(params["expert"], o[None].astype(np.float32))[0]
+        )
         ref_max = float(episode_returns(env, expert_policy, args.ref_episodes, 20_000).mean())
-        ref_min = float(episode_returns(env, lambda o, r: r.uniform(env.action_space.low, env.action_space.high),
-                                        args.ref_episodes, 30_000).mean())
-        meta = {"env_id": args.env_id, "seed": args.seed, "total_steps": args.total_steps,
-                "obs_dim": sac.obs_dim, "action_dim": sac.action_dim,
-                "medium_step": medium["step"], "medium_eval_return": medium["return"],
-                "expert_eval_return": expert["return"], "ref_min_score": ref_min, "ref_max_score": ref_max,
-                "ref_episodes": args.ref_episodes, "sac_steps_per_s": sac_rate,
-                "curve": [(s["step"], s["return"]) for s in snapshots]}
+        ref_min = float(
+            episode_returns(
+                env,
+                lambda o, r: r.uniform(env.action_space.low, env.action_space.high),
+                args.ref_episodes,
+                30_000,
+            ).mean()
+        )
+        meta = {
+            "env_id": args.env_id,
+            "seed": args.seed,
+            "total_steps": args.total_steps,
+            "obs_dim": sac.obs_dim,
+            "action_dim": sac.action_dim,
+            "medium_step": medium["step"],
+            "medium_eval_return": medium["return"],
+            "expert_eval_return": expert["return"],
+            "ref_min_score": ref_min,
+            "ref_max_score": ref_max,
+            "ref_episodes": args.ref_episodes,
+            "sac_steps_per_s": sac_rate,
+            "curve": [(s["step"], s["return"]) for s in snapshots],
+        }
         folder = weights_folder(args.weights_dir, args.env_id)
         save_weights(folder, meta, params["medium"], params["expert"])
-        print(f"[build] saved behaviour policies to {folder}; ref scores ({ref_min:.1f}, {ref_max:.1f}) "
-              f"in {time.time() - t0:.0f}s")
+        print(
+            f"[build] saved behaviour policies to {folder}; ref scores ({ref_min:.1f}, {ref_max:.1f}) "
+            f"in {time.time() - t0:.0f}s"
+        )
 
     env_id = meta["env_id"]
     env = gym.make(env_id)
@@ -313,6 +408,7 @@ def build_levels(args: Args):
             nonlocal key
             key, action = sac.split_and_act(params[level], o[None].astype(np.float32), key)
             return np.asarray(action[0])
+
         return policy
 
     def collect(level):
@@ -320,9 +416,13 @@ def build_levels(args: Args):
         if level not in collected:
             seed = args.seed + 100 + LEVELS.index(level)
             if level == "random":
-                collected[level] = rollout_episodes(env, random_policy, args.steps_per_dataset, seed, level)
+                collected[level] = rollout_episodes(
+                    env, random_policy, args.steps_per_dataset, seed, level
+                )
             elif level in ("medium", "expert"):
-                collected[level] = rollout_episodes(env, stochastic(level, seed), args.steps_per_dataset, seed, level)
+                collected[level] = rollout_episodes(
+                    env, stochastic(level, seed), args.steps_per_dataset, seed, level
+                )
             elif level == "medium-expert":
                 collected[level] = collect("medium") + collect("expert")
             else:  # medium-replay: everything SAC saw up to the medium snapshot
@@ -334,12 +434,21 @@ def build_levels(args: Args):
         eps = collect(level)
         steps = sum(len(e["rewards"]) for e in eps)
         did = dataset_id(env_id, level, args.version)
-        write_dataset(did, eps, env_id, *ref, overwrite=args.overwrite,
-                      description=f"Local stand-in built by unifloral's dataset_builder ({level}, SAC seed "
-                                  f"{meta['seed']}); NOT the official Minari/D4RL dataset, scores not comparable.")
+        write_dataset(
+            did,
+            eps,
+            env_id,
+            *ref,
+            overwrite=args.overwrite,
+            description=f"Local stand-in built by unifloral's dataset_builder ({level}, SAC seed "
+            f"{meta['seed']}); NOT the official Minari/D4RL dataset, scores not comparable.",
+        )
         ep_ret = np.mean([e["rewards"].sum() for e in eps])
-        print(f"[build] wrote {did}: {len(eps)} episodes, {steps} steps, mean return {ep_ret:.1f}, "
-              f"{steps / (time.time() - t0):.0f} steps/s", flush=True)
+        print(
+            f"[build] wrote {did}: {len(eps)} episodes, {steps} steps, mean return {ep_ret:.1f}, "
+            f"{steps / (time.time() - t0):.0f} steps/s",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -78,8 +78,15 @@ class SAC:
         actor = self.actor.init(k1, obs)
         critic = self.critic.init(k2, obs, act)
         log_alpha = jnp.zeros(())
-        return SACState(actor, critic, critic, log_alpha, self.opt.init(actor),
-                        self.opt.init(critic), self.opt.init(log_alpha))
+        return SACState(
+            actor,
+            critic,
+            critic,
+            log_alpha,
+            self.opt.init(actor),
+            self.opt.init(critic),
+            self.opt.init(log_alpha),
+        )
 
     @partial(jax.jit, static_argnums=0)
     def act(self, actor_params, obs, rng):
@@ -129,7 +136,9 @@ class SAC:
         log_alpha = optax.apply_updates(state.log_alpha, al_upd)
 
         target_critic = optax.incremental_update(critic, state.target_critic, self.tau)
-        new_state = SACState(actor, critic, target_critic, log_alpha, actor_opt, critic_opt, alpha_opt)
+        new_state = SACState(
+            actor, critic, target_critic, log_alpha, actor_opt, critic_opt, alpha_opt
+        )
         return new_state, {"critic_loss": c_loss, "actor_loss": a_loss, "alpha": alpha}
 
 
@@ -153,4 +162,10 @@ class ReplayBuffer:
 
     def sample(self, rng: np.random.Generator, batch_size):
         idx = rng.integers(0, self.size, batch_size)
-        return (self.obs[idx], self.action[idx], self.reward[idx], self.next_obs[idx], self.terminated[idx])
+        return (
+            self.obs[idx],
+            self.action[idx],
+            self.reward[idx],
+            self.next_obs[idx],
+            self.terminated[idx],
+        )
