@@ -107,9 +107,8 @@ class Critic(nn.Module):
 
     @nn.compact
     def __call__(self, obs, action):
-        x = jnp.concatenate(
-            [jnp.broadcast_to(obs, (*action.shape[:-1], obs.shape[-1])), action], -1
-        )
+        obs = jnp.broadcast_to(obs, (*action.shape[:-1], obs.shape[-1]))
+        x = jnp.concatenate([obs, action], -1)
         for h in self.hidden_dims:
             x = nn.relu(nn.Dense(h, bias_init=nn.initializers.constant(0.1))(x))
         return nn.Dense(1, kernel_init=uniform(3e-3), bias_init=uniform(3e-3))(x).squeeze(-1)

@@ -1,8 +1,7 @@
-"""Probabilistic ensemble world model (PETS/MBPO, as MOPO trains it): each member predicts the change in observation
-and the reward as a diagonal Gaussian of (obs, action). MOPO, MOReL and COMBO load the checkpoint it writes.
-
-    python algorithms/dynamics.py --dataset hopper-medium          # -> results/dynamics/<dataset>-<time>.dynamics
-    python algorithms/mopo.py --dataset hopper-medium              # loads the newest one for that dataset
+"""Probabilistic ensemble world model (PETS/MBPO, as MOPO trains it): each member predicts the
+change in observation and the reward as a diagonal Gaussian of (obs, action). MOPO, MOReL, COMBO and
+Unifloral's model-based configs load the checkpoint it writes (results/dynamics/<dataset>-<time>),
+and keep their model rollouts in its RolloutBuffer.
 """
 
 import hashlib
@@ -12,7 +11,7 @@ import time
 import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import flax.linen as nn
 import gymnasium as gym
@@ -24,7 +23,7 @@ import tyro
 from flax import serialization, struct
 from flax.training.train_state import TrainState
 
-from unifloral_kit.data import D4RL_TO_MINARI, load_dataset
+from unifloral_kit.data import D4RL_TO_MINARI, Transitions, load_dataset
 
 FORMAT_VERSION = 1  # of the checkpoint file; a reader refuses newer ones
 MAGIC = b"unifloral-dynamics\n"  # first line of every checkpoint; then one JSON header line; then the msgpack payload
@@ -35,7 +34,9 @@ class Args:
     # --- Experiment ---
     seed: int = 0  # seeds initialisation, the holdout split and minibatch order
     dataset: str = "unifloral-local/hopper/medium-v0"  # Minari id, D4RL-style name or local build
-    results_dir: str = "results"  # the checkpoint goes to <results_dir>/dynamics/ (where the model-based methods look)
+    results_dir: str = (
+        "results"  # the checkpoint goes to <results_dir>/dynamics/ (methods look there)
+    )
     checkpoint: str | None = None  # write the checkpoint here instead
     overwrite: bool = False  # replace an existing file at --checkpoint (never done otherwise)
     # --- Model ---
@@ -43,23 +44,17 @@ class Args:
     num_elites: int = 5  # members with the lowest holdout error; the methods sample from these
     num_layers: int = 4  # hidden layers per member
     layer_size: int = 200  # hidden width
-    activation: Literal["swish", "relu"] = (
-        "swish"  # swish: MBPO/MOPO's; relu: the released Unifloral code's
-    )
+    activation: Literal["swish", "relu"] = "swish"  # swish: MBPO/MOPO's; relu: released Unifloral's
     # --- Optimisation ---
     lr: float = 1e-3  # AdamW learning rate
     weight_decay: float = 2.5e-5  # AdamW weight decay
     batch_size: int = 256  # transitions per member per step
-    logvar_bound_coef: float = (
-        0.01  # penalty on sum(max_logvar - min_logvar): keeps the learned bounds tight
-    )
+    logvar_bound_coef: float = 0.01  # penalty on sum(max_logvar - min_logvar): tight learned bounds
     holdout_ratio: float = (
-        0.2  # transitions held out to measure each member's error and choose the elites
+        0.2  # transitions held out to measure each member's error, pick the elites
     )
-    num_epochs: int = (
-        400  # upper bound; training stops earlier once the holdout error stops improving
-    )
-    patience: int = 5  # stop after this many epochs in which no member improved its holdout error by min_improvement
+    num_epochs: int = 400  # upper bound; training stops once the holdout error stops improving
+    patience: int = 5  # stop after this many epochs in which no member improved by min_improvement
     min_improvement: float = 0.01  # relative improvement that counts (MBPO: 1%)
 
 
@@ -93,9 +88,7 @@ class WorldModel:
     in_std: jax.Array
     out_mean: jax.Array  # target normalisation: (delta obs, reward)
     out_std: jax.Array
-    mean_disagreement: (
-        jax.Array
-    )  # MOReL: the dataset's mean of max_ij |delta_i - delta_j| (same input)
+    mean_disagreement: jax.Array  # MOReL: the dataset's mean of max_ij |delta_i - delta_j|
     max_disagreement: jax.Array  # and its maximum (MOReL's own code)
     min_reward: jax.Array  # the dataset's smallest reward
     member: Member = struct.field(pytree_node=False)
@@ -131,43 +124,74 @@ class WorldModel:
         return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).max((0, 1))
 
 
-# ---------------------------------------------------------------- termination rules
-# The world model predicts no termination: a rollout ends where the environment's own health check would end it.
-# Each rule mirrors gymnasium v5's check and reads its ranges from the environment instance (kwargs included).
+class RolloutBuffer(NamedTuple):
+    """Model rollouts, first in first out: one slot per rollout batch, the oldest slot rewritten
+    first (the released code dropped the newest instead). A slot holds its stored transitions
+    first and zeros after them."""
+
+    data: Transitions  # (slots, rows, ...)
+    sizes: jax.Array  # stored transitions per slot
+
+    @classmethod
+    def create(cls, slots: int, rows: int, obs_dim: int, action_dim: int):
+        shapes = ((obs_dim,), (action_dim,), (), (obs_dim,), (), (action_dim,), ())  # the fields
+        data = Transitions(*(jnp.zeros((slots, rows, *s)) for s in shapes))
+        return cls(data, jnp.zeros(slots, jnp.int32))
+
+    def write(self, slot, new: Transitions, stored):
+        """Slot `slot` := the `stored` rows of `new` (both (steps, batch, ...)), stored ones first."""
+        first = jnp.argsort(~stored.reshape(-1), stable=True)
+
+        def rows(x):
+            x = jnp.where(stored.reshape(*stored.shape, *[1] * (x.ndim - 2)), x, 0)
+            return x.reshape(-1, *x.shape[2:])[first]
+
+        data = jax.tree.map(lambda b, x: b.at[slot].set(rows(x)), self.data, new)
+        return RolloutBuffer(data, self.sizes.at[slot].set(stored.sum()))
+
+    def sample(self, batch_size: int, rng) -> Transitions:
+        """Uniform over the stored transitions of every slot."""
+        ends = jnp.cumsum(self.sizes)
+        i = jax.random.randint(rng, (batch_size,), 0, ends[-1])
+        slot = jnp.searchsorted(ends, i, side="right")
+        return jax.tree.map(lambda x: x[slot, i - ends[slot] + self.sizes[slot]], self.data)
+
+
+# The world model predicts no termination: a rollout ends where the environment's own health check
+# would end it. Each rule mirrors gymnasium v5's check, with the ranges of the environment instance.
+RULES = {
+    "Hopper-v5": "hopper",
+    "Walker2d-v5": "walker2d",
+    "Ant-v5": "ant",
+    "HalfCheetah-v5": "never",
+}
+RULES["InvertedPendulum-v5"] = "inverted_pendulum"
+RULE_FIELDS = {  # each rule's parameters
+    "never": (),
+    "inverted_pendulum": (),
+    "ant": ("z_index", "z_range"),
+    "hopper": ("z_index", "z_range", "angle_range", "state_range"),
+    "walker2d": ("z_index", "z_range", "angle_range", "state_range"),
+}
+
+
 def termination_rule(env_spec) -> dict:
-    """The rule for this exact environment id, as JSON-able parameters; other environments are refused."""
-    rules = {
-        "Hopper-v5": "hopper",
-        "Walker2d-v5": "walker2d",
-        "Ant-v5": "ant",
-        "HalfCheetah-v5": "never",
-        "InvertedPendulum-v5": "inverted_pendulum",
-    }
-    if env_spec.id not in rules:
+    """The rule for this exact environment id, as JSON-able parameters; others are refused."""
+    if env_spec.id not in RULES:
         raise SystemExit(
-            f"error: no termination rule for environment '{env_spec.id}' (the world model does not predict "
-            f"termination); supported: {', '.join(rules)}"
+            f"error: no termination rule for environment '{env_spec.id}' (the world model does not "
+            f"predict termination); supported: {', '.join(RULES)}"
         )
     env = gym.make(env_spec).unwrapped
-    name, rule = rules[env_spec.id], {"env_id": env_spec.id}
+    name, rule = RULES[env_spec.id], {"env_id": env_spec.id}
     if name in ("hopper", "walker2d", "ant") and not env._terminate_when_unhealthy:
         name = "never"
-    if name in (
-        "hopper",
-        "walker2d",
-    ):  # observation = qpos[1:] (or qpos with x), qvel: z, then the torso angle
-        offset = 0 if env._exclude_current_positions_from_observation else 1
-        rule.update(
-            z_index=offset,
-            z_range=env._healthy_z_range,
-            angle_range=env._healthy_angle_range,
-            state_range=getattr(env, "_healthy_state_range", None),
-        )  # Hopper only: every obs[z_index + 1:]
-    elif name == "ant":  # observation = qpos[2:] (or with x, y), ...; z is qpos[2]
-        rule.update(
-            z_index=0 if env._exclude_current_positions_from_observation else 2,
-            z_range=env._healthy_z_range,
-        )
+    if name in ("hopper", "walker2d", "ant"):  # observation: qpos[1:] or qpos[2:] (without x, y)
+        excluded = env._exclude_current_positions_from_observation
+        rule.update(z_index=(0 if excluded else 1 + (name == "ant")), z_range=env._healthy_z_range)
+    if name in ("hopper", "walker2d"):  # then the torso angle; Hopper: every obs[z_index + 1:]
+        rule.update(angle_range=env._healthy_angle_range)
+        rule.update(state_range=getattr(env, "_healthy_state_range", None))
     env.close()
     return {"name": name, **rule}
 
@@ -248,85 +272,80 @@ def make_holdout_error(member: Member, x, y, chunk: int = 8192):
 
 
 def dataset_statistics(model: WorldModel, data, chunk: int = 8192):
-    """(mean and maximum disagreement over the dataset, its smallest reward): what MOReL's thresholds are relative to."""
+    """(mean and maximum disagreement over the dataset, its smallest reward): MOReL's units."""
 
     @jax.jit
     def chunk_disagreement(model, obs, action):
         return model.disagreement(model.predict(obs, action)[0][..., :-1])
 
-    found = np.concatenate(
-        [
-            np.asarray(
-                chunk_disagreement(model, data.obs[i : i + chunk], data.action[i : i + chunk])
-            )
-            for i in range(0, len(data.obs), chunk)
-        ]
-    )
+    starts = range(0, len(data.obs), chunk)
+    found = [
+        chunk_disagreement(model, data.obs[i : i + chunk], data.action[i : i + chunk])
+        for i in starts
+    ]
+    found = np.concatenate([np.asarray(f) for f in found])
     return float(found.mean()), float(found.max()), float(data.reward.min())
 
 
+def keep_better(better, new, old):
+    """Each member's parameters from `new` where it improved, else from `old`."""
+    return jax.tree.map(
+        lambda n, o: jnp.where(better.reshape(-1, *[1] * (n.ndim - 1)), n, o), new, old
+    )
+
+
 def train(args, data):
-    """(all members' parameters, normalisation, holdout errors, elites, epochs run), with early stopping on the holdout
-    error: each member keeps its best snapshot, and training stops when no member has improved by min_improvement
-    for `patience` epochs (MBPO)."""
+    """(all members' parameters, normalisation, holdout errors, elites, epochs run), with early
+    stopping on the holdout error: each member keeps its best snapshot, and training stops when no
+    member has improved by min_improvement for `patience` epochs (MBPO)."""
     x = np.concatenate([data.obs, data.action], 1)
     y = np.concatenate([data.next_obs - data.obs, data.reward[:, None]], 1)
     perm = np.random.default_rng(args.seed).permutation(len(x))
     num_holdout = max(int(args.holdout_ratio * len(x)), 1)
     hold, tr = perm[:num_holdout], perm[num_holdout:]
-    norm = {
-        "in_mean": x[tr].mean(0),
-        "in_std": x[tr].std(0) + 1e-6,
-        "out_mean": y[tr].mean(0),
-        "out_std": y[tr].std(0) + 1e-6,
-    }
+    norm = {"in_mean": x[tr].mean(0), "in_std": x[tr].std(0) + 1e-6}
+    norm.update(out_mean=y[tr].mean(0), out_std=y[tr].std(0) + 1e-6)
     nx, ny = (x - norm["in_mean"]) / norm["in_std"], (y - norm["out_mean"]) / norm["out_std"]
     member = Member(y.shape[1], args.num_layers, args.layer_size, args.activation)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.num_members)
     params = jax.vmap(member.init, in_axes=(0, None))(keys, jnp.zeros((1, x.shape[1])))
-    state = TrainState.create(
-        apply_fn=None,
-        params=params,
-        tx=optax.adamw(args.lr, eps=1e-5, weight_decay=args.weight_decay),
-    )
+    tx = optax.adamw(args.lr, eps=1e-5, weight_decay=args.weight_decay)
+    state = TrainState.create(apply_fn=None, params=params, tx=tx)
     epoch, train_x, train_y = (
         make_epoch(args, member, len(tr)),
         jnp.asarray(nx[tr]),
         jnp.asarray(ny[tr]),
     )
     holdout_error = make_holdout_error(member, jnp.asarray(nx[hold]), jnp.asarray(ny[hold]))
-    keep = jax.jit(
-        lambda better, new, old: jax.tree.map(
-            lambda n, o: jnp.where(better.reshape(-1, *[1] * (n.ndim - 1)), n, o), new, old
-        )
-    )
     best_params, best = params, np.asarray(holdout_error(params))
     print(
-        f"[dynamics] {len(tr)} training and {len(hold)} holdout transitions, {args.num_members} members of "
-        f"{args.num_layers}x{args.layer_size} ({args.activation}); initial holdout error {best.mean():.4f}",
-        flush=True,
+        f"[dynamics] {len(tr)} training and {len(hold)} holdout transitions, {args.num_members} "
+        f"members of {args.num_layers}x{args.layer_size} ({args.activation}); initial holdout error "
+        f"{best.mean():.4f}"
     )
     start, since_improved = time.time(), 0
     for i in range(1, args.num_epochs + 1):
-        state, nll = epoch(
-            state, train_x, train_y, jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i)
-        )
+        rng = jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i)
+        state, nll = epoch(state, train_x, train_y, rng)
         error = np.asarray(holdout_error(state.params))
         better = (best - error) / best > args.min_improvement
-        best_params, best = keep(better, state.params, best_params), np.where(better, error, best)
+        best_params, best = (
+            jax.jit(keep_better)(better, state.params, best_params),
+            np.where(better, error, best),
+        )
         since_improved = 0 if better.any() else since_improved + 1
-        rate = i / (time.time() - start)
+        rate, elites = (
+            i / (time.time() - start),
+            sorted(np.argsort(best)[: args.num_elites].tolist()),
+        )
         print(
-            f"[dynamics] epoch {i}/{args.num_epochs} | train nll {float(nll.mean()):8.4f} | holdout error "
-            f"{error.mean():.4f} (best {best.mean():.4f}) | elites {sorted(np.argsort(best)[: args.num_elites].tolist())} | "
-            f"{rate:.2f} epochs/s | ETA {(args.num_epochs - i) / rate / 60:5.1f} min at most",
-            flush=True,
+            f"[dynamics] epoch {i}/{args.num_epochs} | train nll {float(nll.mean()):8.4f} | holdout "
+            f"error {error.mean():.4f} (best {best.mean():.4f}) | elites {elites} | {rate:.2f} "
+            f"epochs/s | ETA {(args.num_epochs - i) / rate / 60:5.1f} min at most"
         )
         if since_improved >= args.patience:
             print(
-                f"[dynamics] stopping: no member improved its holdout error by {args.min_improvement:.0%} "
-                f"in {args.patience} epochs",
-                flush=True,
+                f"[dynamics] stopping: no member improved by {args.min_improvement:.0%} in {args.patience} epochs"
             )
             break
     return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[: args.num_elites]), i
@@ -340,8 +359,8 @@ def resolve_dataset_id(name: str) -> str:
 
 
 def write_checkpoint(path: Path, header: dict, payload: dict, overwrite: bool):
-    """MAGIC, one JSON header line, then the msgpack payload; written to a temporary file first, and never over an
-    existing file unless overwrite."""
+    """MAGIC, one JSON header line, then the msgpack payload; written to a temporary file first, and
+    never over an existing file unless overwrite."""
     blob = serialization.msgpack_serialize(payload)
     header = {
         **header,
@@ -364,72 +383,68 @@ def write_checkpoint(path: Path, header: dict, payload: dict, overwrite: bool):
         tmp.unlink(missing_ok=True)
 
 
+def is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def is_range(v) -> bool:
+    return isinstance(v, list) and len(v) == 2 and all(map(is_num, v))
+
+
+HEADER_TYPES = {  # every field a reader relies on, and its check
+    **dict.fromkeys(("format", "obs_dim", "action_dim", "num_members", "payload_bytes"), is_int),
+    **dict.fromkeys(("dataset_id", "payload_sha256"), lambda v: isinstance(v, str)),
+    **dict.fromkeys(("mean_disagreement", "min_reward"), is_num),
+    "termination": lambda v: isinstance(v, dict),
+    "elites": lambda v: isinstance(v, list) and all(map(is_int, v)),
+    "member": lambda v: isinstance(v, list),
+}
+
+
+def rule_problem(rule: dict) -> bool:
+    """True when a termination rule is not one this code knows, with its ranges."""
+    fields = RULE_FIELDS.get(rule.get("name"))
+    if fields is None or not set(fields) <= set(rule):
+        return True
+    ranges = [
+        rule[k] for k in fields if k != "z_index" and not (k == "state_range" and rule[k] is None)
+    ]
+    return bool(fields) and not (is_int(rule["z_index"]) and all(map(is_range, ranges)))
+
+
 def header_problem(header) -> str | None:
-    """What makes a parsed header unusable (wrong types, out-of-range or repeated elites, an unknown activation or
-    termination rule), or None: every field a reader relies on is checked before it is used."""
-    is_int = lambda v: isinstance(v, int) and not isinstance(v, bool)
-    is_num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
-    types = {
-        "format": is_int,
-        "dataset_id": lambda v: isinstance(v, str),
-        "obs_dim": is_int,
-        "action_dim": is_int,
-        "num_members": is_int,
-        "payload_bytes": is_int,
-        "payload_sha256": lambda v: isinstance(v, str),
-        "mean_disagreement": is_num,
-        "min_reward": is_num,
-        "termination": lambda v: isinstance(v, dict),
-        "elites": lambda v: isinstance(v, list) and all(map(is_int, v)),
-        "member": lambda v: isinstance(v, list),
-    }
-    if not isinstance(header, dict) or (missing := sorted(set(types) - set(header))):
-        return f"fields missing: {', '.join(missing) if isinstance(header, dict) else 'all'}"
-    if wrong := [k for k, ok in types.items() if not ok(header[k])]:
-        return f"fields of the wrong type: {', '.join(f'{k}={header[k]!r}' for k in wrong)}"
-    elites, n = header["elites"], header["num_members"]
+    """What makes a parsed header unusable (wrong types, out-of-range or repeated elites, an unknown
+    activation or termination rule), or None."""
+    if not isinstance(header, dict):
+        return "fields missing: all"
+    missing = sorted(set(HEADER_TYPES) - set(header))
+    if missing:
+        return f"fields missing: {', '.join(missing)}"
+    wrong = [f"{k}={header[k]!r}" for k, ok in HEADER_TYPES.items() if not ok(header[k])]
+    if wrong:
+        return f"fields of the wrong type: {', '.join(wrong)}"
+    elites, n, member = header["elites"], header["num_members"], header["member"]
     if len(elites) < 2 or len(set(elites)) != len(elites) or not all(0 <= e < n for e in elites):
         return f"elites {elites} must be at least 2 distinct members in [0, {n})"
-    member = header["member"]
-    if (
-        len(member) != 3
-        or not all(is_int(v) and v > 0 for v in member[:2])
-        or member[2] not in ("swish", "relu")
-    ):
+    layers_ok = len(member) == 3 and all(is_int(v) and v > 0 for v in member[:2])
+    if not layers_ok or member[2] not in ("swish", "relu"):
         return f"member {member!r} must be [layers, width, 'swish' or 'relu']"
-    if not all(header[k] > 0 for k in ("obs_dim", "action_dim")) or not is_num(
-        header.get("max_disagreement", 0.0)
-    ):
+    dims_ok = header["obs_dim"] > 0 and header["action_dim"] > 0
+    if not dims_ok or not is_num(header.get("max_disagreement", 0.0)):
         return "obs_dim and action_dim must be positive and max_disagreement a number"
-    rule = header["termination"]
-    need = {
-        "never": (),
-        "inverted_pendulum": (),
-        "ant": ("z_index", "z_range"),
-        "hopper": ("z_index", "z_range", "angle_range", "state_range"),
-        "walker2d": ("z_index", "z_range", "angle_range", "state_range"),
-    }
-    is_range = lambda v: isinstance(v, list) and len(v) == 2 and all(map(is_num, v))
-    ranges_ok = lambda r: (
-        is_int(r["z_index"])
-        and all(
-            is_range(r[k]) or (k == "state_range" and r[k] is None)
-            for k in need[r["name"]]
-            if k != "z_index"
-        )
-    )
-    if (
-        rule.get("name") not in need
-        or not set(need[rule["name"]]) <= set(rule)
-        or (need[rule["name"]] and not ranges_ok(rule))
-    ):
-        return f"termination rule {rule!r} is not one this code knows ({', '.join(need)}, with their ranges)"
+    if rule_problem(header["termination"]):
+        rule = header["termination"]
+        return f"termination rule {rule!r} is not one this code knows ({', '.join(RULE_FIELDS)}, with their ranges)"
     return None
 
 
 def read_header(path: Path, check_payload: bool = True) -> tuple[dict, bytes]:
-    """(header, payload bytes), or one line saying why the file is not a readable checkpoint. Without check_payload
-    only the header is read (finding the newest checkpoint for a dataset reads no payload)."""
+    """(header, payload bytes), or one line saying why the file is not a readable checkpoint;
+    without check_payload only the header is read."""
     try:
         with open(path, "rb") as f:
             magic, first = f.read(len(MAGIC)), f.readline(1 << 20)
@@ -443,26 +458,27 @@ def read_header(path: Path, check_payload: bool = True) -> tuple[dict, bytes]:
         header = json.loads(first)
     except (AssertionError, ValueError):
         raise SystemExit(
-            f"error: {path} is not a unifloral dynamics checkpoint (train one with "
-            f"python algorithms/dynamics.py)"
+            f"error: {path} is not a unifloral dynamics checkpoint (train one with python algorithms/dynamics.py)"
         ) from None
     if (
         isinstance(header, dict)
-        and isinstance(header.get("format"), int)
+        and is_int(header.get("format"))
         and header["format"] > FORMAT_VERSION
     ):
         raise SystemExit(
             f"error: {path} has checkpoint format {header['format']}, newer than this code's "
             f"{FORMAT_VERSION}; update unifloral or retrain it"
         )
-    if problem := header_problem(header):
+    problem = header_problem(header)
+    if problem:
         raise SystemExit(
             f"error: dynamics checkpoint {path} has an invalid header ({problem}); retrain it"
         )
-    if check_payload and (
-        len(rest) != header["payload_bytes"]
-        or hashlib.sha256(rest).hexdigest() != header["payload_sha256"]
-    ):
+    intact = (
+        len(rest) == header["payload_bytes"]
+        and hashlib.sha256(rest).hexdigest() == header["payload_sha256"]
+    )
+    if check_payload and not intact:
         raise SystemExit(
             f"error: dynamics checkpoint {path} is corrupt or truncated ({len(rest)} of "
             f"{header['payload_bytes']} payload bytes, checksum mismatch); retrain it"
@@ -471,113 +487,120 @@ def read_header(path: Path, check_payload: bool = True) -> tuple[dict, bytes]:
 
 
 def newest_checkpoint(results_dir: str, dataset_id: str) -> Path:
-    """The newest checkpoint for the dataset, from the headers alone; a file that cannot be read is named and skipped."""
+    """The newest checkpoint for the dataset, from the headers alone; a file that cannot be read is
+    named and skipped."""
     found = []
     for path in Path(results_dir, "dynamics").glob("*.dynamics"):
         try:
             if read_header(path, check_payload=False)[0]["dataset_id"] == dataset_id:
                 found.append(path)
         except SystemExit as e:
-            print(f"[dynamics] skipping {path}: {str(e).removeprefix('error: ')}", flush=True)
+            print(f"[dynamics] skipping {path}: {str(e).removeprefix('error: ')}")
     if not found:
         raise SystemExit(
-            f"error: no dynamics checkpoint for '{dataset_id}' in {Path(results_dir, 'dynamics')}; train one "
-            f"with: python algorithms/dynamics.py --dataset {dataset_id} --results_dir {results_dir}"
+            f"error: no dynamics checkpoint for '{dataset_id}' in {Path(results_dir, 'dynamics')}; train "
+            f"one with: python algorithms/dynamics.py --dataset {dataset_id} --results_dir {results_dir}"
         )
     return max(found, key=os.path.getmtime)
 
 
-def load_world_model(
-    path: str | None, results_dir: str, dataset: str, obs_dim: int, action_dim: int
-) -> WorldModel:
-    """The checkpoint at `path` (default: the newest for this dataset under <results_dir>/dynamics/), checked against
-    the dataset and its dimensions; every refusal is one line."""
-    dataset_id = resolve_dataset_id(dataset)
-    path = Path(path) if path else newest_checkpoint(results_dir, dataset_id)
-    header, blob = read_header(path)
-    mismatch = [
-        f"{k} {header[k]!r} (this run: {v!r})"
-        for k, v in (("dataset_id", dataset_id), ("obs_dim", obs_dim), ("action_dim", action_dim))
-        if header[k] != v
-    ]
-    if mismatch:
-        raise SystemExit(
-            f"error: dynamics checkpoint {path} was trained for another dataset: {'; '.join(mismatch)}"
-        )
-    member, elites = Member(obs_dim + 1, *header["member"]), np.asarray(header["elites"])
-    template = jax.vmap(member.init, in_axes=(0, None))(
-        jax.random.split(jax.random.PRNGKey(0), header["num_members"]),
-        jnp.zeros((1, obs_dim + action_dim)),
-    )
+def read_payload(path: Path, blob: bytes, template, shapes: list):
+    """(member parameters, normalisation arrays), or one line when they do not match the header."""
     try:
         payload = serialization.msgpack_restore(blob)
         params = serialization.from_state_dict(template, payload["params"])
         norm = [
             np.asarray(payload[k], np.float32) for k in ("in_mean", "in_std", "out_mean", "out_std")
         ]
-        shapes = [p.shape for p in jax.tree.leaves(params)] == [
+        same = [p.shape for p in jax.tree.leaves(params)] == [
             p.shape for p in jax.tree.leaves(template)
         ]
-        assert (
-            shapes
-            and [x.shape for x in norm] == [(obs_dim + action_dim,)] * 2 + [(obs_dim + 1,)] * 2
-        )
-    except (
-        Exception
-    ) as e:  # msgpack garbage, missing arrays, or arrays of other shapes than the header says
+        assert same and [x.shape for x in norm] == shapes
+    except Exception as e:  # msgpack garbage, missing arrays, or arrays of other shapes
         raise SystemExit(
             f"error: dynamics checkpoint {path} has a payload that does not match its header "
             f"({type(e).__name__}: {str(e)[:100]}); retrain it"
         ) from None
-    print(
-        f"[dynamics] loaded {path}: elites {header['elites']} of {header['num_members']} members",
-        flush=True,
-    )
+    return params, norm
+
+
+def load_world_model(
+    path: str | None, results_dir: str, dataset: str, obs_dim: int, action_dim: int
+):
+    """The checkpoint at `path` (default: the newest for this dataset under <results_dir>/dynamics/),
+    checked against the dataset and its dimensions; every refusal is one line."""
+    dataset_id = resolve_dataset_id(dataset)
+    path = Path(path) if path else newest_checkpoint(results_dir, dataset_id)
+    header, blob = read_header(path)
+    this_run = {"dataset_id": dataset_id, "obs_dim": obs_dim, "action_dim": action_dim}
+    mismatch = [
+        f"{k} {header[k]!r} (this run: {v!r})" for k, v in this_run.items() if header[k] != v
+    ]
+    if mismatch:
+        raise SystemExit(
+            f"error: dynamics checkpoint {path} was trained for another dataset: {'; '.join(mismatch)}"
+        )
+    member, elites = Member(obs_dim + 1, *header["member"]), np.asarray(header["elites"])
+    keys = jax.random.split(jax.random.PRNGKey(0), header["num_members"])
+    template = jax.vmap(member.init, in_axes=(0, None))(keys, jnp.zeros((1, obs_dim + action_dim)))
+    shapes = [(obs_dim + action_dim,)] * 2 + [(obs_dim + 1,)] * 2
+    params, norm = read_payload(path, blob, template, shapes)
+    print(f"[dynamics] loaded {path}: elites {header['elites']} of {header['num_members']} members")
+    stats = [
+        header["mean_disagreement"],
+        header.get("max_disagreement", np.nan),
+        header["min_reward"],
+    ]
+    elite_params = jax.tree.map(lambda p: jnp.asarray(p[elites]), params)
     model = WorldModel(
-        jax.tree.map(lambda p: jnp.asarray(p[elites]), params),
+        elite_params,
         *map(jnp.asarray, norm),
-        jnp.asarray(header["mean_disagreement"], jnp.float32),
-        jnp.asarray(header.get("max_disagreement", np.nan), jnp.float32),
-        jnp.asarray(header["min_reward"], jnp.float32),
+        *(jnp.asarray(x, jnp.float32) for x in stats),
         member,
         json.dumps(header["termination"]),
     )
-    if (
-        "max_disagreement" not in header
-    ):  # written before the maximum was recorded: measure it now, as training would
-        print(
-            "[dynamics] the checkpoint predates the recorded maximum disagreement; measuring it on the dataset",
-            flush=True,
-        )
-        model = model.replace(
-            max_disagreement=jnp.asarray(
-                dataset_statistics(model, load_dataset(dataset)[0])[1], jnp.float32
-            )
-        )
+    if "max_disagreement" not in header:  # written before the maximum was recorded: measure it now
+        print("[dynamics] the checkpoint predates the recorded maximum disagreement; measuring it")
+        max_disagreement = dataset_statistics(model, load_dataset(dataset)[0])[1]
+        model = model.replace(max_disagreement=jnp.asarray(max_disagreement, jnp.float32))
     return model
 
 
-def main(args) -> Path:
-    problems = [
-        f"--{k} must be positive (got {getattr(args, k)})"
-        for k in (
-            "num_members",
-            "num_elites",
-            "num_layers",
-            "layer_size",
-            "batch_size",
-            "num_epochs",
-            "patience",
+def load_for(args, obs_dim: int, action_dim: int) -> WorldModel:
+    """A model-based method's world model (its --dynamics, or the newest for its dataset), after
+    refusing in one line the rollout settings no program could run."""
+    sizes = ("rollout_interval", "rollout_batch_size", "rollout_length", "model_retain_epochs")
+    bad = [f"--{k} must be positive" for k in sizes if getattr(args, k) <= 0]
+    if not 0 < int(args.batch_size * args.real_ratio) < args.batch_size:
+        bad.append(
+            f"--real_ratio {args.real_ratio} of --batch_size {args.batch_size} must give at least "
+            "1 real and 1 model row"
         )
-        if getattr(args, k) <= 0
+    if args.normalize_obs:
+        bad.append("--normalize_obs True is not supported (the world model steps raw observations)")
+    if bad:
+        raise SystemExit("error: " + "; ".join(bad))
+    return load_world_model(args.dynamics, args.results_dir, args.dataset, obs_dim, action_dim)
+
+
+def check_args(args):
+    sizes = (
+        "num_members",
+        "num_elites",
+        "num_layers",
+        "layer_size",
+        "batch_size",
+        "num_epochs",
+        "patience",
+    )
+    problems = [
+        f"--{k} must be positive (got {getattr(args, k)})" for k in sizes if getattr(args, k) <= 0
     ]
     if args.num_elites > args.num_members:
         problems.append(
             f"--num_elites ({args.num_elites}) cannot exceed --num_members ({args.num_members})"
         )
-    if (
-        args.num_elites < 2
-    ):  # one elite has no spread: MOPO's ensemble penalty and MOReL's disagreement would be 0
+    if args.num_elites < 2:  # one elite has no spread: MOPO's and MOReL's terms would be 0
         problems.append(f"--num_elites must be at least 2 (got {args.num_elites})")
     if not 0 < args.holdout_ratio < 1:
         problems.append(f"--holdout_ratio must be in (0, 1) (got {args.holdout_ratio})")
@@ -587,24 +610,21 @@ def main(args) -> Path:
         )
     if problems:
         raise SystemExit("error: " + "; ".join(problems))
+
+
+def main(args) -> Path:
+    check_args(args)
     data, info = load_dataset(args.dataset)
-    rule = termination_rule(info.env_spec)  # refuses an environment without one before any training
+    rule = termination_rule(info.env_spec)  # refuses an environment without one before training
     print(
-        f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions, termination rule '{rule['name']}' "
-        f"({info.env_spec.id})",
-        flush=True,
+        f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions, termination rule '{rule['name']}'"
     )
     start = time.time()
     params, norm, errors, elites, epochs = train(args, data)
-    model = WorldModel(
-        jax.tree.map(lambda p: p[elites], params),
-        *(jnp.asarray(norm[k]) for k in norm),
-        jnp.zeros(()),
-        jnp.zeros(()),
-        jnp.zeros(()),
-        Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation),
-        "",
-    )
+    member = Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation)
+    zeros = (jnp.zeros(()),) * 3  # the statistics, measured with this model next
+    norm_arrays = (jnp.asarray(norm[k]) for k in norm)
+    model = WorldModel(jax.tree.map(lambda p: p[elites], params), *norm_arrays, *zeros, member, "")
     mean_disagreement, max_disagreement, min_reward = dataset_statistics(model, data)
     header = {
         "format": FORMAT_VERSION,
@@ -624,18 +644,12 @@ def main(args) -> Path:
         "train_time_s": time.time() - start,
         "args": asdict(args),
     }
-    stamp = f"{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
-    path = Path(
-        args.checkpoint
-        or Path(
-            args.results_dir, "dynamics", f"{info.dataset_id.replace('/', '__')}-{stamp}.dynamics"
-        )
-    )
+    name = f"{info.dataset_id.replace('/', '__')}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+    path = Path(args.checkpoint or Path(args.results_dir, "dynamics", f"{name}.dynamics"))
     write_checkpoint(path, header, {"params": params, **norm}, args.overwrite)
     print(
-        f"[dynamics] {epochs} epochs in {time.time() - start:.0f} s; elites {elites.tolist()} (holdout error "
-        f"{errors[elites].mean():.4f}); mean disagreement {mean_disagreement:.4f}; checkpoint: {path}",
-        flush=True,
+        f"[dynamics] {epochs} epochs in {time.time() - start:.0f} s; elites {elites.tolist()} (holdout "
+        f"error {errors[elites].mean():.4f}); mean disagreement {mean_disagreement:.4f}; checkpoint: {path}"
     )
     return path
 

@@ -1,7 +1,4 @@
-"""MOPO (Yu et al., 2020): SAC-N on real data and on world-model rollouts whose reward is penalised by uncertainty.
-
-python algorithms/dynamics.py --dataset hopper-medium && python algorithms/mopo.py --dataset hopper-medium
-"""
+"""MOPO (Yu et al., 2020): SAC-N on world-model rollouts, their reward penalised by uncertainty."""
 
 # === shared: imports ===
 import time
@@ -19,9 +16,9 @@ from flax.training.train_state import TrainState
 
 from unifloral_kit.data import Transitions, load_dataset
 from unifloral_kit.records import write_record
-# === end shared: imports ===
 
-from dynamics import WorldModel, load_world_model  # noqa: E402 (beside this file: the world model and its checkpoint)
+# === end shared: imports ===
+from dynamics import RolloutBuffer, WorldModel, load_for  # the world model, beside this file
 
 
 @dataclass
@@ -51,28 +48,16 @@ class Args:
     hidden_dims: tuple[int, ...] = (256, 256, 256)  # actor and critic hidden layer widths
     num_critics: int = 10  # N: critics in the ensemble
     init_entropy_coef: float = 1.0  # initial alpha (learned, target entropy -|A|)
-    deterministic_eval: bool = (
-        False  # evaluate tanh(mean) instead of a policy sample (the paper evaluates a sample)
-    )
+    deterministic_eval: bool = False  # evaluate tanh(mean), not a sample (the paper samples)
     # --- MOPO ---
-    dynamics: str | None = (
-        None  # world-model checkpoint (default: the newest for this dataset in <results_dir>/dynamics/)
-    )
+    dynamics: str | None = None  # checkpoint of dynamics.py (default: the newest for the dataset)
     rollout_interval: int = 1000  # updates between model rollouts
     rollout_batch_size: int = 50_000  # rollouts started from dataset states each time
-    rollout_length: int = (
-        5  # model steps per rollout (a rollout also ends at a predicted terminal state)
-    )
-    model_retain_epochs: int = (
-        5  # rollout batches the model buffer keeps (FIFO: the oldest batch goes first)
-    )
-    real_ratio: float = (
-        0.05  # fraction of each batch drawn from the dataset; the rest from the model buffer
-    )
+    rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
+    model_retain_epochs: int = 5  # rollout batches the model buffer keeps (FIFO)
+    real_ratio: float = 0.05  # fraction of each batch from the dataset; the rest from the model
     penalty_coef: float = 1.0  # eta: reward penalty per unit of model uncertainty
-    penalty_type: Literal["max_std", "ensemble_std"] = (
-        "max_std"  # u(s, a): largest elite std (MOPO, released; eta's range), or the elites' spread
-    )
+    penalty_type: Literal["max_std", "ensemble_std"] = "max_std"  # u(s, a): largest elite std
 
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -96,23 +81,21 @@ class Actor(nn.Module):
         x = obs
         for h in self.hidden_dims:
             x = nn.relu(nn.Dense(h, bias_init=nn.initializers.constant(0.1))(x))
-        head = lambda: nn.Dense(self.action_dim, kernel_init=uniform(1e-3), bias_init=uniform(1e-3))
-        log_std = jnp.clip(head()(x), LOG_STD_MIN, LOG_STD_MAX)
-        return head()(x), log_std
+        log_std = nn.Dense(self.action_dim, kernel_init=uniform(1e-3), bias_init=uniform(1e-3))(x)
+        mean = nn.Dense(self.action_dim, kernel_init=uniform(1e-3), bias_init=uniform(1e-3))(x)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
 def sample_action(apply_fn, params, obs, rng, num: int | None = None):
-    """Reparameterised tanh-Gaussian sample and its log-probability (SAC, appendix C); `num` draws per state if given."""
+    """Reparameterised tanh-Gaussian sample and its log-probability (SAC, appendix C); `num`
+    draws per state if given."""
     mean, log_std = apply_fn(params, obs)
-    pre_tanh = mean + jnp.exp(log_std) * jax.random.normal(
-        rng, mean.shape if num is None else (num, *mean.shape)
-    )
-    log_prob = (
-        -0.5 * ((pre_tanh - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
-    ).sum(-1)
-    log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(
-        -1
-    )  # tanh change of variables
+    noise = jax.random.normal(rng, mean.shape if num is None else (num, *mean.shape))
+    pre_tanh = mean + jnp.exp(log_std) * noise
+    z = (pre_tanh - mean) / jnp.exp(log_std)
+    log_prob = (-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
+    # tanh change of variables: log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))
+    log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(-1)
     return jnp.tanh(pre_tanh), log_prob
 
 
@@ -125,10 +108,13 @@ class EntropyCoef(nn.Module):
 
 
 class Critic(nn.Module):
+    """Q(s, a); several actions per state (leading axes of `action`) are scored in one call."""
+
     hidden_dims: tuple[int, ...]
 
     @nn.compact
     def __call__(self, obs, action):
+        obs = jnp.broadcast_to(obs, (*action.shape[:-1], obs.shape[-1]))
         x = jnp.concatenate([obs, action], -1)
         for h in self.hidden_dims:
             x = nn.relu(nn.Dense(h, bias_init=nn.initializers.constant(0.1))(x))
@@ -160,128 +146,59 @@ class State(NamedTuple):
     critic_target: dict
     alpha: TrainState
     model: WorldModel
-    buffer: NamedTuple  # Transitions, (model_retain_epochs, rollout_batch_size * rollout_length, ...): one slot a batch
-    buffer_sizes: jax.Array  # valid transitions per slot (stored first in it)
+    buffer: RolloutBuffer  # model_retain_epochs slots of rollout_batch_size * rollout_length rows
 
 
 def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
-    bad = [
-        f"--{k} must be positive"
-        for k in ("rollout_interval", "rollout_batch_size", "rollout_length", "model_retain_epochs")
-        if getattr(args, k) <= 0
-    ]
-    bad += (
-        [
-            f"--real_ratio {args.real_ratio} of --batch_size {args.batch_size} must give at least 1 real and 1 model row"
-        ]
-        if not 0 < int(args.batch_size * args.real_ratio) < args.batch_size
-        else []
-    )
-    bad += (
-        ["--normalize_obs True is not supported (the world model steps raw observations)"]
-        if args.normalize_obs
-        else []
-    )
-    if bad:
-        raise SystemExit("error: " + "; ".join(bad))
-    model = load_world_model(args.dynamics, args.results_dir, args.dataset, obs_dim, action_dim)
-    shapes = (
-        (obs_dim,),
-        (action_dim,),
-        (),
-        (obs_dim,),
-        (),
-        (action_dim,),
-        (),
-    )  # the fields of Transitions
-    buffer = Transitions(
-        *(
-            jnp.zeros((args.model_retain_epochs, args.rollout_batch_size * args.rollout_length, *s))
-            for s in shapes
-        )
-    )
-    actor, critic = (
-        Actor(action_dim, args.hidden_dims),
-        Ensemble(args.hidden_dims, args.num_critics),
-    )
+    actor = Actor(action_dim, args.hidden_dims)
+    critic = Ensemble(args.hidden_dims, args.num_critics)
+    alpha = EntropyCoef(args.init_entropy_coef)
     rng_actor, rng_critic = jax.random.split(rng)
     actor_params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))
     critic_params = critic.init(rng_critic, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim)))
-    alpha = EntropyCoef(args.init_entropy_coef)
+    adam = optax.adam(args.lr, eps=1e-5)
+    rows = args.rollout_batch_size * args.rollout_length  # a slot per rollout batch
+    buffer = RolloutBuffer.create(args.model_retain_epochs, rows, obs_dim, action_dim)
     return State(
-        TrainState.create(
-            apply_fn=actor.apply, params=actor_params, tx=optax.adam(args.lr, eps=1e-5)
-        ),
-        TrainState.create(
-            apply_fn=critic.apply, params=critic_params, tx=optax.adam(args.lr, eps=1e-5)
-        ),
+        TrainState.create(apply_fn=actor.apply, params=actor_params, tx=adam),
+        TrainState.create(apply_fn=critic.apply, params=critic_params, tx=adam),
         critic_params,
-        TrainState.create(
-            apply_fn=alpha.apply, params=alpha.init(rng), tx=optax.adam(args.lr, eps=1e-5)
-        ),
-        model,
+        TrainState.create(apply_fn=alpha.apply, params=alpha.init(rng), tx=adam),
+        load_for(args, obs_dim, action_dim),  # the world model (bad rollout settings refused)
         buffer,
-        jnp.zeros(args.model_retain_epochs, jnp.int32),
     )
 
 
 def rollout(args, state: State, data, rng) -> State:
-    """MOPO's algorithm 2: rollouts of the current policy in the world model from dataset states, each step from a
-    random elite, written over the buffer's oldest slot (rows past its stored count are zeros). A rollout stores the
-    step into a predicted terminal state and nothing after it; a step whose next state or reward is not finite is
+    """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
+    from a random elite, written over the buffer's oldest slot. A rollout stores the step into a
+    predicted terminal state and nothing after; a step whose next state or reward is not finite is
     dropped and ends its rollout. Returns the state and the number of steps dropped."""
 
     def model_step(carry, rng):
         obs, timestep, alive = carry
         rng_action, rng_elite, rng_noise = jax.random.split(rng, 3)
         action, _ = sample_action(state.actor.apply_fn, state.actor.params, obs, rng_action)
-        mean, std = state.model.predict(
-            obs, action
-        )  # (elites, batch, obs_dim + 1): state change and reward
+        mean, std = state.model.predict(obs, action)  # (elites, batch, obs_dim + 1): change, reward
         elite = jax.random.randint(rng_elite, (len(obs),), 0, len(mean)), jnp.arange(len(obs))
-        sample = mean[elite] + std[elite] * jax.random.normal(
-            rng_noise, mean.shape[1:]
-        )  # noise for the chosen elite only
-        next_obs, done = obs + sample[:, :-1], state.model.terminated(obs + sample[:, :-1])
+        sample = mean[elite] + std[elite] * jax.random.normal(rng_noise, mean.shape[1:])
+        next_obs = obs + sample[:, :-1]
+        done = state.model.terminated(next_obs)
         penalty = args.penalty_coef * state.model.uncertainty(mean, std, args.penalty_type)
-        reward = (
-            sample[:, -1] - penalty
-        )  # MOPO's penalised reward r - eta * u(s, a), r the sampled elite's prediction
+        reward = sample[:, -1] - penalty  # MOPO's penalised reward r - eta * u(s, a)
         kept = alive & jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)
         new = Transitions(obs, action, reward, next_obs, done.astype(jnp.float32), action, timestep)
-        next_obs = jnp.where(
-            kept[:, None], next_obs, obs
-        )  # an ended rollout stays where it ended: bounded inputs
+        next_obs = jnp.where(kept[:, None], next_obs, obs)  # an ended rollout stays where it ended
         return (next_obs, timestep + 1, kept & ~done), (new, kept, alive & ~kept)
 
     rng_start, rng_steps = jax.random.split(rng)
     start = jax.random.randint(rng_start, (args.rollout_batch_size,), 0, len(data.obs))
     carry = data.obs[start], data.timestep[start], jnp.ones(args.rollout_batch_size, bool)
-    _, (new, alive, dropped) = jax.lax.scan(
-        model_step, carry, jax.random.split(rng_steps, args.rollout_length)
-    )
-    new = new._replace(
-        next_action=jnp.concatenate([new.action[1:], new.action[-1:]])
-    )  # the next model step's action
-    new = jax.tree.map(
-        lambda x: jnp.where(alive.reshape(*alive.shape, *[1] * (x.ndim - 2)), x, 0), new
-    )
-    first = jnp.argsort(~alive.reshape(-1), stable=True)  # the stored transitions first
+    steps = jax.random.split(rng_steps, args.rollout_length)
+    _, (new, stored, dropped) = jax.lax.scan(model_step, carry, steps)
+    new = new._replace(next_action=jnp.concatenate([new.action[1:], new.action[-1:]]))
     slot = state.actor.step // args.rollout_interval % args.model_retain_epochs
-    buffer = jax.tree.map(
-        lambda b, x: b.at[slot].set(x.reshape(-1, *x.shape[2:])[first]), state.buffer, new
-    )
-    return state._replace(
-        buffer=buffer, buffer_sizes=state.buffer_sizes.at[slot].set(alive.sum())
-    ), dropped.sum()
-
-
-def sample_model_batch(state: State, batch_size: int, rng):
-    """Uniform over the stored transitions of every slot."""
-    ends = jnp.cumsum(state.buffer_sizes)
-    i = jax.random.randint(rng, (batch_size,), 0, ends[-1])
-    slot = jnp.searchsorted(ends, i, side="right")
-    return jax.tree.map(lambda x: x[slot, i - ends[slot] + state.buffer_sizes[slot]], state.buffer)
+    return state._replace(buffer=state.buffer.write(slot, new, stored)), dropped.sum()
 
 
 def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
@@ -294,28 +211,24 @@ def make_train_step(args, data):
 
     def update_critic(state: State, batch: Transitions, rng):
         # Soft Bellman target with the minimum over the N target critics (SAC-N, eq. 3).
+        actor = state.actor
         next_action, next_log_prob = sample_action(
-            state.actor.apply_fn, state.actor.params, batch.next_obs, rng
+            actor.apply_fn, actor.params, batch.next_obs, rng
         )
         next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).min(0)
         next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob
         target = batch.reward + args.gamma * (1 - batch.done) * next_q
 
         def critic_loss(params):
-            return (
-                ((state.critic.apply_fn(params, batch.obs, batch.action) - target) ** 2)
-                .mean(1)
-                .sum()
-            )
+            q = state.critic.apply_fn(params, batch.obs, batch.action)
+            return ((q - target) ** 2).mean(1).sum()
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)
         critic = state.critic.apply_gradients(grads=grads)
-        return state._replace(
-            critic=critic,
-            critic_target=optax.incremental_update(
-                critic.params, state.critic_target, args.polyak_step
-            ),
-        ), loss
+        target_params = optax.incremental_update(
+            critic.params, state.critic_target, args.polyak_step
+        )
+        return state._replace(critic=critic, critic_target=target_params), loss
 
     def update_actor(state: State, batch: Transitions, rng):
         alpha = state.alpha.apply_fn(state.alpha.params)
@@ -345,27 +258,22 @@ def make_train_step(args, data):
             state,
         )
         num_real = int(args.batch_size * args.real_ratio)
-        batch = jax.tree.map(
-            lambda *x: jnp.concatenate(x),
-            sample_batch(data, num_real, rng_batch),
-            sample_model_batch(state, args.batch_size - num_real, rng_model),
-        )
+        real = sample_batch(data, num_real, rng_batch)
+        model = state.buffer.sample(args.batch_size - num_real, rng_model)
+        batch = jax.tree.map(lambda *x: jnp.concatenate(x), real, model)
         state, critic_loss = update_critic(state, batch, rng_critic)
         state, actor_loss, log_prob = update_actor(state, batch, rng_actor)
         state = update_alpha(state, jax.lax.stop_gradient(log_prob))
-        return state, {
-            "critic_loss": critic_loss,
-            "actor_loss": actor_loss,
-            "entropy": -log_prob,
-            "alpha": state.alpha.apply_fn(state.alpha.params),
-            "rollout_nonfinite": dropped,
-        }
+        alpha = state.alpha.apply_fn(state.alpha.params)
+        metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "alpha": alpha}
+        return state, {**metrics, "entropy": -log_prob, "rollout_nonfinite": dropped}
 
     return train_step
 
 
 def make_act(args, action_dim: int):
-    """Evaluation action in [-1, 1]: a policy sample drawn with the key, or tanh(mean) with --deterministic_eval True."""
+    """Evaluation action in [-1, 1]: a policy sample drawn with the key, or tanh(mean) with
+    --deterministic_eval True."""
     actor = Actor(action_dim, args.hidden_dims)
     if args.deterministic_eval:
         return jax.jit(lambda params, obs, rng: jnp.tanh(actor.apply(params, obs)[0]))

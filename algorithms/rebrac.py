@@ -1,7 +1,4 @@
-"""ReBRAC (Tarasov et al., 2023): TD3+BC with separate actor and critic BC terms, LayerNorm critics, big batches.
-
-python algorithms/rebrac.py --dataset hopper-medium --num_updates 1000000
-"""
+"""ReBRAC (Tarasov et al., 2023): TD3+BC with actor and critic BC terms, LayerNorm critics."""
 
 # === shared: imports ===
 import time
@@ -53,7 +50,7 @@ class Args:
     policy_noise: float = 0.2  # std of target policy smoothing noise
     noise_clip: float = 0.5  # clip of target policy smoothing noise
     critic_updates_per_step: int = (
-        2  # critic steps on each update's batch before its one actor step (TD3's delay)
+        2  # critic steps on each batch before its actor step (TD3's delay)
     )
 
 
@@ -85,9 +82,8 @@ class Critic(nn.Module):
     def __call__(self, obs, action):
         x = jnp.concatenate([obs, action], -1)
         for h in self.hidden_dims:
-            x = nn.LayerNorm()(
-                nn.relu(nn.Dense(h, bias_init=nn.initializers.constant(0.1))(x))
-            )  # LayerNorm in the critic only
+            x = nn.relu(nn.Dense(h, bias_init=nn.initializers.constant(0.1))(x))
+            x = nn.LayerNorm()(x)  # LayerNorm in the critic only
         return nn.Dense(1, kernel_init=uniform(3e-3), bias_init=uniform(3e-3))(x).squeeze(-1)
 
 
@@ -122,13 +118,10 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     rng_actor, rng_critic = jax.random.split(rng)
     actor_params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))
     critic_params = critic.init(rng_critic, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim)))
+    adam = optax.adam(args.lr, eps=1e-5)
     return State(
-        TrainState.create(
-            apply_fn=actor.apply, params=actor_params, tx=optax.adam(args.lr, eps=1e-5)
-        ),
-        TrainState.create(
-            apply_fn=critic.apply, params=critic_params, tx=optax.adam(args.lr, eps=1e-5)
-        ),
+        TrainState.create(apply_fn=actor.apply, params=actor_params, tx=adam),
+        TrainState.create(apply_fn=critic.apply, params=critic_params, tx=adam),
         actor_params,
         critic_params,
     )
@@ -142,26 +135,19 @@ def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
 def make_train_step(args, data):
     def update_critic(state: State, batch: Transitions, rng):
         # Target policy smoothing and clipped double-Q (TD3, eqs. 14-15).
-        noise = jnp.clip(
-            args.policy_noise * jax.random.normal(rng, batch.action.shape),
-            -args.noise_clip,
-            args.noise_clip,
-        )
-        next_action = jnp.clip(
-            state.actor.apply_fn(state.actor_target, batch.next_obs) + noise, -1, 1
-        )
+        noise = args.policy_noise * jax.random.normal(rng, batch.action.shape)
+        noise = jnp.clip(noise, -args.noise_clip, args.noise_clip)
+        next_action = state.actor.apply_fn(state.actor_target, batch.next_obs)
+        next_action = jnp.clip(next_action + noise, -1, 1)
         next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).min(0)
         next_q -= args.critic_bc_coef * ((next_action - batch.next_action) ** 2).sum(
             -1
-        )  # critic BC term
+        )  # critic BC
         target = batch.reward + args.gamma * (1 - batch.done) * next_q
 
         def critic_loss(params):
-            return (
-                ((state.critic.apply_fn(params, batch.obs, batch.action) - target) ** 2)
-                .mean(1)
-                .sum()
-            )
+            q = state.critic.apply_fn(params, batch.obs, batch.action)
+            return ((q - target) ** 2).mean(1).sum()
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)
         return state._replace(critic=state.critic.apply_gradients(grads=grads)), loss
@@ -177,25 +163,19 @@ def make_train_step(args, data):
 
         loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
         actor = state.actor.apply_gradients(grads=grads)
-        return state._replace(
-            actor=actor,
-            actor_target=optax.incremental_update(
-                actor.params, state.actor_target, args.polyak_step
-            ),
-            critic_target=optax.incremental_update(
-                state.critic.params, state.critic_target, args.polyak_step
-            ),
-        ), loss
+        actor_target = optax.incremental_update(actor.params, state.actor_target, args.polyak_step)
+        critic = optax.incremental_update(
+            state.critic.params, state.critic_target, args.polyak_step
+        )
+        return state._replace(actor=actor, actor_target=actor_target, critic_target=critic), loss
 
     def train_step(state: State, rng):
-        # One update (the paper's count): critic_updates_per_step critic steps on one batch, then the actor and targets.
+        # One update (the paper's count): critic_updates_per_step critic steps on one batch, then
+        # the actor and the targets.
         rng_batch, rng_noise = jax.random.split(rng)
         batch = sample_batch(data, args.batch_size, rng_batch)
-        state, critic_loss = jax.lax.scan(
-            lambda s, k: update_critic(s, batch, k),
-            state,
-            jax.random.split(rng_noise, args.critic_updates_per_step),
-        )
+        keys = jax.random.split(rng_noise, args.critic_updates_per_step)
+        state, critic_loss = jax.lax.scan(lambda s, k: update_critic(s, batch, k), state, keys)
         state, actor_loss = update_actor(state, batch)
         return state, {"critic_loss": critic_loss.mean(), "actor_loss": actor_loss}
 

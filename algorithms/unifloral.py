@@ -1,10 +1,7 @@
-"""Unifloral (Jackson et al., 2025): one algorithm whose switches are the components of the prior methods.
-
-    python algorithms/unifloral.py --dataset hopper-medium  # the defaults are ReBRAC's file
-    python -m unifloral_kit.sweep configs/unifloral/td3_awr.yaml --dataset hopper-medium --runs 20
-
-configs/unifloral/{bc,td3_bc,iql,rebrac,sac_n,edac}.yaml are those methods (their files and these switches give the same
-losses, gradients and parameters: tests/test_unifloral.py); td3_awr.yaml and mobrac.yaml are the paper's two new ones.
+"""Unifloral (Jackson et al., 2025): one algorithm whose switches are the components of the prior
+methods. The defaults are ReBRAC's file; configs/unifloral/{bc,td3_bc,iql,rebrac,sac_n,edac}.yaml
+are those methods (the same losses, gradients and parameters as their files:
+tests/test_unifloral.py), and td3_awr.yaml and mobrac.yaml the paper's two new ones.
 """
 
 # === shared: imports ===
@@ -23,9 +20,9 @@ from flax.training.train_state import TrainState
 
 from unifloral_kit.data import Transitions, load_dataset
 from unifloral_kit.records import write_record
-# === end shared: imports ===
 
-from dynamics import WorldModel, load_world_model  # noqa: E402 (beside this file: the world model and its checkpoint)
+# === end shared: imports ===
+from dynamics import RolloutBuffer, WorldModel, load_for  # the world model, beside this file
 
 
 @dataclass
@@ -47,30 +44,24 @@ class Args:
     wandb_entity: str | None = None  # wandb entity (user or team)
     wandb_mode: Literal["online", "offline", "disabled"] = "online"  # offline, disabled: no network
     # --- Optimisation ---
-    lr: float = (
-        1e-3  # Adam learning rate of the critics, the value network and the entropy coefficient
-    )
+    lr: float = 1e-3  # Adam learning rate of the critics, the value network and the entropy coef
     actor_lr: float = 1e-3  # Adam learning rate of the actor
     lr_schedule: Literal["constant", "cosine"] = (
-        "constant"  # cosine: every learning rate decays to 0 over training (IQL)
+        "constant"  # cosine: decay to 0 over training (IQL)
     )
     batch_size: int = 1024  # transitions per update
     gamma: float = 0.99  # discount factor
     polyak_step: float = 0.005  # target network update rate (tau)
     # --- Model design (the defaults are ReBRAC's file) ---
     init: Literal["default", "released"] = (
-        "released"  # released: biases 0.1, U(+-1e-3 / 3e-3) output layers; default: flax's
+        "released"  # released: biases 0.1, U(+-1e-3 / 3e-3) heads
     )
     actor_hidden_dims: tuple[int, ...] = (256, 256, 256)  # actor layers x width
     actor_ln: bool = False  # LayerNorm after each actor hidden layer
     deterministic: bool = True  # deterministic policy (TD3); False: a Gaussian (SAC, IQL)
-    deterministic_eval: bool = (
-        False  # evaluate a stochastic policy's mean (squashed) instead of a sample
-    )
-    tanh_mean: bool = (
-        True  # Gaussian around tanh(mu(s)) (IQL); False: a tanh-squashed Gaussian (SAC)
-    )
-    log_std_param: bool = False  # state-independent learned log-std (IQL); False: a state-dependent log-std head (SAC)
+    deterministic_eval: bool = False  # evaluate a stochastic policy's (squashed) mean, not a sample
+    tanh_mean: bool = True  # Gaussian around tanh(mu(s)) (IQL); False: tanh-squashed (SAC)
+    log_std_param: bool = False  # state-independent log-std (IQL); False: a log-std head (SAC)
     log_std_min: float = -5.0  # lower clip of the log-std
     log_std_max: float = 2.0  # upper clip of the log-std
     num_critics: int = 2  # N: critics in the ensemble
@@ -82,85 +73,50 @@ class Args:
     critic_ln: bool = True  # LayerNorm after each critic (and value network) hidden layer
     # --- Actor objective: beta_q * L_q + beta_BC * L_BC - beta_H * entropy ---
     actor_q_coef: float = 1.0  # beta_q (0: no Q term)
-    aggregate_q: Literal["min", "mean", "first"] = (
-        "min"  # L_q = -min_n q_n, -mean_n q_n or -q_0 at the policy's action
-    )
-    normalize_q: bool = True  # divide L_q by the batch mean |q| (TD3-BC's lambda)
-    q_target_in_actor: bool = (
-        False  # L_q from the target critics instead of the critics (the Q term only: the AWR
-    )
-    # advantage always reads the target critics; in the released file this switch picks the critics AWR reads too)
-    actor_bc_coef: float = (
-        1e-3  # beta_BC (0: no BC term); L_BC = squared error (deterministic) or -log pi(a|s)
-    )
+    aggregate_q: Literal["min", "mean", "first"] = "min"  # L_q = -min_n q_n, -mean_n q_n or -q_0
+    normalize_q: bool = True  # divide the actor's Q term by mean|Q| (TD3-BC's lambda)
+    q_target_in_actor: bool = False  # L_q from the target critics (AWR always reads the targets)
+    actor_bc_coef: float = 1e-3  # beta_BC; L_BC = squared error (deterministic) or -log pi(a|s)
     bc_mean_over_actions: bool = (
-        False  # the squared error averaged over action dimensions (BC, TD3-BC), not summed (ReBRAC)
+        False  # squared error averaged over actions (BC, TD3-BC), not summed
     )
-    use_awr: bool = False  # weight L_BC by min(A_max, exp(eta * (q(s,a) - V(s)))) (IQL's AWR; trains a value network)
+    use_awr: bool = False  # weight L_BC by min(A_max, exp(eta (q(s,a) - V(s)))) (IQL; a value net)
     awr_temperature: float = 1.0  # eta
     awr_exp_adv_clip: float = 100.0  # A_max
     # --- Critic objective: sum_n (q_n(s,a) - (r + gamma (1-d) v_hat))^2 + alpha_div * diversity ---
     critic_updates_per_step: int = (
-        2  # critic steps on each update's batch before its one actor step (TD3's delay)
+        2  # critic steps on each batch before its actor step (TD3's delay)
     )
-    target_actor: bool = True  # a' from a Polyak-averaged target policy (TD3) instead of the policy
-    policy_noise: float = (
-        0.2  # sigma: std of the noise added to a' (TD3's smoothing; 0 with a sampling policy)
-    )
-    noise_clip: float = 0.5  # c: clip of that noise
-    critic_bc_coef: float = (
-        0.01  # alpha_BC: v_hat = v - alpha_BC * ||a' - a'_data||^2 (ReBRAC's critic penalty)
-    )
+    target_actor: bool = True  # a' from a Polyak-averaged target policy (TD3), not the policy
+    policy_noise: float = 0.2  # std of target policy smoothing noise (0 with a sampling policy)
+    noise_clip: float = 0.5  # clip of target policy smoothing noise
+    critic_bc_coef: float = 0.01  # alpha_BC: ||a' - a'_data||^2 subtracted inside the value target
     diversity_coef: float = 0.0  # alpha_div: EDAC's ensemble-diversity term (0: off)
-    value_target: bool = False  # v = V(s') from the value network (IQL's eq. 6); False: min_n of the target critics at a'
-    value_expectile: float = (
-        0.7  # tau: the value network regresses this expectile of min_n q_n(s, a)
-    )
+    value_target: bool = False  # v = V(s') (IQL's eq. 6); False: min_n of the target critics at a'
+    value_expectile: float = 0.7  # tau: the value network regresses this expectile of min_n q_n
     # --- Entropy ---
     entropy_loss: bool = False  # SAC's learned entropy coefficient alpha (target entropy -|A|)
     init_entropy_coef: float = 1.0  # initial alpha
     actor_entropy_coef: float = 0.0  # beta_H: the actor loss adds beta_H * alpha * log pi(a|s)
-    critic_entropy_coef: float = (
-        0.0  # alpha_H: v_hat adds alpha_H * alpha * entropy of pi(.|s') (as -log pi(a'|s'))
-    )
+    critic_entropy_coef: float = 0.0  # alpha_H: v_hat subtracts alpha_H * alpha * log pi(a'|s')
     # --- Dynamics model (MOPO's rollouts; MoBRAC) ---
     model_based: bool = False  # train on real + world-model transitions
-    dynamics: str | None = (
-        None  # world-model checkpoint (default: the newest for this dataset in <results_dir>/dynamics/)
-    )
+    dynamics: str | None = None  # checkpoint of dynamics.py (default: the newest for the dataset)
     rollout_interval: int = 1000  # updates between model rollouts
     rollout_batch_size: int = 50_000  # rollouts started from dataset states each time
-    rollout_length: int = (
-        5  # model steps per rollout (a rollout also ends at a predicted terminal state)
-    )
-    model_retain_epochs: int = (
-        5  # rollout batches the model buffer keeps (FIFO: the oldest batch goes first)
-    )
-    real_ratio: float = (
-        0.05  # fraction of each batch drawn from the dataset; the rest from the model buffer
-    )
+    rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
+    model_retain_epochs: int = 5  # rollout batches the model buffer keeps (FIFO)
+    real_ratio: float = 0.05  # fraction of each batch from the dataset; the rest from the model
     penalty_coef: float = 1.0  # eta: reward penalty per unit of model uncertainty
-    penalty_type: Literal["max_std", "ensemble_std"] = (
-        "max_std"  # u(s, a): largest elite std (MOPO, released; eta's range), or the elites' spread
-    )
+    penalty_type: Literal["max_std", "ensemble_std"] = "max_std"  # u(s, a): largest elite std
 
 
-# Traced, not compiled in: one program serves any of their values. A coefficient of exactly 0 removes its term.
-HYPERPARAMETERS = (
-    "gamma",
-    "polyak_step",
-    "actor_q_coef",
-    "actor_bc_coef",
-    "awr_temperature",
-    "awr_exp_adv_clip",
-    "policy_noise",
-    "noise_clip",
-    "critic_bc_coef",
-    "diversity_coef",
-    "value_expectile",
-    "actor_entropy_coef",
-    "critic_entropy_coef",
-    "penalty_coef",
+# Traced, not compiled in: one program serves any of their values. A coefficient of exactly 0
+# removes its term.
+HYPERPARAMETERS = tuple(
+    "gamma polyak_step actor_q_coef actor_bc_coef awr_temperature awr_exp_adv_clip policy_noise "
+    "noise_clip critic_bc_coef diversity_coef value_expectile actor_entropy_coef "
+    "critic_entropy_coef penalty_coef".split()
 )
 
 
@@ -188,8 +144,9 @@ def mlp(x, hidden_dims, ln: bool, scheme: str):
 
 
 class Actor(nn.Module):
-    """Deterministic: the action tanh(mu(s)). Stochastic: (mean, log_std) of a Gaussian, mean = tanh(mu(s)) with tanh_mean,
-    else pre-tanh. The layers are created in the order of BC's, IQL's and SAC-N's files, so the same key initialises them alike."""
+    """Deterministic: the action tanh(mu(s)). Stochastic: (mean, log_std) of a Gaussian, mean =
+    tanh(mu(s)) with tanh_mean, else pre-tanh. The layers are created in the order of BC's, IQL's
+    and SAC-N's files, so the same key initialises them alike."""
 
     action_dim: int
     hidden_dims: tuple[int, ...]
@@ -203,34 +160,25 @@ class Actor(nn.Module):
     @nn.compact
     def __call__(self, obs):
         x = mlp(obs, self.hidden_dims, self.ln, self.init_scheme)
-        head = lambda: dense(self.init_scheme, self.action_dim, 1e-3)
         if self.deterministic:
-            return jnp.tanh(head()(x))
+            return jnp.tanh(dense(self.init_scheme, self.action_dim, 1e-3)(x))
         if self.log_std_param:
             log_std = self.param("log_std", nn.initializers.zeros, (self.action_dim,))
         else:
-            log_std = head()(x)
-        mean = head()(x)
+            log_std = dense(self.init_scheme, self.action_dim, 1e-3)(x)
+        mean = dense(self.init_scheme, self.action_dim, 1e-3)(x)
         return jnp.tanh(mean) if self.tanh_mean else mean, jnp.clip(log_std, *self.log_std_range)
 
 
 def build_actor(args, action_dim: int) -> Actor:
-    return Actor(
-        action_dim,
-        args.actor_hidden_dims,
-        args.actor_ln,
-        args.init,
-        args.deterministic,
-        args.tanh_mean,
-        args.log_std_param,
-        (args.log_std_min, args.log_std_max),
-    )
+    log_std_range = (args.log_std_min, args.log_std_max)
+    switches = (args.init, args.deterministic, args.tanh_mean, args.log_std_param, log_std_range)
+    return Actor(action_dim, args.actor_hidden_dims, args.actor_ln, *switches)
 
 
 def gaussian_log_prob(x, mean, log_std):
-    return (-0.5 * ((x - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(
-        -1
-    )
+    z = (x - mean) / jnp.exp(log_std)
+    return (-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
 
 
 def tanh_correction(pre_tanh):
@@ -239,7 +187,8 @@ def tanh_correction(pre_tanh):
 
 
 def sample_action(args, out, rng):
-    """A reparameterised action and its log-probability from the actor's output (a deterministic actor: the action, None)."""
+    """A reparameterised action and its log-probability from the actor's output (a deterministic
+    actor: the action, None)."""
     if args.deterministic:
         return out, None
     mean, log_std = out
@@ -250,7 +199,8 @@ def sample_action(args, out, rng):
 
 
 def bc_distance(args, out, action, data_action):
-    """L_BC per transition: squared error to the dataset action (deterministic) or -log pi(data action | s)."""
+    """L_BC per transition: squared error to the dataset action (deterministic) or
+    -log pi(data action | s)."""
     if args.deterministic:
         error = (action - data_action) ** 2
         return error.mean(-1) if args.bc_mean_over_actions else error.sum(-1)
@@ -321,8 +271,7 @@ class State(NamedTuple):  # {} marks a part the switches leave out
     alpha: TrainState  # entropy_loss
     hyper: dict  # HYPERPARAMETERS as arrays
     model: WorldModel  # model_based
-    buffer: NamedTuple  # Transitions, (model_retain_epochs, rollout_batch_size * rollout_length, ...): one slot a batch
-    buffer_sizes: jax.Array  # valid transitions per slot (stored first in it)
+    buffer: RolloutBuffer  # model_based
 
 
 def uses_critic(args) -> bool:
@@ -335,58 +284,36 @@ def uses_value(args) -> bool:
 
 def check_switches(args):
     """Contradictory switches fail before anything compiles, one line per problem."""
-    bad = [
-        m
-        for c, m in (
-            (
-                args.deterministic and args.entropy_loss,
-                "--entropy_loss True needs a stochastic actor (--deterministic False)",
-            ),
-            (
-                args.deterministic and not args.tanh_mean,
-                "--deterministic True needs --tanh_mean True (its action is tanh(mu(s)))",
-            ),
-            (
-                args.use_awr and args.actor_bc_coef == 0,
-                "--use_awr True weights the BC term: --actor_bc_coef must not be 0",
-            ),
-            (
-                not uses_critic(args) and args.actor_bc_coef == 0,
-                "the actor loss is empty: set --actor_q_coef or --actor_bc_coef",
-            ),
-            (args.num_critics < 1, "--num_critics must be at least 1"),
-            (
-                args.diversity_coef != 0 and args.num_critics < 2,
-                "--diversity_coef needs --num_critics of at least 2",
-            ),
-            (args.critic_updates_per_step < 1, "--critic_updates_per_step must be at least 1"),
-            (not 0 < args.value_expectile < 1, "--value_expectile must be in (0, 1)"),
-            (
-                args.noise_clip < 0 or args.policy_noise < 0,
-                "--policy_noise and --noise_clip must not be negative",
-            ),
-            (
-                args.model_based and args.normalize_obs,
-                "--normalize_obs True is not supported with --model_based True "
-                "(the world model steps raw observations)",
-            ),
-            (
-                args.model_based
-                and not 0 < int(args.batch_size * args.real_ratio) < args.batch_size,
-                f"--real_ratio {args.real_ratio} of --batch_size {args.batch_size} must give at least 1 real and 1 model row",
-            ),
-            *(
-                (args.model_based and getattr(args, k) <= 0, f"--{k} must be positive")
-                for k in (
-                    "rollout_interval",
-                    "rollout_batch_size",
-                    "rollout_length",
-                    "model_retain_epochs",
-                )
-            ),
-        )
-        if c
+    checks = [
+        (
+            args.deterministic and args.entropy_loss,
+            "--entropy_loss True needs a stochastic actor (--deterministic False)",
+        ),
+        (
+            args.deterministic and not args.tanh_mean,
+            "--deterministic True needs --tanh_mean True (its action is tanh(mu(s)))",
+        ),
+        (
+            args.use_awr and args.actor_bc_coef == 0,
+            "--use_awr True weights the BC term: --actor_bc_coef must not be 0",
+        ),
+        (
+            not uses_critic(args) and args.actor_bc_coef == 0,
+            "the actor loss is empty: set --actor_q_coef or --actor_bc_coef",
+        ),
+        (args.num_critics < 1, "--num_critics must be at least 1"),
+        (
+            args.diversity_coef != 0 and args.num_critics < 2,
+            "--diversity_coef needs --num_critics of at least 2",
+        ),
+        (args.critic_updates_per_step < 1, "--critic_updates_per_step must be at least 1"),
+        (not 0 < args.value_expectile < 1, "--value_expectile must be in (0, 1)"),
+        (
+            min(args.noise_clip, args.policy_noise) < 0,
+            "--policy_noise and --noise_clip must be >= 0",
+        ),
     ]
+    bad = [message for failed, message in checks if failed]
     if bad:
         raise SystemExit("\n".join("error: " + m for m in bad))
 
@@ -394,36 +321,27 @@ def check_switches(args):
 def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     check_switches(args)
     rng_actor, rng_critic, rng_value = jax.random.split(rng, 3)
-    schedule = lambda lr, steps: (
-        optax.cosine_decay_schedule(lr, steps) if args.lr_schedule == "cosine" else lr
-    )
-    train_state = lambda net, params, lr, steps=args.num_updates: TrainState.create(
-        apply_fn=net.apply, params=params, tx=optax.adam(schedule(lr, steps), eps=1e-5)
-    )
+
+    def train_state(net, params, lr, steps=args.num_updates):
+        schedule = optax.cosine_decay_schedule(lr, steps) if args.lr_schedule == "cosine" else lr
+        return TrainState.create(
+            apply_fn=net.apply, params=params, tx=optax.adam(schedule, eps=1e-5)
+        )
+
     obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
     actor = build_actor(args, action_dim)
     actor_params = actor.init(rng_actor, obs)
+    hyper = {k: jnp.asarray(getattr(args, k), jnp.float32) for k in HYPERPARAMETERS}
+    target = actor_params if args.target_actor else {}
     state = State(
-        train_state(actor, actor_params, args.actor_lr),
-        actor_params if args.target_actor else {},
-        {},
-        {},
-        {},
-        {},
-        {k: jnp.asarray(getattr(args, k), jnp.float32) for k in HYPERPARAMETERS},
-        {},
-        {},
-        {},
+        train_state(actor, actor_params, args.actor_lr), target, {}, {}, {}, {}, hyper, {}, {}
     )
     if uses_critic(args):
         critic = Ensemble(args.critic_hidden_dims, args.critic_ln, args.init, args.num_critics)
         critic_params = critic.init(rng_critic, obs, action)
-        state = state._replace(
-            critic=train_state(
-                critic, critic_params, args.lr, args.num_updates * args.critic_updates_per_step
-            ),
-            critic_target=critic_params,
-        )
+        steps = args.num_updates * args.critic_updates_per_step
+        critic_state = train_state(critic, critic_params, args.lr, steps)
+        state = state._replace(critic=critic_state, critic_target=critic_params)
     if uses_value(args):
         value = Value(args.critic_hidden_dims, args.critic_ln, args.init)
         state = state._replace(value=train_state(value, value.init(rng_value, obs), args.lr))
@@ -431,23 +349,9 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
         alpha = EntropyCoef(args.init_entropy_coef)
         state = state._replace(alpha=train_state(alpha, alpha.init(rng), args.lr))
     if args.model_based:
-        shapes = (
-            (obs_dim,),
-            (action_dim,),
-            (),
-            (obs_dim,),
-            (),
-            (action_dim,),
-            (),
-        )  # the fields of Transitions
-        size = args.rollout_batch_size * args.rollout_length
-        state = state._replace(
-            model=load_world_model(
-                args.dynamics, args.results_dir, args.dataset, obs_dim, action_dim
-            ),
-            buffer=Transitions(*(jnp.zeros((args.model_retain_epochs, size, *s)) for s in shapes)),
-            buffer_sizes=jnp.zeros(args.model_retain_epochs, jnp.int32),
-        )
+        rows = args.rollout_batch_size * args.rollout_length  # a slot per rollout batch
+        buffer = RolloutBuffer.create(args.model_retain_epochs, rows, obs_dim, action_dim)
+        state = state._replace(model=load_for(args, obs_dim, action_dim), buffer=buffer)
     return state
 
 
@@ -461,95 +365,65 @@ def awr_weights(advantage, beta, clip):
     return jnp.minimum(jnp.exp(beta * advantage), clip)
 
 
-def critic_action_gradients(apply_fn, params, obs, action, num_critics):
-    """Q_i(s, a), (N, batch), and dQ_i(s, a)/da, (N, batch, |A|), from one forward and one backward pass: critic i gets
-    its own copy a_i of the actions, so the pullback of ones gives every critic's action-gradient at once."""
-    actions = jnp.broadcast_to(action, (num_critics, *action.shape))
+def action_gradients(apply_fn, params, obs, action):
+    """Q_i(s, a), (N, batch), and dQ_i/da, (N, batch, |A|), in one forward and one backward pass
+    (critic i reads its own copy a_i of the actions)."""
+    actions = jnp.broadcast_to(action, (len(jax.tree.leaves(params)[0]), *action.shape))
     q, pullback = jax.vjp(lambda a: apply_fn(params, obs, a), actions)
     return q, pullback(jnp.ones_like(q))[0]
 
 
 def ensemble_diversity(grads):
-    """EDAC eq. 4: sum over pairs i != j of <g_i, g_j> / (N - 1), batch mean; g unit-normalised as the authors do."""
+    """EDAC eq. 4: sum over pairs i != j of <g_i, g_j> / (N - 1), batch mean; g unit-normalised."""
     g = grads / (jnp.linalg.norm(grads, axis=-1, keepdims=True) + 1e-6)
     sum_all = (g.sum(0) ** 2).sum(-1)  # sum_ij <g_i, g_j> = |sum_i g_i|^2
     return ((sum_all - (g**2).sum((0, 2))) / (g.shape[0] - 1)).mean()
 
 
 def policy_q(args, params, obs, action):
-    """min_n, mean_n or q_0 at the policy's action; "first" evaluates critic 0 only (the others would be wasted work)."""
+    """min_n, mean_n or q_0 at the policy's action; "first" evaluates critic 0 only (the others
+    would be wasted work)."""
     if args.aggregate_q == "first":
         first = jax.tree.map(lambda p: p[:1], params)
         return Ensemble(args.critic_hidden_dims, args.critic_ln, args.init, 1).apply(
             first, obs, action
         )[0]
-    q = Ensemble(args.critic_hidden_dims, args.critic_ln, args.init, args.num_critics).apply(
-        params, obs, action
-    )
+    critic = Ensemble(args.critic_hidden_dims, args.critic_ln, args.init, args.num_critics)
+    q = critic.apply(params, obs, action)
     return q.min(0) if args.aggregate_q == "min" else q.mean(0)
 
 
 def rollout(args, state: State, data, rng) -> State:
-    """MOPO's algorithm 2: rollouts of the current policy in the world model from dataset states, each step from a
-    random elite, written over the buffer's oldest slot (rows past its stored count are zeros). A rollout stores the
-    step into a predicted terminal state and nothing after it; a step whose next state or reward is not finite is
+    """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
+    from a random elite, written over the buffer's oldest slot. A rollout stores the step into a
+    predicted terminal state and nothing after; a step whose next state or reward is not finite is
     dropped and ends its rollout. Returns the state and the number of steps dropped."""
 
     def model_step(carry, rng):
         obs, timestep, alive = carry
         rng_action, rng_elite, rng_noise = jax.random.split(rng, 3)
-        action = jnp.clip(
-            sample_action(args, state.actor.apply_fn(state.actor.params, obs), rng_action)[0], -1, 1
-        )
-        mean, std = state.model.predict(
-            obs, action
-        )  # (elites, batch, obs_dim + 1): state change and reward
+        out = state.actor.apply_fn(state.actor.params, obs)
+        action = jnp.clip(sample_action(args, out, rng_action)[0], -1, 1)
+        mean, std = state.model.predict(obs, action)  # (elites, batch, obs_dim + 1): change, reward
         elite = jax.random.randint(rng_elite, (len(obs),), 0, len(mean)), jnp.arange(len(obs))
-        sample = mean[elite] + std[elite] * jax.random.normal(
-            rng_noise, mean.shape[1:]
-        )  # noise for the chosen elite only
-        next_obs, done = obs + sample[:, :-1], state.model.terminated(obs + sample[:, :-1])
-        penalty = state.hyper["penalty_coef"] * state.model.uncertainty(
-            mean, std, args.penalty_type
-        )
-        reward = (
-            sample[:, -1] - penalty
-        )  # MOPO's penalised reward r - eta * u(s, a), r the sampled elite's prediction
+        sample = mean[elite] + std[elite] * jax.random.normal(rng_noise, mean.shape[1:])
+        next_obs = obs + sample[:, :-1]
+        done = state.model.terminated(next_obs)
+        uncertainty = state.model.uncertainty(mean, std, args.penalty_type)
+        reward = sample[:, -1] - state.hyper["penalty_coef"] * uncertainty  # MOPO's r - eta * u
         kept = alive & jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)
         new = Transitions(obs, action, reward, next_obs, done.astype(jnp.float32), action, timestep)
-        next_obs = jnp.where(
-            kept[:, None], next_obs, obs
-        )  # an ended rollout stays where it ended: bounded inputs
+        next_obs = jnp.where(kept[:, None], next_obs, obs)  # an ended rollout stays where it ended
         return (next_obs, timestep + 1, kept & ~done), (new, kept, alive & ~kept)
 
     rng_start, rng_steps = jax.random.split(rng)
     start = jax.random.randint(rng_start, (args.rollout_batch_size,), 0, len(data.obs))
     carry = data.obs[start], data.timestep[start], jnp.ones(args.rollout_batch_size, bool)
-    _, (new, alive, dropped) = jax.lax.scan(
-        model_step, carry, jax.random.split(rng_steps, args.rollout_length)
-    )
-    new = new._replace(
-        next_action=jnp.concatenate([new.action[1:], new.action[-1:]])
-    )  # the next model step's action
-    new = jax.tree.map(
-        lambda x: jnp.where(alive.reshape(*alive.shape, *[1] * (x.ndim - 2)), x, 0), new
-    )
-    first = jnp.argsort(~alive.reshape(-1), stable=True)  # the stored transitions first
+    steps = jax.random.split(rng_steps, args.rollout_length)
+    _, (new, stored, dropped) = jax.lax.scan(model_step, carry, steps)
+    new = new._replace(next_action=jnp.concatenate([new.action[1:], new.action[-1:]]))
     slot = state.actor.step // args.rollout_interval % args.model_retain_epochs
-    buffer = jax.tree.map(
-        lambda b, x: b.at[slot].set(x.reshape(-1, *x.shape[2:])[first]), state.buffer, new
-    )
-    return state._replace(
-        buffer=buffer, buffer_sizes=state.buffer_sizes.at[slot].set(alive.sum())
-    ), dropped.sum()
-
-
-def sample_model_batch(state: State, batch_size: int, rng):
-    """Uniform over the stored transitions of every slot."""
-    ends = jnp.cumsum(state.buffer_sizes)
-    i = jax.random.randint(rng, (batch_size,), 0, ends[-1])
-    slot = jnp.searchsorted(ends, i, side="right")
-    return jax.tree.map(lambda x: x[slot, i - ends[slot] + state.buffer_sizes[slot]], state.buffer)
+    return state._replace(buffer=state.buffer.write(slot, new, stored)), dropped.sum()
 
 
 def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
@@ -565,30 +439,22 @@ def make_train_step(args, data):
 
     def update_critic(state: State, batch: Transitions, rng):
         h = state.hyper
-        if (
-            not args.value_target
-            or args.critic_bc_coef != 0
-            or (args.entropy_loss and args.critic_entropy_coef != 0)
-        ):
-            # a' = clip(pi(s') + clip(noise, -c, c), -1, 1), pi the target policy or the policy (TD3, eqs. 14-15; SAC).
-            out = state.actor.apply_fn(
-                state.actor_target if args.target_actor else state.actor.params, batch.next_obs
-            )
+        critic_entropy = args.entropy_loss and args.critic_entropy_coef != 0
+        if not args.value_target or args.critic_bc_coef != 0 or critic_entropy:
+            # a' = clip(pi(s') + clip(noise, -c, c), -1, 1), pi the target policy or the policy
+            # (TD3, eqs. 14-15; SAC).
+            actor_params = state.actor_target if args.target_actor else state.actor.params
+            out = state.actor.apply_fn(actor_params, batch.next_obs)
             next_action, next_log_prob = sample_action(args, out, rng)
-            rng_noise = (
-                rng if args.deterministic else jax.random.fold_in(rng, 1)
-            )  # a sampling policy used rng for a'
-            noise = jnp.clip(
-                h["policy_noise"] * jax.random.normal(rng_noise, batch.action.shape),
-                -h["noise_clip"],
-                h["noise_clip"],
-            )
+            rng_noise = rng if args.deterministic else jax.random.fold_in(rng, 1)  # rng drew a'
+            noise = h["policy_noise"] * jax.random.normal(rng_noise, batch.action.shape)
+            noise = jnp.clip(noise, -h["noise_clip"], h["noise_clip"])
             next_action = jnp.clip(next_action + noise, -1, 1)
         if args.value_target:
             next_v = state.value.apply_fn(state.value.params, batch.next_obs)
         else:
             next_v = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).min(0)
-        if args.entropy_loss and args.critic_entropy_coef != 0:
+        if critic_entropy:
             next_v -= h["critic_entropy_coef"] * entropy_coef(state) * next_log_prob
         if args.critic_bc_coef != 0:
             next_v -= h["critic_bc_coef"] * ((next_action - batch.next_action) ** 2).sum(-1)
@@ -596,23 +462,18 @@ def make_train_step(args, data):
 
         def critic_loss(params):
             if args.diversity_coef == 0:
-                return (
-                    ((state.critic.apply_fn(params, batch.obs, batch.action) - target) ** 2)
-                    .mean(1)
-                    .sum()
-                )
-            q, grads = critic_action_gradients(
-                state.critic.apply_fn, params, batch.obs, batch.action, args.num_critics
-            )
+                q = state.critic.apply_fn(params, batch.obs, batch.action)
+                return ((q - target) ** 2).mean(1).sum()
+            q, grads = action_gradients(state.critic.apply_fn, params, batch.obs, batch.action)
             return ((q - target) ** 2).mean(1).sum() + h["diversity_coef"] * ensemble_diversity(
                 grads
-            )  # Bellman + EDAC eq. 4
+            )
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)
         return state._replace(critic=state.critic.apply_gradients(grads=grads)), loss
 
     def update_value(state: State, batch: Transitions):
-        # IQL's eq. 5 on the target critics; the advantage q - V(s) is the one AWR weights with (eq. 7).
+        # IQL's eq. 5 on the target critics; AWR weights with the advantage q - V(s) (eq. 7).
         q = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)
 
         def value_loss(params):
@@ -624,36 +485,27 @@ def make_train_step(args, data):
 
     def update_actor(state: State, batch: Transitions, rng, advantage):
         h, alpha = state.hyper, entropy_coef(state)
-        sample = (
-            args.actor_q_coef != 0
-            or args.entropy_loss
-            or (args.deterministic and args.actor_bc_coef != 0)
-        )
+        deterministic_bc = args.deterministic and args.actor_bc_coef != 0
+        sample = args.actor_q_coef != 0 or args.entropy_loss or deterministic_bc
 
         def actor_loss(params):
             out = state.actor.apply_fn(params, batch.obs)
             action, log_prob = sample_action(args, out, rng) if sample else (None, None)
             loss = jnp.zeros(len(batch.obs))
             if args.actor_bc_coef != 0:
-                weight = (
-                    awr_weights(advantage, h["awr_temperature"], h["awr_exp_adv_clip"])
-                    if args.use_awr
-                    else 1.0
-                )
+                weight = 1.0
+                if args.use_awr:
+                    weight = awr_weights(advantage, h["awr_temperature"], h["awr_exp_adv_clip"])
                 loss += h["actor_bc_coef"] * weight * bc_distance(args, out, action, batch.action)
             if args.actor_q_coef != 0:
-                q = policy_q(
-                    args,
-                    state.critic_target if args.q_target_in_actor else state.critic.params,
-                    batch.obs,
-                    action,
-                )
-                scale = (
+                critic = state.critic_target if args.q_target_in_actor else state.critic.params
+                q = policy_q(args, critic, batch.obs, action)
+                lmbda = (
                     jax.lax.stop_gradient(1 / (jnp.abs(q).mean() + 1e-7))
                     if args.normalize_q
                     else 1.0
                 )
-                loss -= h["actor_q_coef"] * scale * q
+                loss -= h["actor_q_coef"] * lmbda * q
             if args.entropy_loss:
                 loss += h["actor_entropy_coef"] * alpha * log_prob
             return loss.mean(), (log_prob.mean() if args.entropy_loss else 0.0)
@@ -669,9 +521,13 @@ def make_train_step(args, data):
         grads = jax.grad(alpha_loss)(state.alpha.params)
         return state._replace(alpha=state.alpha.apply_gradients(grads=grads))
 
+    def polyak(online, target, step):
+        return optax.incremental_update(online, target, step)
+
     def train_step(state: State, rng):
-        # One update: the critic steps, the value step, one actor step, alpha, then the targets. Each step reads the
-        # networks as the previous one left them; the value and the AWR weights read the target critics.
+        # One update: the critic steps, the value step, one actor step, alpha, then the targets.
+        # Each step reads the networks as the previous one left them; the value and the AWR
+        # weights read the target critics.
         rng_batch, rng_critic, rng_actor, rng_rollout, rng_model = jax.random.split(rng, 5)
         metrics, advantage = {}, None
         if args.model_based:
@@ -682,19 +538,14 @@ def make_train_step(args, data):
                 state,
             )
             num_real = int(args.batch_size * args.real_ratio)
-            batch = jax.tree.map(
-                lambda *x: jnp.concatenate(x),
-                sample_batch(data, num_real, rng_batch),
-                sample_model_batch(state, args.batch_size - num_real, rng_model),
-            )
+            real = sample_batch(data, num_real, rng_batch)
+            model = state.buffer.sample(args.batch_size - num_real, rng_model)
+            batch = jax.tree.map(lambda *x: jnp.concatenate(x), real, model)
         else:
             batch = sample_batch(data, args.batch_size, rng_batch)
         if uses_critic(args):
-            keys = (
-                rng_critic[None]
-                if args.critic_updates_per_step == 1
-                else jax.random.split(rng_critic, args.critic_updates_per_step)
-            )
+            keys = jax.random.split(rng_critic, args.critic_updates_per_step)
+            keys = rng_critic[None] if args.critic_updates_per_step == 1 else keys
             state, critic_loss = jax.lax.scan(lambda s, k: update_critic(s, batch, k), state, keys)
             metrics["critic_loss"] = critic_loss.mean()
         if uses_value(args):
@@ -703,21 +554,23 @@ def make_train_step(args, data):
         if args.entropy_loss:
             state = update_alpha(state, jax.lax.stop_gradient(log_prob))
             metrics.update(entropy=-log_prob, alpha=state.alpha.apply_fn(state.alpha.params))
-        polyak = lambda online, target: optax.incremental_update(
-            online, target, state.hyper["polyak_step"]
-        )
+        step = state.hyper["polyak_step"]
         if args.target_actor:
-            state = state._replace(actor_target=polyak(state.actor.params, state.actor_target))
+            state = state._replace(
+                actor_target=polyak(state.actor.params, state.actor_target, step)
+            )
         if uses_critic(args):
-            state = state._replace(critic_target=polyak(state.critic.params, state.critic_target))
+            state = state._replace(
+                critic_target=polyak(state.critic.params, state.critic_target, step)
+            )
         return state, metrics
 
     return train_step
 
 
 def make_act(args, action_dim: int):
-    """Evaluation action in [-1, 1]: the deterministic actor's, a stochastic one's (squashed) mean with
-    --deterministic_eval True, else a policy sample drawn with the key."""
+    """Evaluation action in [-1, 1]: the deterministic actor's, a stochastic one's (squashed) mean
+    with --deterministic_eval True, else a policy sample drawn with the key."""
     actor = build_actor(args, action_dim)
     if args.deterministic:
         return jax.jit(lambda params, obs, rng: actor.apply(params, obs))

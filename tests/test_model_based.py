@@ -154,7 +154,7 @@ def model_state(module, pendulum_model, pendulum_random, **overrides):
 
 
 def stored(state, slot):
-    return jax.tree.map(lambda x: np.asarray(x[slot, :int(state.buffer_sizes[slot])]), state.buffer)
+    return jax.tree.map(lambda x: np.asarray(x[slot, :int(state.buffer.sizes[slot])]), state.buffer.data)
 
 
 def test_model_buffer_is_a_fifo_of_the_newest_rollout_batches(pendulum_model, pendulum_random):
@@ -170,7 +170,7 @@ def test_model_buffer_is_a_fifo_of_the_newest_rollout_batches(pendulum_model, pe
     rows = lambda t: np.concatenate([t.obs, t.action, t.next_obs], 1)  # noqa: E731 (a transition's identity)
     kept = np.concatenate([rows(b) for b in batches[2:]])
     assert not any((kept == row).all(1).any() for row in rows(batches[0]))  # the oldest batch is gone
-    sample = rows(jax.tree.map(np.asarray, mopo.sample_model_batch(state, 2000, jax.random.PRNGKey(9))))
+    sample = rows(jax.tree.map(np.asarray, state.buffer.sample(2000, jax.random.PRNGKey(9))))
     assert all((kept == row).all(1).any() for row in sample)  # draws only stored transitions
     assert len({tuple(r) for r in sample}) == len({tuple(r) for r in kept})  # ... and every one of them
 
@@ -396,22 +396,22 @@ def test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions
     from stepping on past a terminal). A model whose predictions overflow stores nothing and counts every drop."""
     args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=200, rollout_length=50)
     after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(state, jax.random.PRNGKey(6))
-    count = int(after.buffer_sizes[0])
+    count = int(after.buffer.sizes[0])
     assert 0 < count < 200 * 50 and int(dropped) == 0
-    assert all((np.asarray(x[0, count:]) == 0).all() for x in jax.tree.leaves(after.buffer))
-    assert np.abs(np.asarray(after.buffer.next_obs[0, :count])).max() < 100
+    assert all((np.asarray(x[0, count:]) == 0).all() for x in jax.tree.leaves(after.buffer.data))
+    assert np.abs(np.asarray(after.buffer.data.next_obs[0, :count])).max() < 100
     broken = state._replace(model=state.model.replace(out_std=state.model.out_std * 1e38))  # std * noise overflows
     after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(broken, jax.random.PRNGKey(6))
-    assert int(after.buffer_sizes[0]) == 0 and int(dropped) == 200
+    assert int(after.buffer.sizes[0]) == 0 and int(dropped) == 200
 
 
 def test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for(pendulum_model, pendulum_random, monkeypatch):
-    sizes = {}
+    sizes, model = {}, mopo.RolloutBuffer.sample  # one class: the three files import it from dynamics.py
     for module, ratio in ((mopo, 0.25), (combo, 0.5), (morel, 0.1)):
         args, data, state = model_state(module, pendulum_model, pendulum_random, real_ratio=ratio)
-        real, model = module.sample_batch, module.sample_model_batch
+        real = module.sample_batch
         monkeypatch.setattr(module, "sample_batch", lambda d, n, k, f=real: sizes.setdefault(module.ALGORITHM, []).append(n) or f(d, n, k))
-        monkeypatch.setattr(module, "sample_model_batch", lambda s, n, k, f=model: sizes[module.ALGORITHM].append(n) or f(s, n, k))
+        monkeypatch.setattr(module.RolloutBuffer, "sample", lambda b, n, k, f=model: sizes[module.ALGORITHM].append(n) or f(b, n, k))
         jax.eval_shape(module.make_train_step(args, data), state, jax.random.PRNGKey(0))
         assert sizes[module.ALGORITHM] == [int(64 * ratio), 64 - int(64 * ratio)], (module.ALGORITHM, sizes)
 
@@ -473,7 +473,7 @@ def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_mode
         step = jax.jit(lambda s, k: jax.lax.scan(combo.make_train_step(args, data), s, jax.random.split(k, 300))[0])
         state = step(state, jax.random.PRNGKey(7))
         real = jax.tree.map(lambda x: x[:500], data)
-        model = combo.sample_model_batch(state, 500, jax.random.PRNGKey(8))
+        model = state.buffer.sample(500, jax.random.PRNGKey(8))
         q = lambda b: float(state.critic.apply_fn(state.critic.params, b.obs, b.action).mean())  # noqa: E731
         gaps[weight] = q(real) - q(model)
     assert gaps[5.0] > gaps[0.0] + 0.05, gaps

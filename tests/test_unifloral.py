@@ -106,8 +106,8 @@ def test_one_compiled_program_serves_every_value_of_a_traced_switch(pendulum_ran
     (dict(actor_q_coef=0.0, actor_bc_coef=0.0), ["the actor loss is empty"]),
     (dict(diversity_coef=1.0, num_critics=1, value_expectile=1.0),
      ["--diversity_coef needs --num_critics of at least 2", r"--value_expectile must be in \(0, 1\)"]),
-    (dict(model_based=True, normalize_obs=True, rollout_length=0),
-     ["--normalize_obs True is not supported", "--rollout_length must be positive"]),
+    (dict(model_based=True, normalize_obs=True, rollout_length=0),  # the world model's settings: one line
+     ["--rollout_length must be positive.*--normalize_obs True is not supported"]),
 ])
 def test_contradictory_switches_fail_before_compiling_one_line_each(overrides, messages):
     with pytest.raises(SystemExit) as e:
