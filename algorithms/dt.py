@@ -53,28 +53,19 @@ class Args:
     num_layers: int = 3  # transformer blocks
     num_heads: int = 1  # attention heads per block
     dropout: float = 0.1  # dropout on embeddings, attention and MLP outputs
-    max_timestep: int = (
-        1000  # entries of the learned timestep embedding; later steps share the last one
-    )
-    reward_scale: float = (
-        0.001  # returns-to-go are multiplied by this (the DT paper's 1/1000 for locomotion)
-    )
-    target_return: float | None = (
-        None  # evaluation target (unscaled); default: the DT paper's for Hopper 3600,
-    )
-    # HalfCheetah 6000, Walker2d 5000, else the dataset's best episode return
-    target_multiple: float | None = (
-        None  # instead: the target as this multiple of the dataset's best episode return
-    )
+    max_timestep: int = 1000  # entries of the timestep embedding; later steps share the last one
+    reward_scale: float = 0.001  # returns-to-go are multiplied by this (the DT paper's locomotion)
+    # evaluation target (unscaled); default: the DT paper's (Hopper 3600, HalfCheetah 6000,
+    # Walker2d 5000), else the dataset's best episode return
+    target_return: float | None = None
+    target_multiple: float | None = None  # instead: this multiple of the dataset's best return
 
 
 # By exact environment name: the targets of the DT paper's D4RL table (its appendix A). The original code evaluates
 # two targets per environment (Hopper 3600 and 1800, HalfCheetah 12000 and 6000, Walker2d 5000 and 2500; CORL the
 # same): pass the other as --target_return.
 DT_TARGET_RETURNS = {"Hopper": 3600.0, "HalfCheetah": 6000.0, "Walker2d": 5000.0}
-INIT = nn.initializers.normal(
-    0.02
-)  # GPT-2's (and CORL's) initialisation of every linear and embedding weight
+INIT = nn.initializers.normal(0.02)  # GPT-2's (and CORL's) for every linear and embedding weight
 
 
 class Block(nn.Module):
@@ -90,12 +81,11 @@ class Block(nn.Module):
         h = nn.LayerNorm()(x)
         if last_only:
             x, mask = x[:, -1:], mask[..., -1:, :]
-        attention = nn.MultiHeadDotProductAttention(
+        attention = nn.MultiHeadDotProductAttention(  # one dropout mask per sequence, as GPT-2's
             self.num_heads, dropout_rate=self.dropout, broadcast_dropout=False, kernel_init=INIT
-        )  # one dropout mask per sequence, as GPT-2's
-        h = attention(
-            h[:, -x.shape[1] :], h, mask=mask, deterministic=deterministic
-        )  # queries: the tokens computed
+        )
+        queries = h[:, -x.shape[1] :]  # the tokens computed
+        h = attention(queries, h, mask=mask, deterministic=deterministic)
         x = x + nn.Dropout(self.dropout)(h, deterministic)
         h = nn.Dense(4 * self.embed_dim, kernel_init=INIT)(nn.LayerNorm()(x))
         h = nn.Dense(self.embed_dim, kernel_init=INIT)(nn.gelu(h))
@@ -111,37 +101,24 @@ class DecisionTransformer(nn.Module):
     max_timestep: int
 
     @nn.compact
-    def __call__(
-        self,
-        rtg,
-        obs,
-        action,
-        timestep,
-        valid,
-        deterministic: bool = True,
-        newest_only: bool = False,
-    ):
+    def __call__(self, rtg, obs, action, timestep, valid, deterministic=True, newest_only=False):
         """(batch, K) returns-to-go, (batch, K, obs_dim) states, (batch, K, |A|) actions, (batch, K) timesteps and
         valid-step flags -> (batch, K, |A|) actions in [-1, 1], each predicted from its step's state token.
         newest_only: (batch, |A|), the last step's action only, the same numbers with less work: its own action token
         (which nothing before it attends to) is left out, and the last block computes the state token alone."""
         batch, k = rtg.shape
-        embed = lambda: nn.Dense(self.embed_dim, kernel_init=INIT)
-        time = nn.Embed(self.max_timestep, self.embed_dim, embedding_init=INIT)(
-            jnp.clip(timestep, 0, self.max_timestep - 1)
-        )
-        tokens = (
-            jnp.stack([embed()(rtg[..., None]), embed()(obs), embed()(action)], axis=2)
-            + time[:, :, None]
-        )  # R, s, a
+        timestep = jnp.clip(timestep, 0, self.max_timestep - 1)
+        time = nn.Embed(self.max_timestep, self.embed_dim, embedding_init=INIT)(timestep)
+        inputs = (rtg[..., None], obs, action)  # R, s, a
+        tokens = jnp.stack([nn.Dense(self.embed_dim, kernel_init=INIT)(x) for x in inputs], axis=2)
+        tokens = (tokens + time[:, :, None]).reshape(batch, 3 * k, self.embed_dim)
         n = 3 * k - 1 if newest_only else 3 * k
-        x = nn.Dropout(self.dropout)(
-            nn.LayerNorm()(tokens.reshape(batch, 3 * k, self.embed_dim)[:, :n]), deterministic
-        )
-        # Causal over the interleaved sequence, and padding (steps before the episode began) is never attended to.
+        x = nn.Dropout(self.dropout)(nn.LayerNorm()(tokens[:, :n]), deterministic)
+        # Causal over the interleaved sequence; padding (steps before the episode began) is never
+        # attended to.
         mask = (
             jnp.tril(jnp.ones((n, n), bool))[None, None]
-            & jnp.repeat(valid, 3, axis=1)[:, None, None, :n]
+            & jnp.repeat(valid, 3, 1)[:, None, None, :n]
         )
         for i in range(self.num_layers):
             x = Block(self.embed_dim, self.num_heads, self.dropout)(
@@ -164,30 +141,26 @@ def make_model(args, action_dim: int) -> DecisionTransformer:
 
 
 def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
-    k = args.context_len
-    params = make_model(args, action_dim).init(
-        rng,
-        jnp.zeros((1, k)),
-        jnp.zeros((1, k, obs_dim)),
-        jnp.zeros((1, k, action_dim)),
-        jnp.zeros((1, k), jnp.int32),
-        jnp.ones((1, k), bool),
-    )
-    warmup = lambda step: args.lr * jnp.minimum(1.0, (step + 1) / args.warmup_updates)
-    tx = optax.chain(
-        optax.clip_by_global_norm(args.clip_grad_norm),
-        optax.adamw(warmup, weight_decay=args.weight_decay),
-    )
-    return State(
-        TrainState.create(apply_fn=make_model(args, action_dim).apply, params=params, tx=tx)
-    )
+    k, model = args.context_len, make_model(args, action_dim)
+    context = (jnp.zeros((1, k)), jnp.zeros((1, k, obs_dim)), jnp.zeros((1, k, action_dim)))
+    params = model.init(rng, *context, jnp.zeros((1, k), jnp.int32), jnp.ones((1, k), bool))
+
+    def warmup(step):  # linear from lr / warmup_updates to lr
+        return args.lr * jnp.minimum(1.0, (step + 1) / args.warmup_updates)
+
+    adamw = optax.adamw(warmup, weight_decay=args.weight_decay)
+    tx = optax.chain(optax.clip_by_global_norm(args.clip_grad_norm), adamw)
+    return State(TrainState.create(apply_fn=model.apply, params=params, tx=tx))
 
 
 def returns_to_go(reward, timestep):
     """sum_{i >= t} r_i within each episode (transitions are stored episode after episode; timestep 0 starts one):
     a segmented cumulative sum from the end, restarting at every episode's last step."""
     last = jnp.append(timestep[1:] == 0, True)
-    segment_sum = lambda a, b: (jnp.where(b[1], b[0], a[0] + b[0]), a[1] | b[1])
+
+    def segment_sum(a, b):
+        return jnp.where(b[1], b[0], a[0] + b[0]), a[1] | b[1]
+
     return jax.lax.associative_scan(segment_sum, (reward[::-1], last[::-1]))[0][::-1]
 
 
@@ -206,9 +179,12 @@ def sample_windows(data: Transitions, rtg, ends, batch_size: int, context_len: i
     end = jnp.minimum(start + context_len - 1, ends[start])
     idx = end[:, None] + jnp.arange(1 - context_len, 1)
     valid = idx >= start[:, None]
-    take = lambda x: jnp.where(
-        valid.reshape(*valid.shape, *[1] * (x.ndim - 1)), x[jnp.where(valid, idx, 0)], 0
-    )
+
+    def take(x):
+        return jnp.where(
+            valid.reshape(*valid.shape, *[1] * (x.ndim - 1)), x[jnp.where(valid, idx, 0)], 0
+        )
+
     return (
         take(rtg),
         take(data.obs),
@@ -219,28 +195,17 @@ def sample_windows(data: Transitions, rtg, ends, batch_size: int, context_len: i
 
 
 def make_train_step(args, data):
-    rtg = (
-        returns_to_go(data.reward, data.timestep) * args.reward_scale
-    )  # once per compiled chunk, not per update
+    rtg = returns_to_go(data.reward, data.timestep) * args.reward_scale  # once per compiled chunk
     ends = episode_ends(data.timestep)
 
     def train_step(state: State, rng):
         rng_batch, rng_dropout = jax.random.split(rng)
-        window_rtg, obs, action, timestep, valid = sample_windows(
-            data, rtg, ends, args.batch_size, args.context_len, rng_batch
-        )
+        window = sample_windows(data, rtg, ends, args.batch_size, args.context_len, rng_batch)
+        action, valid = window[2], window[4]
 
         def action_loss(params):  # mean squared error over the valid steps
-            pred = state.actor.apply_fn(
-                params,
-                window_rtg,
-                obs,
-                action,
-                timestep,
-                valid,
-                deterministic=False,
-                rngs={"dropout": rng_dropout},
-            )
+            dropout = {"dropout": rng_dropout}
+            pred = state.actor.apply_fn(params, *window, deterministic=False, rngs=dropout)
             return (((pred - action) ** 2).mean(-1) * valid).sum() / valid.sum()
 
         loss, grads = jax.value_and_grad(action_loss)(state.actor.params)
@@ -261,13 +226,9 @@ class ContextPolicy(NamedTuple):
 
 def make_act(args, action_dim: int) -> ContextPolicy:
     model = make_model(args, action_dim)
-    return ContextPolicy(
-        jax.jit(lambda params, *context: model.apply(params, *context, newest_only=True)),
-        args.context_len,
-        args.reward_scale,
-        args.target_return,
-        args.target_multiple,
-    )
+    predict = jax.jit(lambda params, *context: model.apply(params, *context, newest_only=True))
+    targets = (args.target_return, args.target_multiple)
+    return ContextPolicy(predict, args.context_len, args.reward_scale, *targets)
 
 
 class Context(NamedTuple):
@@ -275,16 +236,17 @@ class Context(NamedTuple):
 
     rtg: np.ndarray  # (workers, K), scaled
     obs: np.ndarray  # (workers, K, obs_dim), normalised
-    action: (
-        np.ndarray
-    )  # (workers, K, |A|), in [-1, 1]; the newest step's is filled in once it is taken
+    action: np.ndarray  # (workers, K, |A|) in [-1, 1]; the newest step's is filled once taken
     timestep: np.ndarray  # (workers, K)
     valid: np.ndarray  # (workers, K)
 
 
 def push_step(ctx: Context, obs, rtg, new_episode) -> Context:
     """Shift every worker's context one step and append (rtg, obs); a worker starting a new episode forgets its old one."""
-    shift = lambda x, new: np.concatenate([x[:, 1:], new[:, None].astype(x.dtype)], axis=1)
+
+    def shift(x, new):
+        return np.concatenate([x[:, 1:], new[:, None].astype(x.dtype)], axis=1)
+
     timestep = np.where(new_episode, 0, ctx.timestep[:, -1] + 1)
     return Context(
         shift(ctx.rtg, rtg),
@@ -304,23 +266,16 @@ def target_return(policy: ContextPolicy, info) -> float:
     if policy.target_return is not None:
         target, why = policy.target_return, "--target_return"
     elif policy.target_multiple is not None:
-        target, why = (
-            policy.target_multiple * best,
-            f"{policy.target_multiple} x the dataset's best episode return {best:.1f}",
-        )
+        why = f"{policy.target_multiple} x the dataset's best episode return {best:.1f}"
+        target = policy.target_multiple * best
     elif info.env_spec.name in DT_TARGET_RETURNS:
-        target, why = (
-            DT_TARGET_RETURNS[info.env_spec.name],
-            f"the DT paper's for {info.env_spec.name}",
-        )
+        target = DT_TARGET_RETURNS[info.env_spec.name]
+        why = f"the DT paper's for {info.env_spec.name}"
     else:
         target, why = best, "the dataset's best episode return"
     if (target, why) not in ANNOUNCED_TARGETS:
         ANNOUNCED_TARGETS.add((target, why))
-        print(
-            f"[{ALGORITHM}] evaluation conditions on a target return of {target:.1f} ({why})",
-            flush=True,
-        )
+        print(f"[{ALGORITHM}] evaluation conditions on a target return of {target:.1f} ({why})")
     return target
 
 

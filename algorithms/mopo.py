@@ -16,8 +16,8 @@ from flax.training.train_state import TrainState
 
 from unifloral_kit.data import Transitions, load_dataset
 from unifloral_kit.records import write_record
-
 # === end shared: imports ===
+
 from dynamics import RolloutBuffer, WorldModel, load_for  # the world model, beside this file
 
 

@@ -33,18 +33,31 @@ def main(bench: Bench):
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     if rec and rec.meta["algorithm"] != "dt":
-        raise SystemExit(f"error: {bench.record} is a {rec.meta['algorithm']} record; this benchmark runs DT records")
-    args = dt.Args(**{k: v for k, v in rec.meta["args"].items() if k in dt.Args.__dataclass_fields__}) if rec else dt.Args()
+        raise SystemExit(
+            f"error: {bench.record} is a {rec.meta['algorithm']} record; this benchmark runs DT records"
+        )
+    args = (
+        dt.Args(**{k: v for k, v in rec.meta["args"].items() if k in dt.Args.__dataclass_fields__})
+        if rec
+        else dt.Args()
+    )
     data, info = dt.load_dataset(args.dataset)
     obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]
     if rec:
-        params, obs_mean, obs_std = rec.params["actor"], rec.params["obs_mean"], rec.params["obs_std"]
+        params, obs_mean, obs_std = (
+            rec.params["actor"],
+            rec.params["obs_mean"],
+            rec.params["obs_std"],
+        )
     else:
         params = dt.create_state(args, obs_dim, action_dim, jax.random.PRNGKey(0)).actor.params
         obs_mean, obs_std = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
     saved = {"actor": params, "obs_mean": obs_mean, "obs_std": obs_std}
     model, fast = dt.make_model(args, action_dim), dt.make_act(args, action_dim)
-    paths = {"full context": fast._replace(predict=jax.jit(lambda p, *c: model.apply(p, *c)[:, -1])), "newest only": fast}
+    paths = {
+        "full context": fast._replace(predict=jax.jit(lambda p, *c: model.apply(p, *c)[:, -1])),
+        "newest only": fast,
+    }
     steps, original = [0], gym.vector.SyncVectorEnv.step
 
     def counting(self, actions):
@@ -61,11 +74,16 @@ def main(bench: Bench):
             returns[name] = dt.evaluate(policy, saved, info, bench.episodes, bench.workers, 1)
             rates[name].append(steps[0] / (time.time() - t0))
     gym.vector.SyncVectorEnv.step = original
-    print(f"DT evaluation, {info.env_spec.id}, {bench.workers} workers, {bench.episodes} episodes "
-          f"({'record ' + bench.record if rec else 'initialised parameters'}; mean return "
-          + ", ".join(f"{name} {r.mean():.1f}" for name, r in returns.items()) + ")")
+    print(
+        f"DT evaluation, {info.env_spec.id}, {bench.workers} workers, {bench.episodes} episodes "
+        f"({'record ' + bench.record if rec else 'initialised parameters'}; mean return "
+        + ", ".join(f"{name} {r.mean():.1f}" for name, r in returns.items())
+        + ")"
+    )
     for name, r in rates.items():
-        print(f"  {name:13s} median {np.median(r):7,.0f} env-steps/s  (rounds: {', '.join(f'{x:,.0f}' for x in r)})")
+        print(
+            f"  {name:13s} median {np.median(r):7,.0f} env-steps/s  (rounds: {', '.join(f'{x:,.0f}' for x in r)})"
+        )
     return {name: float(np.median(r)) for name, r in rates.items()}
 
 

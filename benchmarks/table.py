@@ -20,8 +20,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import throughput  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-CHUNK = {"bc": 2000, "td3_bc": 400, "iql": 500, "rebrac": 40, "sac_n": 60, "edac": 40, "cql": 4, "dt": 10,
-         "mopo": 60, "morel": 60, "combo": 8}  # updates per timed call at N = 1 on a 2-core CPU (about 2 s)
+CHUNK = {
+    "bc": 2000,
+    "td3_bc": 400,
+    "iql": 500,
+    "rebrac": 40,
+    "sac_n": 60,
+    "edac": 40,
+    "cql": 4,
+    "dt": 10,
+    "mopo": 60,
+    "morel": 60,
+    "combo": 8,
+}  # updates per timed call at N = 1 on a 2-core CPU (about 2 s)
 
 
 @dataclass
@@ -36,25 +47,40 @@ class Table:
 def main(t: Table):
     start, rows = time.time(), []
     for method in t.methods:
-        if method in ("mopo", "morel", "combo") and not list((REPO / "results" / "dynamics").glob("*.dynamics")):
-            subprocess.run([sys.executable, str(REPO / "algorithms/dynamics.py"), "--num_epochs", "5"], cwd=REPO, check=True,
-                           stdout=subprocess.DEVNULL)
+        if method in ("mopo", "morel", "combo") and not list(
+            (REPO / "results" / "dynamics").glob("*.dynamics")
+        ):
+            subprocess.run(
+                [sys.executable, str(REPO / "algorithms/dynamics.py"), "--num_epochs", "5"],
+                cwd=REPO,
+                check=True,
+                stdout=subprocess.DEVNULL,
+            )
         for n in t.policies:
             if time.time() - start > t.budget_s:
                 print(f"skipped {method} N={n}: the time budget is spent", flush=True)
                 continue
-            bench = throughput.Bench(method=method, chunk_updates=max(1, int(CHUNK.get(method, 100) * t.scale)), chunks=2,
-                                     eval_episodes=t.eval_episodes, num_policies=n)
+            bench = throughput.Bench(
+                method=method,
+                chunk_updates=max(1, int(CHUNK.get(method, 100) * t.scale)),
+                chunks=2,
+                eval_episodes=t.eval_episodes,
+                num_policies=n,
+            )
             rows.append((method, n, throughput.run(bench, [])))
-    print("\n| method | N | updates/s, each policy | policy-updates/s | vs N=1 | 1M updates, min | matmul GFLOP/s | of peak | env-steps/s sync / async |")
+    print(
+        "\n| method | N | updates/s, each policy | policy-updates/s | vs N=1 | 1M updates, min | matmul GFLOP/s | of peak | env-steps/s sync / async |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     single = {m: f["policy_updates_per_s"] for m, n, f in rows if n == 1}
     for method, n, f in rows:
         gflops = f["flops_per_update"] * f["policy_updates_per_s"] / 1e9
-        print(f"| {method} | {n} | {f['updates_per_s']:,.1f} | {f['policy_updates_per_s']:,.1f} | "
-              f"{f['policy_updates_per_s'] / single.get(method, f['policy_updates_per_s']):.2f}x | {1e6 / f['updates_per_s'] / 60:,.1f} | "
-              f"{gflops:,.1f} | {gflops * 1e9 / f['matmul_peak_flops']:.0%} | "
-              f"{f.get('env_steps_per_s_sync', f['env_steps_per_s']):,.0f} / {f.get('env_steps_per_s_async', float('nan')):,.0f} |")
+        print(
+            f"| {method} | {n} | {f['updates_per_s']:,.1f} | {f['policy_updates_per_s']:,.1f} | "
+            f"{f['policy_updates_per_s'] / single.get(method, f['policy_updates_per_s']):.2f}x | {1e6 / f['updates_per_s'] / 60:,.1f} | "
+            f"{gflops:,.1f} | {gflops * 1e9 / f['matmul_peak_flops']:.0%} | "
+            f"{f.get('env_steps_per_s_sync', f['env_steps_per_s']):,.0f} / {f.get('env_steps_per_s_async', float('nan')):,.0f} |"
+        )
     print(f"\ntotal {time.time() - start:.0f} s")
 
 

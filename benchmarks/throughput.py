@@ -26,6 +26,7 @@ import tyro
 from unifloral_kit import run as runner
 from unifloral_kit.methods import load_method
 
+
 @dataclass
 class Bench:
     method: str = "td3_bc"  # file name in algorithms/ without .py
@@ -34,19 +35,26 @@ class Bench:
     chunks: int = 4  # timed calls after the compiling one
     eval_episodes: int = 20  # episodes for the env-steps/s figure
     eval_workers: int = 20  # parallel evaluation environments
-    eval_backends: tuple[str, ...] = ("sync", "async")  # evaluation backends to time (the first gives env_steps_per_s)
+    eval_backends: tuple[str, ...] = (
+        "sync",
+        "async",
+    )  # evaluation backends to time (the first gives env_steps_per_s)
     num_policies: int = 1  # N policies in one program (vmapped), as the runner packs them
 
 
 def run(bench: Bench, method_argv: list[str]):
     m = load_method(bench.method)
-    args = tyro.cli(m.Args, args=method_argv, config=(tyro.conf.FlagConversionOff,), use_underscores=True)
+    args = tyro.cli(
+        m.Args, args=method_argv, config=(tyro.conf.FlagConversionOff,), use_underscores=True
+    )
     args.dataset = bench.dataset or args.dataset
     data, info = m.load_dataset(args.dataset)
     obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]
     n = bench.num_policies
     runs = runner.policy_args(args, n, {})
-    pack = runner.Pack([m.create_state(a, obs_dim, action_dim, jax.random.PRNGKey(a.seed)) for a in runs])
+    pack = runner.Pack(
+        [m.create_state(a, obs_dim, action_dim, jax.random.PRNGKey(a.seed)) for a in runs]
+    )
     state, data = pack.state, jax.device_put(data)
     chunk_args = dataclasses.replace(args, eval_interval=bench.chunk_updates)
     train_chunk = runner.make_train_chunk(m, chunk_args, pack, {})
@@ -65,24 +73,46 @@ def run(bench: Bench, method_argv: list[str]):
     flops = update_flops(m, args, pack.policy(state, 0), data)
     params = pack.policy(state, 0).actor.params
     peak = matmul_peak_flops()
-    critic_steps = getattr(args, "critic_updates_per_step", 1) if getattr(state, "critic", {}) else 0
+    critic_steps = (
+        getattr(args, "critic_updates_per_step", 1) if getattr(state, "critic", {}) else 0
+    )
 
     act = m.make_act(args, action_dim)
-    policy = {"actor": params, "obs_mean": np.zeros(obs_dim, np.float32), "obs_std": np.ones(obs_dim, np.float32)}
-    m.evaluate(act, policy, info, bench.eval_workers, bench.eval_workers, 0)  # compile for this worker count
-    env_rates, steps, originals = {}, [0], {c: c.step for c in (gym.vector.SyncVectorEnv, gym.vector.AsyncVectorEnv)}
+    policy = {
+        "actor": params,
+        "obs_mean": np.zeros(obs_dim, np.float32),
+        "obs_std": np.ones(obs_dim, np.float32),
+    }
+    m.evaluate(
+        act, policy, info, bench.eval_workers, bench.eval_workers, 0
+    )  # compile for this worker count
+    env_rates, steps, originals = (
+        {},
+        [0],
+        {c: c.step for c in (gym.vector.SyncVectorEnv, gym.vector.AsyncVectorEnv)},
+    )
 
     def counting(cls):
         def step(self, actions):
             steps[0] += self.num_envs
             return originals[cls](self, actions)
+
         return step
 
     for cls in originals:
         cls.step = counting(cls)
-    for backend in bench.eval_backends:  # the same seeded episodes on each backend (subprocess start-up included)
+    for backend in (
+        bench.eval_backends
+    ):  # the same seeded episodes on each backend (subprocess start-up included)
         steps[0], t0 = 0, time.time()
-        m.evaluate(act, policy, info._replace(vector_backend=backend), bench.eval_episodes, bench.eval_workers, 0)
+        m.evaluate(
+            act,
+            policy,
+            info._replace(vector_backend=backend),
+            bench.eval_episodes,
+            bench.eval_workers,
+            0,
+        )
         env_rates[backend] = steps[0] / (time.time() - t0)
     for cls, step in originals.items():
         cls.step = step
@@ -92,21 +122,48 @@ def run(bench: Bench, method_argv: list[str]):
     device = jax.devices()[0]
     stats = device.memory_stats() or {}
     peak_device = stats.get("peak_bytes_in_use")
-    print(f"method {bench.method} | dataset {info.dataset_id} ({len(data.obs)} transitions) | device {device.platform}")
-    print(f"  batch {args.batch_size} | compile {compile_time:.1f} s | steady {steady:,.0f} updates/s "
-          f"({1e3 / steady:.2f} ms/update; {1e6 / steady / 60:.1f} min per 1M updates)"
-          + (f" for each of {n} policies in one program: {n * steady:,.1f} policy-updates/s in all" if n > 1 else ""))
-    print(f"  gradient steps/s: critic {critic_steps * steady:,.1f}, actor {steady:,.1f} "
-          f"({critic_steps} critic and 1 actor step per update)")
+    print(
+        f"method {bench.method} | dataset {info.dataset_id} ({len(data.obs)} transitions) | device {device.platform}"
+    )
+    print(
+        f"  batch {args.batch_size} | compile {compile_time:.1f} s | steady {steady:,.0f} updates/s "
+        f"({1e3 / steady:.2f} ms/update; {1e6 / steady / 60:.1f} min per 1M updates)"
+        + (
+            f" for each of {n} policies in one program: {n * steady:,.1f} policy-updates/s in all"
+            if n > 1
+            else ""
+        )
+    )
+    print(
+        f"  gradient steps/s: critic {critic_steps * steady:,.1f}, actor {steady:,.1f} "
+        f"({critic_steps} critic and 1 actor step per update)"
+    )
     if flops:
-        print(f"  {flops / 1e6:,.2f} matmul MFLOP per update (counted from the jaxpr) -> {n * flops * steady / 1e9:,.2f} GFLOP/s, "
-              f"{n * flops * steady / peak:.0%} of this machine's f32 matmul peak ({peak / 1e9:,.1f} GFLOP/s, measured now)")
-    print(f"  evaluation ({bench.eval_workers} workers): " + ", ".join(f"{b} {r:,.0f} env-steps/s" for b, r in env_rates.items()))
-    print(f"  peak memory: host {peak_host:,.0f} MiB" + (f", device {peak_device / 2**20:,.0f} MiB" if peak_device else ""))
-    return {"compile_s": compile_time, "updates_per_s": steady, "env_steps_per_s": env_rate, "peak_host_mib": peak_host,
-            "critic_steps_per_s": critic_steps * steady, "actor_steps_per_s": steady, "flops_per_update": flops,
-            "num_policies": n, "policy_updates_per_s": n * steady, **{f"env_steps_per_s_{b}": r for b, r in env_rates.items()},
-            "matmul_peak_flops": peak}
+        print(
+            f"  {flops / 1e6:,.2f} matmul MFLOP per update (counted from the jaxpr) -> {n * flops * steady / 1e9:,.2f} GFLOP/s, "
+            f"{n * flops * steady / peak:.0%} of this machine's f32 matmul peak ({peak / 1e9:,.1f} GFLOP/s, measured now)"
+        )
+    print(
+        f"  evaluation ({bench.eval_workers} workers): "
+        + ", ".join(f"{b} {r:,.0f} env-steps/s" for b, r in env_rates.items())
+    )
+    print(
+        f"  peak memory: host {peak_host:,.0f} MiB"
+        + (f", device {peak_device / 2**20:,.0f} MiB" if peak_device else "")
+    )
+    return {
+        "compile_s": compile_time,
+        "updates_per_s": steady,
+        "env_steps_per_s": env_rate,
+        "peak_host_mib": peak_host,
+        "critic_steps_per_s": critic_steps * steady,
+        "actor_steps_per_s": steady,
+        "flops_per_update": flops,
+        "num_policies": n,
+        "policy_updates_per_s": n * steady,
+        **{f"env_steps_per_s_{b}": r for b, r in env_rates.items()},
+        "matmul_peak_flops": peak,
+    }
 
 
 def update_flops(m, args, state, data) -> float:
@@ -114,17 +171,27 @@ def update_flops(m, args, state, data) -> float:
     at its cheaper branch, so a model-based update leaves out the rollout it runs once every rollout_interval updates.
     (XLA's cost analysis counts a loop body once: it gives TD3-BC's update with 1, 2 or 4 critic steps the same
     498.65 MFLOP.)"""
+
     def count(jaxpr) -> float:
         total = 0.0
         for eqn in jaxpr.eqns:
             if eqn.primitive.name == "dot_general":
                 (contract, _), _ = eqn.params["dimension_numbers"]
                 lhs = eqn.invars[0].aval.shape
-                total += 2 * np.prod(eqn.outvars[0].aval.shape) * np.prod([lhs[d] for d in contract])
-            subs = [v for v in eqn.params.values() if isinstance(v, (jex.core.Jaxpr, jex.core.ClosedJaxpr))]
+                total += (
+                    2 * np.prod(eqn.outvars[0].aval.shape) * np.prod([lhs[d] for d in contract])
+                )
+            subs = [
+                v
+                for v in eqn.params.values()
+                if isinstance(v, (jex.core.Jaxpr, jex.core.ClosedJaxpr))
+            ]
             branches = [count(b.jaxpr) for b in eqn.params.get("branches", ())]
-            total += min(branches, default=0.0) + sum(count(getattr(j, "jaxpr", j)) for j in subs) * eqn.params.get("length", 1)
+            total += min(branches, default=0.0) + sum(
+                count(getattr(j, "jaxpr", j)) for j in subs
+            ) * eqn.params.get("length", 1)
         return total
+
     return count(jax.make_jaxpr(m.make_train_step(args, data))(state, jax.random.PRNGKey(0)).jaxpr)
 
 
@@ -138,10 +205,15 @@ def matmul_peak_flops(n: int = 2048, repeats: int = 5) -> float:
         t0 = time.time()
         jax.block_until_ready(matmul(a))
         best = min(best, time.time() - t0)
-    return 2 * n ** 3 / best
+    return 2 * n**3 / best
 
 
 if __name__ == "__main__":
     argv = sys.argv[1:]
     split = argv.index("--") if "--" in argv else len(argv)
-    run(tyro.cli(Bench, args=argv[:split], config=(tyro.conf.FlagConversionOff,), use_underscores=True), argv[split + 1:])
+    run(
+        tyro.cli(
+            Bench, args=argv[:split], config=(tyro.conf.FlagConversionOff,), use_underscores=True
+        ),
+        argv[split + 1 :],
+    )

@@ -31,7 +31,9 @@ class Bench:
 
 def compiled_chunk(module, args, data, obs_dim, action_dim, n):
     state = module.create_state(args, obs_dim, action_dim, jax.random.PRNGKey(0))
-    chunk = jax.jit(lambda s, k: jax.lax.scan(module.make_train_step(args, data), s, jax.random.split(k, n)))
+    chunk = jax.jit(
+        lambda s, k: jax.lax.scan(module.make_train_step(args, data), s, jax.random.split(k, n))
+    )
     state, _ = jax.block_until_ready(chunk(state, jax.random.PRNGKey(1)))  # compile and warm up
     return chunk, state
 
@@ -45,8 +47,10 @@ def main(bench: Bench):
         data, _ = method.load_dataset(standalone.dataset)
         obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]
         data = jax.device_put(data)
-        programs = [compiled_chunk(m, a, data, obs_dim, action_dim, bench.chunk_updates)
-                    for m, a in ((method, standalone), (uni, unified))]
+        programs = [
+            compiled_chunk(m, a, data, obs_dim, action_dim, bench.chunk_updates)
+            for m, a in ((method, standalone), (uni, unified))
+        ]
         times = [[], []]
         for r in range(bench.repeats):
             for i, (chunk, state) in enumerate(programs):
@@ -55,8 +59,11 @@ def main(bench: Bench):
                 times[i].append(time.time() - t0)
         rates = [bench.chunk_updates / np.median(t) for t in times]
         rows.append((name, *rates))
-        print(f"{name:8s} standalone {rates[0]:8.1f} updates/s | unifloral {rates[1]:8.1f} updates/s | "
-              f"ratio {rates[1] / rates[0]:.2f}", flush=True)
+        print(
+            f"{name:8s} standalone {rates[0]:8.1f} updates/s | unifloral {rates[1]:8.1f} updates/s | "
+            f"ratio {rates[1] / rates[0]:.2f}",
+            flush=True,
+        )
     print("\n| method | standalone, updates/s | unifloral, updates/s | ratio |\n|---|---|---|---|")
     for name, a, b in rows:
         print(f"| {name} | {a:.1f} | {b:.1f} | {b / a:.2f} |")

@@ -21,10 +21,14 @@ os.environ["MINARI_DATASETS_PATH"] = _ROOT  # before anything touches minari
 os.environ.setdefault("WANDB_SILENT", "true")
 # The tests compile the same small programs many times, here and in the method processes they start: a session-wide
 # on-disk cache of compiled programs (the same executable on a hit, so the same numbers) saves most of that time.
-os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="unifloral-jax-cache-")  # one per test process
+os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(
+    prefix="unifloral-jax-cache-"
+)  # one per test process
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # test processes share a GPU where there is one
+os.environ.setdefault(
+    "XLA_PYTHON_CLIENT_PREALLOCATE", "false"
+)  # test processes share a GPU where there is one
 sys.path.insert(0, str(REPO))
 
 import gymnasium as gym  # noqa: E402
@@ -40,14 +44,26 @@ def pytest_xdist_auto_num_workers(config):
 
 
 # Changed lines of `diff parent child` in the paper's released code: no child of ours may add more (README's table).
-RELEASED_DIFF = {("bc", "td3_bc"): 142, ("td3_bc", "rebrac"): 84, ("td3_bc", "iql"): 196, ("sac_n", "edac"): 27,
-                 ("sac_n", "cql"): 44, ("sac_n", "mopo"): 84, ("mopo", "morel"): 15, ("mopo", "combo"): 54,
-                 ("rebrac", "unifloral"): 562}
+RELEASED_DIFF = {
+    ("bc", "td3_bc"): 142,
+    ("td3_bc", "rebrac"): 84,
+    ("td3_bc", "iql"): 196,
+    ("sac_n", "edac"): 27,
+    ("sac_n", "cql"): 44,
+    ("sac_n", "mopo"): 84,
+    ("mopo", "morel"): 15,
+    ("mopo", "combo"): 54,
+    ("rebrac", "unifloral"): 562,
+}
 
 
 def diff_size(parent: str, child: str) -> int:
     """Changed lines of `diff algorithms/<parent>.py algorithms/<child>.py`."""
-    out = subprocess.run(["diff", REPO / f"algorithms/{parent}.py", REPO / f"algorithms/{child}.py"], capture_output=True, text=True)
+    out = subprocess.run(
+        ["diff", REPO / f"algorithms/{parent}.py", REPO / f"algorithms/{child}.py"],
+        capture_output=True,
+        text=True,
+    )
     return sum(line[:1] in "<>" for line in out.stdout.splitlines())
 
 
@@ -57,7 +73,9 @@ PENDULUM_GAINS = np.array([1.0, 20.0, 2.0, 2.0])  # linear state feedback: balan
 
 def pendulum_controller(noise: float, gain: float = 1.0):
     """Policy factory (env -> policy(obs, rng)) for the linear controller (gains scaled by `gain`) plus Gaussian noise."""
-    return lambda env: lambda obs, rng: np.clip([gain * PENDULUM_GAINS @ obs + noise * rng.normal()], -3.0, 3.0)
+    return lambda env: (
+        lambda obs, rng: np.clip([gain * PENDULUM_GAINS @ obs + noise * rng.normal()], -3.0, 3.0)
+    )
 
 
 def random_policy(env):
@@ -73,7 +91,14 @@ def make_fixture(dataset_id, env_id, policies, steps, seed=0, env_kwargs=None, r
     episodes = []
     for i, (policy, n) in enumerate(zip(policies, steps)):
         episodes += rollout_episodes(env, policy(env), n, seed + 1000 * i)
-    write_dataset(dataset_id, episodes, env_id, *refs, description="unifloral test fixture", env_kwargs=env_kwargs)
+    write_dataset(
+        dataset_id,
+        episodes,
+        env_id,
+        *refs,
+        description="unifloral test fixture",
+        env_kwargs=env_kwargs,
+    )
     _built[dataset_id] = episodes
     return dataset_id
 
@@ -93,44 +118,76 @@ def minari_root():
 @pytest.fixture(scope="session")
 def pendulum_expert():
     """20 expert episodes (4000 steps), reference scores random ~5 / expert 200."""
-    return make_fixture("unifloral-test/invertedpendulum/expert-v0", PENDULUM["env_id"],
-                        [pendulum_controller(0.3)], [4000], env_kwargs=PENDULUM["env_kwargs"], refs=(5.0, 200.0))
+    return make_fixture(
+        "unifloral-test/invertedpendulum/expert-v0",
+        PENDULUM["env_id"],
+        [pendulum_controller(0.3)],
+        [4000],
+        env_kwargs=PENDULUM["env_kwargs"],
+        refs=(5.0, 200.0),
+    )
 
 
 @pytest.fixture(scope="session")
 def pendulum_mixed():
     """Expert episodes plus noisy-controller episodes: the dataset's mean return is far below 200."""
-    return make_fixture("unifloral-test/invertedpendulum/mixed-v0", PENDULUM["env_id"],
-                        [pendulum_controller(0.3), pendulum_controller(2.0)], [1000, 4000],
-                        env_kwargs=PENDULUM["env_kwargs"], refs=(5.0, 200.0))
+    return make_fixture(
+        "unifloral-test/invertedpendulum/mixed-v0",
+        PENDULUM["env_id"],
+        [pendulum_controller(0.3), pendulum_controller(2.0)],
+        [1000, 4000],
+        env_kwargs=PENDULUM["env_kwargs"],
+        refs=(5.0, 200.0),
+    )
 
 
 @pytest.fixture(scope="session")
 def pendulum_expert_and_weak():
     """Expert episodes (return 200) and a weak controller's (5% of the gains: it topples the pole after ~75 steps). Two
     behaviours a return-conditioned policy can tell apart, unlike pure action noise, which no deterministic policy imitates."""
-    return make_fixture("unifloral-test/invertedpendulum/expert-weak-v0", PENDULUM["env_id"],
-                        [pendulum_controller(0.3), pendulum_controller(0.1, gain=0.05)], [2000, 2000],
-                        env_kwargs=PENDULUM["env_kwargs"], refs=(5.0, 200.0))
+    return make_fixture(
+        "unifloral-test/invertedpendulum/expert-weak-v0",
+        PENDULUM["env_id"],
+        [pendulum_controller(0.3), pendulum_controller(0.1, gain=0.05)],
+        [2000, 2000],
+        env_kwargs=PENDULUM["env_kwargs"],
+        refs=(5.0, 200.0),
+    )
 
 
 @pytest.fixture(scope="session")
 def pendulum_random():
-    return make_fixture("unifloral-test/invertedpendulum/random-v0", PENDULUM["env_id"], [random_policy], [3000],
-                        env_kwargs=PENDULUM["env_kwargs"], refs=(5.0, 200.0))
+    return make_fixture(
+        "unifloral-test/invertedpendulum/random-v0",
+        PENDULUM["env_id"],
+        [random_policy],
+        [3000],
+        env_kwargs=PENDULUM["env_kwargs"],
+        refs=(5.0, 200.0),
+    )
 
 
 @pytest.fixture(scope="session")
 def pendulum_unnormalised():
     """No reference scores in the metadata: results must say 'unnormalised'."""
-    return make_fixture("unifloral-test/invertedpendulum/noref-v0", PENDULUM["env_id"],
-                        [pendulum_controller(0.3)], [400], env_kwargs=PENDULUM["env_kwargs"])
+    return make_fixture(
+        "unifloral-test/invertedpendulum/noref-v0",
+        PENDULUM["env_id"],
+        [pendulum_controller(0.3)],
+        [400],
+        env_kwargs=PENDULUM["env_kwargs"],
+    )
 
 
 @pytest.fixture(scope="session")
 def hopper_random():
-    return make_fixture("unifloral-test/hopper/random-v0", "Hopper-v5", [random_policy], [2000],
-                        refs=(-20.0, 3000.0))
+    return make_fixture(
+        "unifloral-test/hopper/random-v0",
+        "Hopper-v5",
+        [random_policy],
+        [2000],
+        refs=(-20.0, 3000.0),
+    )
 
 
 DICT_ENVS = {  # one fixture per dict-observation family, random actions, short episodes
@@ -143,19 +200,37 @@ DICT_ENVS = {  # one fixture per dict-observation family, random actions, short 
 @pytest.fixture(scope="session", params=sorted(DICT_ENVS))
 def dict_obs_dataset(request):
     env_id, kwargs = DICT_ENVS[request.param]
-    did = make_fixture(f"unifloral-test/{request.param}/random-v0", env_id, [random_policy], [40],
-                       seed=7, env_kwargs=kwargs)
+    did = make_fixture(
+        f"unifloral-test/{request.param}/random-v0",
+        env_id,
+        [random_policy],
+        [40],
+        seed=7,
+        env_kwargs=kwargs,
+    )
     return did, env_id, kwargs, _built[did]
 
 
 @pytest.fixture
 def sweep_config(tmp_path, pendulum_expert):
     """A two-parameter BC sweep over the expert fixture with tiny budgets (seconds a run)."""
-    cfg = {"program": "algorithms/bc.py", "method": "random", "parameters": {
-        "dataset": {"value": pendulum_expert}, "num_updates": {"value": 200}, "eval_interval": {"value": 100},
-        "eval_episodes": {"value": 1}, "eval_workers": {"value": 2}, "eval_final_episodes": {"value": 3},
-        "batch_size": {"value": 16}, "hidden_dims": {"value": [8]}, "normalize_obs": {"values": [True, False]},
-        "lr": {"values": [1e-3, 3e-4]}, "seed": {"values": list(range(10))}}}
+    cfg = {
+        "program": "algorithms/bc.py",
+        "method": "random",
+        "parameters": {
+            "dataset": {"value": pendulum_expert},
+            "num_updates": {"value": 200},
+            "eval_interval": {"value": 100},
+            "eval_episodes": {"value": 1},
+            "eval_workers": {"value": 2},
+            "eval_final_episodes": {"value": 3},
+            "batch_size": {"value": 16},
+            "hidden_dims": {"value": [8]},
+            "normalize_obs": {"values": [True, False]},
+            "lr": {"values": [1e-3, 3e-4]},
+            "seed": {"values": list(range(10))},
+        },
+    }
     path = tmp_path / "bc.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return path, cfg

@@ -19,23 +19,39 @@ def test_iqm_and_optimality_gap_equal_hand_computed_values_and_intervals_are_rli
     matrix = np.array([[10.0, 50.0], [20.0, 60.0], [30.0, 70.0], [40.0, 80.0]])
     first = aggregate.interval_estimates({"m": matrix}, reps=300, confidence=0.95, seed=3)["m"]
     assert first["IQM"][0] == 45.0 and first["mean"][0] == 45.0 and first["median"][0] == 45.0
-    assert first["optimality gap"][0] == np.mean(100 - matrix)  # every score is below the expert's 100
-    assert first == aggregate.interval_estimates({"m": matrix}, reps=300, confidence=0.95, seed=3)["m"]
+    assert first["optimality gap"][0] == np.mean(
+        100 - matrix
+    )  # every score is below the expert's 100
+    assert (
+        first == aggregate.interval_estimates({"m": matrix}, reps=300, confidence=0.95, seed=3)["m"]
+    )
     np.random.seed(3)  # rliable resamples with NumPy's global generator
-    _, theirs = rly.get_interval_estimates({"m": matrix}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=300)
-    assert first["IQM"][1:] == tuple(theirs["m"][:, 0])  # rliable's stratified bootstrap, same seed: same interval
+    _, theirs = rly.get_interval_estimates(
+        {"m": matrix}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=300
+    )
+    assert first["IQM"][1:] == tuple(
+        theirs["m"][:, 0]
+    )  # rliable's stratified bootstrap, same seed: same interval
     assert first["IQM"][1] < 45.0 < first["IQM"][2]
 
 
 def synthetic_curves(offsets: dict, datasets=("a", "b", "c"), repeats=200, max_pulls=100, seed=0):
     """(method, dataset) -> (repeats, max_pulls) curve of scores around 50 + offset, noisy across repeats."""
     rng = np.random.default_rng(seed)
-    return {(m, d): 50 + off + rng.normal(0, 5, (repeats, max_pulls)) for m, off in offsets.items() for d in datasets}
+    return {
+        (m, d): 50 + off + rng.normal(0, 5, (repeats, max_pulls))
+        for m, off in offsets.items()
+        for d in datasets
+    }
 
 
-def test_a_method_better_everywhere_beats_the_other_with_probability_near_one_at_every_budget(tmp_path):
+def test_a_method_better_everywhere_beats_the_other_with_probability_near_one_at_every_budget(
+    tmp_path,
+):
     curves = synthetic_curves({"good": 30.0, "bad": 0.0})
-    result = aggregate.aggregate(curves, {k: True for k in curves}, [1, 10, 100], tmp_path, reps=200, plots=False)
+    result = aggregate.aggregate(
+        curves, {k: True for k in curves}, [1, 10, 100], tmp_path, reps=200, plots=False
+    )
     for p in (1, 10, 100):
         assert result["improvement"][p]["good", "bad"][0] > 0.99
         assert result["improvement"][p]["bad", "good"][0] < 0.01
@@ -44,7 +60,9 @@ def test_a_method_better_everywhere_beats_the_other_with_probability_near_one_at
 def test_identical_methods_improve_on_each_other_with_probability_one_half(tmp_path):
     curves = synthetic_curves({"x": 0.0})
     curves |= {("y", d): c.copy() for (_, d), c in curves.items()}
-    result = aggregate.aggregate(curves, {k: True for k in curves}, [1, 100], tmp_path, reps=200, plots=False)
+    result = aggregate.aggregate(
+        curves, {k: True for k in curves}, [1, 100], tmp_path, reps=200, plots=False
+    )
     for p in (1, 100):
         estimate, low, high = result["improvement"][p]["x", "y"]
         assert estimate == 0.5 and low < 0.5 < high
@@ -57,45 +75,86 @@ def test_the_budget_axis_means_what_it_says(tmp_path):
     for i, d in enumerate("abc"):
         arms = [[100.0] * 10, [0.0, 180.0] * 5, [20.0 + i] * 10, [10.0] * 10]
         curves["ucb", d], _, _ = curves_for(arms, policies=4, max_pulls=100, repeats=300, seed=i)
-    result = aggregate.aggregate(curves, {k: True for k in curves}, [1, 100], tmp_path, reps=200, plots=False)
+    result = aggregate.aggregate(
+        curves, {k: True for k in curves}, [1, 100], tmp_path, reps=200, plots=False
+    )
     at_1, at_100 = result["estimates"][1]["ucb"]["IQM"], result["estimates"][100]["ucb"]["IQM"]
     assert at_100[0] > at_1[0] + 10 and at_100[1] > at_1[2], (at_1, at_100)
 
 
 def write_record(bc, results, algorithm, dataset, returns, refs):
-    info = DatasetInfo(dataset, gym.spec("InvertedPendulum-v5"), np.array([-3.0]), np.array([3.0]), *refs,
-                       np.array([10.0]))
-    records.write_record(f"{algorithm}.py", bc.Args(results_dir=str(results)), info, np.asarray(returns, float),
-                         {"actor": {"w": np.zeros(2)}}, [], None, 1.0)
+    info = DatasetInfo(
+        dataset,
+        gym.spec("InvertedPendulum-v5"),
+        np.array([-3.0]),
+        np.array([3.0]),
+        *refs,
+        np.array([10.0]),
+    )
+    records.write_record(
+        f"{algorithm}.py",
+        bc.Args(results_dir=str(results)),
+        info,
+        np.asarray(returns, float),
+        {"actor": {"w": np.zeros(2)}},
+        [],
+        None,
+        1.0,
+    )
 
 
 def test_records_of_two_methods_on_three_datasets_one_unnormalised(tmp_path, capsys):
     bc = load_method("bc")
     for algorithm, base in [("td3_bc", 60.0), ("bc", 40.0)]:
-        for dataset, refs in [("ns/a-v0", (0.0, 100.0)), ("ns/b-v0", (0.0, 100.0)), ("ns/raw-v0", (None, None))]:
+        for dataset, refs in [
+            ("ns/a-v0", (0.0, 100.0)),
+            ("ns/b-v0", (0.0, 100.0)),
+            ("ns/raw-v0", (None, None)),
+        ]:
             for k in range(4):
-                write_record(bc, tmp_path, algorithm, dataset, [base + k, base + 2 * k, base - k], refs)
+                write_record(
+                    bc, tmp_path, algorithm, dataset, [base + k, base + 2 * k, base - k], refs
+                )
     bandit.run(bandit.BanditArgs(results_dir=str(tmp_path), repeats=40, bootstrap=50, max_pulls=20))
     out_dir, printed = tmp_path / "bandit", capsys.readouterr().out
     assert "ns/raw-v0: left out of the aggregate (no reference scores" in printed
-    for name in ("aggregate.csv", "aggregate.png", "improvement.csv", "improvement.png", "profiles-1.png",
-                 "profiles-10.png"):
+    for name in (
+        "aggregate.csv",
+        "aggregate.png",
+        "improvement.csv",
+        "improvement.png",
+        "profiles-1.png",
+        "profiles-10.png",
+    ):
         assert (out_dir / name).stat().st_size > 0, name
     assert not (out_dir / "profiles-100.png").exists()  # beyond --max_pulls
     rows = list(csv.DictReader(open(out_dir / "aggregate.csv")))
     assert {r["datasets"] for r in rows} == {"ns/a-v0;ns/b-v0"}
-    assert {(r["method"], r["pulls"]) for r in rows} == {(m, p) for m in ("bc", "td3_bc") for p in ("1", "10")}
+    assert {(r["method"], r["pulls"]) for r in rows} == {
+        (m, p) for m in ("bc", "td3_bc") for p in ("1", "10")
+    }
     assert {r["metric"] for r in rows} == {"IQM", "median", "mean", "optimality gap"}
-    better = [r for r in csv.DictReader(open(out_dir / "improvement.csv")) if r["method"] == "td3_bc"]
+    better = [
+        r for r in csv.DictReader(open(out_dir / "improvement.csv")) if r["method"] == "td3_bc"
+    ]
     assert len(better) == 2 and all(float(r["probability"]) > 0.99 for r in better)
     summary = (out_dir / "summary.md").read_text()
     assert "| IQM @ 1 | IQM @ 10 |" in summary
 
 
 def test_methods_are_compared_only_on_the_datasets_they_share():
-    normalised = {("a", "d1"): True, ("a", "d2"): True, ("b", "d1"): True, ("b", "d3"): True, ("a", "d4"): False,
-                  ("b", "d4"): True}
+    normalised = {
+        ("a", "d1"): True,
+        ("a", "d2"): True,
+        ("b", "d1"): True,
+        ("b", "d3"): True,
+        ("a", "d4"): False,
+        ("b", "d4"): True,
+    }
     kept, notes = aggregate.shared_datasets(normalised)
     assert kept == ["d1"]
-    assert notes == ["d2: left out of the aggregate (no records of b)", "d3: left out of the aggregate (no records of a)",
-                     "d4: left out of the aggregate (no reference scores for a: raw returns)"]
+    assert notes == [
+        "d2: left out of the aggregate (no records of b)",
+        "d3: left out of the aggregate (no records of a)",
+        "d4: left out of the aggregate (no reference scores for a: raw returns)",
+    ]

@@ -11,8 +11,17 @@ from minari.dataset.minari_dataset import parse_dataset_id
 from conftest import _built
 from unifloral_kit import data as kit
 
-RECOMMENDED = ["hopper-medium", "halfcheetah-medium-expert", "walker2d-medium-replay", "pen-human",
-               "pen-cloned", "pen-expert", "kitchen-mixed", "maze2d-large", "antmaze-large-diverse"]
+RECOMMENDED = [
+    "hopper-medium",
+    "halfcheetah-medium-expert",
+    "walker2d-medium-replay",
+    "pen-human",
+    "pen-cloned",
+    "pen-expert",
+    "kitchen-mixed",
+    "maze2d-large",
+    "antmaze-large-diverse",
+]
 
 
 def test_round_trip_done_and_next_obs(pendulum_mixed):
@@ -20,7 +29,9 @@ def test_round_trip_done_and_next_obs(pendulum_mixed):
     episodes = _built[pendulum_mixed]
     assert len(data.obs) == sum(len(e["rewards"]) for e in episodes)
     lengths = [len(e["rewards"]) for e in episodes]
-    np.testing.assert_array_equal(data.timestep, np.concatenate([np.arange(n) for n in lengths]))  # 0 at each reset
+    np.testing.assert_array_equal(
+        data.timestep, np.concatenate([np.arange(n) for n in lengths])
+    )  # 0 at each reset
     np.testing.assert_allclose(info.episode_returns, [e["rewards"].sum() for e in episodes])
     ends = np.cumsum(lengths)
     starts = np.concatenate([[0], ends[:-1]])
@@ -49,7 +60,10 @@ def test_alias_table_ids_are_valid_and_cover_the_recommended_nine():
             assert namespace and dataset and version is not None, (name, i)
     assert set(RECOMMENDED) <= set(kit.D4RL_TO_MINARI)
     assert kit.D4RL_TO_MINARI["antmaze-large-diverse"] == "D4RL/antmaze/large-diverse-v1"
-    assert kit.D4RL_TO_MINARI["halfcheetah-medium-expert"] == ("mujoco/halfcheetah/medium-v0", "mujoco/halfcheetah/expert-v0")
+    assert kit.D4RL_TO_MINARI["halfcheetah-medium-expert"] == (
+        "mujoco/halfcheetah/medium-v0",
+        "mujoco/halfcheetah/expert-v0",
+    )
 
 
 def test_absent_official_dataset_fails_fast_and_clearly(minari_root):
@@ -60,7 +74,9 @@ def test_absent_official_dataset_fails_fast_and_clearly(minari_root):
     assert time.time() - start < 60
     assert "mujoco/hopper/medium-v0" in msg and "hopper-medium" in msg
     assert "cannot be downloaded" in msg or "failed" in msg
-    assert "Offline" in msg and "MINARI_DATASETS_PATH" in msg and "unifloral_kit.datasets.build" in msg
+    assert (
+        "Offline" in msg and "MINARI_DATASETS_PATH" in msg and "unifloral_kit.datasets.build" in msg
+    )
     assert "\n" not in msg
 
 
@@ -75,8 +91,14 @@ def test_dict_observations_flatten_in_the_same_order_as_the_live_env(dict_obs_da
     data, info = kit.load_dataset(dataset_id)
     env = gym.make(env_id, **kwargs)
     obs, _ = env.reset(seed=7)  # the fixture's first episode was reset with seed 7
-    flat = kit.flatten_obs({k: np.asarray(v)[None] if not isinstance(v, dict) else {kk: np.asarray(vv)[None] for kk, vv in v.items()}
-                           for k, v in obs.items()})
+    flat = kit.flatten_obs(
+        {
+            k: np.asarray(v)[None]
+            if not isinstance(v, dict)
+            else {kk: np.asarray(vv)[None] for kk, vv in v.items()}
+            for k, v in obs.items()
+        }
+    )
     np.testing.assert_allclose(data.obs[0], flat[0], rtol=1e-6)
     # Sorted key order: achieved_goal, desired_goal, observation.
     first = episodes[0]["observations"]
@@ -91,17 +113,27 @@ def test_dict_observations_flatten_in_the_same_order_as_the_live_env(dict_obs_da
 def test_normalised_score_matches_hand_computation(pendulum_expert, pendulum_unnormalised):
     _, info = kit.load_dataset(pendulum_expert)
     assert (info.ref_min_score, info.ref_max_score) == (5.0, 200.0)
-    np.testing.assert_allclose(kit.normalised_score(np.array([5.0, 200.0, 102.5, 0.0]), info),
-                               [0.0, 100.0, 50.0, -100 * 5 / 195])
+    np.testing.assert_allclose(
+        kit.normalised_score(np.array([5.0, 200.0, 102.5, 0.0]), info),
+        [0.0, 100.0, 50.0, -100 * 5 / 195],
+    )
     _, info = kit.load_dataset(pendulum_unnormalised)
     assert info.ref_min_score is None and kit.normalised_score(np.array([1.0]), info) is None
 
 
 def test_nan_in_dataset_fails_loudly(minari_root):
     from unifloral_kit.datasets.build import write_dataset
-    ep = {"observations": np.zeros((4, 4)), "actions": np.zeros((3, 1)), "rewards": np.array([1.0, np.nan, 1.0]),
-          "terminations": np.array([False, False, True]), "truncations": np.zeros(3, bool)}
-    write_dataset("unifloral-test/invertedpendulum/nan-v0", [ep], "InvertedPendulum-v5", None, None, "bad")
+
+    ep = {
+        "observations": np.zeros((4, 4)),
+        "actions": np.zeros((3, 1)),
+        "rewards": np.array([1.0, np.nan, 1.0]),
+        "terminations": np.array([False, False, True]),
+        "truncations": np.zeros(3, bool),
+    }
+    write_dataset(
+        "unifloral-test/invertedpendulum/nan-v0", [ep], "InvertedPendulum-v5", None, None, "bad"
+    )
     with pytest.raises(SystemExit, match="reward has 1 NaN/inf"):
         kit.load_dataset("unifloral-test/invertedpendulum/nan-v0")
 
@@ -109,6 +141,7 @@ def test_nan_in_dataset_fails_loudly(minari_root):
 def test_unrecoverable_env_names_env_and_package(pendulum_random, minari_root, tmp_path):
     import json
     from pathlib import Path
+
     meta_path = Path(minari_root) / "unifloral-test/invertedpendulum/random-v0/data/metadata.json"
     broken = Path(minari_root) / "unifloral-test/invertedpendulum/brokenenv-v0/data"
     broken.mkdir(parents=True)
@@ -126,8 +159,18 @@ def test_unrecoverable_env_names_env_and_package(pendulum_random, minari_root, t
     assert "SomeRobot-v9" in str(e.value) and "some-robot-pkg" in str(e.value)
 
 
-@pytest.mark.parametrize("env_id", ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "AdroitHandPen-v1",
-                                    "FrankaKitchen-v1", "PointMaze_Large-v3", "AntMaze_Large_Diverse_GR-v4"])
+@pytest.mark.parametrize(
+    "env_id",
+    [
+        "Hopper-v5",
+        "HalfCheetah-v5",
+        "Walker2d-v5",
+        "AdroitHandPen-v1",
+        "FrankaKitchen-v1",
+        "PointMaze_Large-v3",
+        "AntMaze_Large_Diverse_GR-v4",
+    ],
+)
 def test_every_aliased_env_family_constructs_resets_and_steps(env_id):
     env = gym.make(env_id)
     env.reset(seed=0)
@@ -149,5 +192,7 @@ def test_next_action_is_the_following_dataset_action(pendulum_mixed):
 
 
 def test_malformed_local_id_is_a_clear_error():
-    with pytest.raises(SystemExit, match="is not of the form unifloral-local/<env>/<level>-v<version>"):
+    with pytest.raises(
+        SystemExit, match="is not of the form unifloral-local/<env>/<level>-v<version>"
+    ):
         kit.load_dataset("unifloral-local/hopper-medium-v0")

@@ -35,8 +35,20 @@ from unifloral_kit.shared_blocks import extract_blocks
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 FENCE = re.compile(r"^```(\w+)([^\n]*)\n(.*?)^```", re.S | re.M)
 SOURCE_DIRS = ("algorithms/", "configs/", "benchmarks/", "unifloral_kit/", "docs/", "tests/")
-TINY = ["--num_updates", "4", "--eval_interval", "2", "--eval_episodes", "2", "--eval_final_episodes", "2",
-        "--eval_workers", "2", "--batch_size", "16"]  # appended to a tested method command: seconds, not hours
+TINY = [
+    "--num_updates",
+    "4",
+    "--eval_interval",
+    "2",
+    "--eval_episodes",
+    "2",
+    "--eval_final_episodes",
+    "2",
+    "--eval_workers",
+    "2",
+    "--batch_size",
+    "16",
+]  # appended to a tested method command: seconds, not hours
 ROBOTICS_NOTICE = "AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1, AdroitHandDoorDense-v1 environment's reward"
 
 
@@ -72,7 +84,9 @@ def commands() -> list[Command]:
             text, comment = (re.split(r"(?:^|\s+)#\s", joined.strip(), maxsplit=1) + [""])[:2]
             joined = ""
             for part in filter(None, (p.strip() for p in text.split("&&"))):
-                out.append(Command(doc, start, shlex.split(part), comment.strip(), "tested" in info))
+                out.append(
+                    Command(doc, start, shlex.split(part), comment.strip(), "tested" in info)
+                )
     return out
 
 
@@ -94,30 +108,66 @@ def parse_only(real_cli):
 def parse_python(argv: list[str], monkeypatch) -> object:
     """Run `python ARGV` in this process up to its tyro parse; returns what the parse gave (SystemExit: a bad flag)."""
     if argv[0] == "-m":
-        target, args, run = argv[1], argv[2:], lambda: runpy.run_module(argv[1], run_name="__main__", alter_sys=True)
+        target, args, run = (
+            argv[1],
+            argv[2:],
+            lambda: runpy.run_module(argv[1], run_name="__main__", alter_sys=True),
+        )
     else:
-        target, args, run = argv[0], argv[1:], lambda: runpy.run_path(str(REPO / argv[0]), run_name="__main__")
-    split = args.index("--") if "--" in args else len(args)  # benchmarks: the flags after -- go to the method
+        target, args, run = (
+            argv[0],
+            argv[1:],
+            lambda: runpy.run_path(str(REPO / argv[0]), run_name="__main__"),
+        )
+    split = (
+        args.index("--") if "--" in args else len(args)
+    )  # benchmarks: the flags after -- go to the method
     monkeypatch.setattr(tyro, "cli", parse_only(tyro.cli))
     monkeypatch.setattr(sys, "argv", [target, *args[:split]])
     if argv[0] != "-m":  # as python does for a script: its folder first on the path
         monkeypatch.setattr(sys, "path", [str((REPO / target).parent), *sys.path])
     stderr = io.StringIO()
-    with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # runpy: the module is already imported by the tests
+    with (
+        contextlib.redirect_stderr(stderr),
+        contextlib.redirect_stdout(io.StringIO()),
+        warnings.catch_warnings(),
+    ):
+        warnings.simplefilter(
+            "ignore", RuntimeWarning
+        )  # runpy: the module is already imported by the tests
         try:
             run()
         except Parsed as p:
             parsed = p.args[0]
         except SystemExit as e:
-            raise AssertionError(f"the command line does not parse: {stderr.getvalue().strip()[-2000:]}") from e
+            raise AssertionError(
+                f"the command line does not parse: {stderr.getvalue().strip()[-2000:]}"
+            ) from e
         else:
             raise AssertionError("the program finished without parsing a command line through tyro")
     if split < len(args):
         monkeypatch.undo()
         method = load_method(parsed.method)
-        tyro.cli(method.Args, args=args[split + 1:], config=(tyro.conf.FlagConversionOff,), use_underscores=True)
+        tyro.cli(
+            method.Args,
+            args=args[split + 1 :],
+            config=(tyro.conf.FlagConversionOff,),
+            use_underscores=True,
+        )
     return parsed
+
+
+def parse_runner(args: list[str]):
+    """The runner splits its own flags from the method file's and parses both (--help exits cleanly)."""
+    from unifloral_kit import run
+
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            run.parse(args)
+        except SystemExit as e:
+            ok = e.code in (0, None) and "--help" in args
+            assert ok, f"the command line does not parse: {stderr.getvalue().strip()[-2000:]}"
 
 
 def check_paths(argv: list[str]):
@@ -134,7 +184,12 @@ def test_every_command_of_the_docs_names_real_programs_flags_and_files(command, 
     argv = command.argv
     check_paths(argv)
     if argv[0] == "python":
-        if argv[1] == "-m" and (argv[2] == "unifloral_kit.shared_blocks" or not argv[2].startswith("unifloral_kit")):
+        if argv[1:3] == ["-m", "unifloral_kit.run"]:
+            parse_runner(argv[3:])
+            return
+        if argv[1] == "-m" and (
+            argv[2] == "unifloral_kit.shared_blocks" or not argv[2].startswith("unifloral_kit")
+        ):
             # pytest, or the copy tool (no options; running it would rewrite the method files): the module exists
             assert importlib.util.find_spec(argv[2]) and all((REPO / a).exists() for a in argv[3:])
             return
@@ -147,7 +202,9 @@ def test_every_command_of_the_docs_names_real_programs_flags_and_files(command, 
     elif argv[0] == "bash":
         assert subprocess.run(["bash", "-n", REPO / argv[1]]).returncode == 0
     else:
-        assert argv[1] in ("sweep", "agent") and shutil.which("wandb", path=str(Path(sys.executable).parent))
+        assert argv[1] in ("sweep", "agent") and shutil.which(
+            "wandb", path=str(Path(sys.executable).parent)
+        )
 
 
 def test_every_command_is_of_a_known_kind():
@@ -180,15 +237,24 @@ def test_every_diff_count_quoted_is_the_files(command):
 
 def test_the_readme_method_table_and_shared_block_count_are_the_files():
     text = (REPO / "README.md").read_text()
-    rows = re.findall(r"^\| `algorithms/(\w+)\.py` \|[^|]*\| `(\w+)\.py` \| (\d+) \|\s*(\d*)\s*\|$", text, re.M)
+    rows = re.findall(
+        r"^\| `algorithms/(\w+)\.py` \|[^|]*\| `(\w+)\.py` \| (\d+) \|\s*(\d*)\s*\|$", text, re.M
+    )
     assert len(rows) == 11, rows
     for child, parent, size, released in rows:
         assert int(size) == diff_size(parent, child), (parent, child)
-        assert (int(released) if released else None) == RELEASED_DIFF.get((parent, child)), (parent, child)
+        assert (int(released) if released else None) == RELEASED_DIFF.get((parent, child)), (
+            parent,
+            child,
+        )
     listed = re.findall(r"^\| `algorithms/(\w+)\.py`", text, re.M)
     assert sorted(listed) == sorted(p.stem for p in (REPO / "algorithms").glob("*.py"))
-    shared = sum(b.count("\n") + 1 for b in extract_blocks((REPO / "algorithms/bc.py").read_text()).values())
-    assert re.search(rf"The shared blocks \({shared} lines", text), f"the README must say the shared blocks are {shared} lines"
+    shared = sum(
+        b.count("\n") + 1 for b in extract_blocks((REPO / "algorithms/bc.py").read_text()).values()
+    )
+    assert re.search(rf"The shared blocks \({shared} lines", text), (
+        f"the README must say the shared blocks are {shared} lines"
+    )
 
 
 def test_the_readme_is_a_front_page():
@@ -198,7 +264,9 @@ def test_the_readme_is_a_front_page():
     assert linked == {str(p.relative_to(REPO)) for p in DOCS[1:]}
     for doc in DOCS:
         for target in re.findall(r"\]\(([^)#:]+)\)", doc.read_text()):
-            assert (doc.parent / target).exists(), f"{doc.name} links to {target}, which does not exist"
+            assert (doc.parent / target).exists(), (
+                f"{doc.name} links to {target}, which does not exist"
+            )
 
 
 # ----------------------------------------------------------------------------- commands that run
@@ -212,7 +280,9 @@ def docs_root(tmp_path_factory):
         mp.setenv("MINARI_DATASETS_PATH", str(root))
         for dataset_id in ("unifloral-local/hopper/medium-v0", "mujoco/hopper/medium-v0"):
             make_fixture(dataset_id, "Hopper-v5", [random_policy], [300], refs=(-20.0, 3000.0))
-        make_fixture("D4RL/pen/human-v2", "AdroitHandPen-v1", [random_policy], [100], refs=(0.0, 3000.0))
+        make_fixture(
+            "D4RL/pen/human-v2", "AdroitHandPen-v1", [random_policy], [100], refs=(0.0, 3000.0)
+        )
     return root
 
 
@@ -222,23 +292,37 @@ RUN = [c for c in COMMANDS if c.tested and c.argv[0] == "python"]
 @pytest.mark.parametrize("command", RUN, ids=str)
 def test_tested_commands_run_and_start_quietly(command, docs_root, tmp_path):
     argv = command.argv
-    assert argv[1].startswith("algorithms/"), f"{command}: a tested command needs a tiny budget in this test"
+    assert argv[1].startswith("algorithms/"), (
+        f"{command}: a tested command needs a tiny budget in this test"
+    )
     env = {**os.environ, "MINARI_DATASETS_PATH": str(docs_root), "WANDB_DIR": str(tmp_path)}
-    out = subprocess.run([sys.executable, *argv[1:], *TINY, "--results_dir", str(tmp_path)], cwd=REPO, env=env,
-                         capture_output=True, text=True, timeout=600)
+    out = subprocess.run(
+        [sys.executable, *argv[1:], *TINY, "--results_dir", str(tmp_path)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "record:" in out.stdout and list(tmp_path.glob("*.npz")), out.stdout
     dataset = argv[argv.index("--dataset") + 1] if "--dataset" in argv else ""
     adroit = bool(re.match(r"(D4RL/)?(pen|door|hammer|relocate)\b", dataset))
     notice = [line for line in out.stderr.splitlines() if line.startswith(ROBOTICS_NOTICE)]
-    rest = [line for line in out.stderr.splitlines() if line.strip() and not line.startswith(ROBOTICS_NOTICE)]
+    rest = [
+        line
+        for line in out.stderr.splitlines()
+        if line.strip() and not line.startswith(ROBOTICS_NOTICE)
+    ]
     assert len(notice) == adroit, out.stderr
     assert rest == [], "start-up printed to stderr:\n" + "\n".join(rest)
 
 
 def test_the_install_puts_one_package_of_ours_on_the_path():
     """One top-level package, named so that no method file run as a script (its folder first on the path) shadows it."""
-    top_level = (importlib.metadata.distribution("unifloral").read_text("top_level.txt") or "").split()
+    top_level = (
+        importlib.metadata.distribution("unifloral").read_text("top_level.txt") or ""
+    ).split()
     assert top_level == ["unifloral_kit"]
     assert not {p.stem for p in (REPO / "algorithms").glob("*.py")} & set(top_level)
     assert Path(importlib.import_module("unifloral_kit").__file__).parent == REPO / "unifloral_kit"

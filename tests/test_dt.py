@@ -3,21 +3,31 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from conftest import _built, episode_mean_return, load_method
 from unifloral_kit.records import load_record
 
 dt = load_method("dt")
 SMALL = dict(context_len=8, embed_dim=32, num_layers=1, warmup_updates=100)
-FAST = dict(eval_interval=500, eval_episodes=2, eval_workers=5, eval_final_episodes=10, batch_size=32, reward_scale=0.01)
+FAST = dict(
+    eval_interval=500,
+    eval_episodes=2,
+    eval_workers=5,
+    eval_final_episodes=10,
+    batch_size=32,
+    reward_scale=0.01,
+)
 
 
 def random_context(k, batch=3, obs_dim=4, action_dim=2, seed=0):
     r = np.random.default_rng(seed)
-    return [jnp.asarray(r.normal(size=(batch, k)), jnp.float32), jnp.asarray(r.normal(size=(batch, k, obs_dim)), jnp.float32),
-            jnp.asarray(r.uniform(-1, 1, (batch, k, action_dim)), jnp.float32), jnp.tile(jnp.arange(k), (batch, 1)),
-            jnp.ones((batch, k), bool)]
+    return [
+        jnp.asarray(r.normal(size=(batch, k)), jnp.float32),
+        jnp.asarray(r.normal(size=(batch, k, obs_dim)), jnp.float32),
+        jnp.asarray(r.uniform(-1, 1, (batch, k, action_dim)), jnp.float32),
+        jnp.tile(jnp.arange(k), (batch, 1)),
+        jnp.ones((batch, k), bool),
+    ]
 
 
 def test_a_later_token_never_changes_an_earlier_prediction():
@@ -30,8 +40,12 @@ def test_a_later_token_never_changes_an_earlier_prediction():
             changed = list(inputs)
             changed[field] = changed[field].at[:, t].add(1.0)
             out = np.asarray(model.apply(params, *changed))
-            first_seen = t if field < 2 else t + 1  # a_t follows s_t, so it reaches step t + 1 first
-            np.testing.assert_allclose(out[:, :first_seen], base[:, :first_seen], atol=1e-6)  # a_t never predicts a_t
+            first_seen = (
+                t if field < 2 else t + 1
+            )  # a_t follows s_t, so it reaches step t + 1 first
+            np.testing.assert_allclose(
+                out[:, :first_seen], base[:, :first_seen], atol=1e-6
+            )  # a_t never predicts a_t
             if first_seen < args.context_len:
                 assert not np.allclose(out[:, first_seen], base[:, first_seen]), (t, field)
 
@@ -43,7 +57,9 @@ def test_padding_is_never_attended_to():
     params = model.init(jax.random.PRNGKey(0), *inputs)
     base = np.asarray(model.apply(params, *inputs))
     changed = [x.at[:, :3].add(5.0) if i < 3 else x for i, x in enumerate(inputs)]
-    np.testing.assert_allclose(np.asarray(model.apply(params, *changed))[:, 3:], base[:, 3:], atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(model.apply(params, *changed))[:, 3:], base[:, 3:], atol=1e-6
+    )
 
 
 def toy_episodes():
@@ -66,7 +82,9 @@ def test_returns_to_go_and_windows_stay_inside_their_episode():
     ends = dt.episode_ends(data.timestep)
     np.testing.assert_array_equal(ends, [2, 2, 2, 4, 4])
     for k in (2, 4):
-        w_rtg, obs, _, timestep, valid = dt.sample_windows(data, rtg, ends, 400, k, jax.random.PRNGKey(0))
+        w_rtg, obs, _, timestep, valid = dt.sample_windows(
+            data, rtg, ends, 400, k, jax.random.PRNGKey(0)
+        )
         w_rtg, obs, timestep, valid = map(np.asarray, (w_rtg, obs, timestep, valid))
         first = np.argmax(valid, axis=1)
         start_t = timestep[np.arange(len(obs)), first]
@@ -74,15 +92,26 @@ def test_returns_to_go_and_windows_stay_inside_their_episode():
         for b in range(len(obs)):
             episode = obs[b, -1, 0]
             length = 3 if episode == 1 else 2
-            assert valid[b].sum() == min(k, length - start_t[b])  # from the start step on, cut at the episode's end
+            assert valid[b].sum() == min(
+                k, length - start_t[b]
+            )  # from the start step on, cut at the episode's end
             assert (obs[b, valid[b], 0] == episode).all()  # never a step of another episode
-            np.testing.assert_array_equal(timestep[b, valid[b]], np.arange(start_t[b], start_t[b] + valid[b].sum()))
+            np.testing.assert_array_equal(
+                timestep[b, valid[b]], np.arange(start_t[b], start_t[b] + valid[b].sum())
+            )
             assert (obs[b, ~valid[b]] == 0).all() and (w_rtg[b, ~valid[b]] == 0).all()
-            np.testing.assert_allclose(w_rtg[b, valid[b]], np.asarray(rtg)[np.asarray(data.obs[:, 0]) == episode][timestep[b, valid[b]]])
+            np.testing.assert_allclose(
+                w_rtg[b, valid[b]],
+                np.asarray(rtg)[np.asarray(data.obs[:, 0]) == episode][timestep[b, valid[b]]],
+            )
     # Each step's share of the loss (its count over windows, K = 2): equal for all but an episode's first step.
     counts = np.zeros(5)
-    w_rtg, obs, _, timestep, valid = dt.sample_windows(data, rtg, ends, 20_000, 2, jax.random.PRNGKey(1))
-    for e, t, v in zip(np.asarray(obs)[..., 0].ravel(), np.asarray(timestep).ravel(), np.asarray(valid).ravel()):
+    w_rtg, obs, _, timestep, valid = dt.sample_windows(
+        data, rtg, ends, 20_000, 2, jax.random.PRNGKey(1)
+    )
+    for e, t, v in zip(
+        np.asarray(obs)[..., 0].ravel(), np.asarray(timestep).ravel(), np.asarray(valid).ravel()
+    ):
         counts[int(t) + (0 if e == 1 else 3)] += v
     np.testing.assert_allclose(counts[[1, 2, 4]] / counts[[1, 2, 4]].mean(), 1, atol=0.05)
     np.testing.assert_allclose(counts[[0, 3]] / counts[[1, 2, 4]].mean(), 0.5, atol=0.05)
@@ -101,12 +130,16 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
         seen.append((np.array(rtg), np.array(timestep), np.array(valid), np.array(action)))
         return rng.uniform(-1, 1, (len(rtg), 1))
 
-    policy = dt.ContextPolicy(predict, context_len=4, reward_scale=0.01, target_return=50.0, target_multiple=None)
+    policy = dt.ContextPolicy(
+        predict, context_len=4, reward_scale=0.01, target_return=50.0, target_multiple=None
+    )
     returns = dt.evaluate(policy, untrained(None), info, 6, 2, seed=3)
     assert len(returns) == 6
     last_t = np.array([t[:, -1] for _, t, _, _ in seen])  # (calls, workers)
     starts = [np.flatnonzero(last_t[:, i] == 0) for i in range(2)]
-    assert all(len(s) >= 3 for s in starts) and not np.array_equal(starts[0], starts[1])  # separate episode clocks
+    assert all(len(s) >= 3 for s in starts) and not np.array_equal(
+        starts[0], starts[1]
+    )  # separate episode clocks
     for c, (rtg, timestep, valid, action) in enumerate(seen):
         for i in range(2):
             t = timestep[i, -1]
@@ -114,27 +147,46 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
                 assert t == (0 if c in starts[i] else last_t[c - 1, i] + 1)
             assert valid[i].sum() == min(t + 1, 4)
             np.testing.assert_array_equal(timestep[i, valid[i]], np.arange(t + 1)[-4:])
-            np.testing.assert_allclose(rtg[i, -1], 0.5 - 0.01 * t, atol=1e-6)  # reward 1 a step, scaled by 0.01
+            np.testing.assert_allclose(
+                rtg[i, -1], 0.5 - 0.01 * t, atol=1e-6
+            )  # reward 1 a step, scaled by 0.01
             assert (action[i, -1] == 0).all()  # the newest step's action is not taken yet
     # Reward 1 a step, 0 on the step that topples the pole: each worker's first return is its first episode's length - 1.
     assert (returns[0], returns[3]) == (starts[0][1] - 1, starts[1][1] - 1)
 
 
 def test_dt_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path):
-    args = dt.Args(dataset=pendulum_expert, num_updates=1500, results_dir=str(tmp_path), **SMALL, **FAST)
+    args = dt.Args(
+        dataset=pendulum_expert, num_updates=1500, results_dir=str(tmp_path), **SMALL, **FAST
+    )
     rec = load_record(dt.main(args))
     assert rec.returns.mean() >= 0.9 * episode_mean_return(pendulum_expert), rec.returns
     # Like any method's record, it replays through the method file to the same returns.
     from unifloral_kit.replay import ReplayArgs, replay
+
     np.testing.assert_array_equal(replay(ReplayArgs(record=str(rec.path)))["returns"], rec.returns)
 
 
 def test_a_higher_target_return_gives_a_higher_return(pendulum_expert_and_weak, tmp_path):
     """Conditioned on the expert's return it balances; on the weak controller's, it imitates the weak controller."""
-    args = dt.Args(dataset=pendulum_expert_and_weak, num_updates=2000, results_dir=str(tmp_path), **SMALL, **FAST)
+    args = dt.Args(
+        dataset=pendulum_expert_and_weak,
+        num_updates=2000,
+        results_dir=str(tmp_path),
+        **SMALL,
+        **FAST,
+    )
     rec = load_record(dt.main(args))
     _, info = dt.load_dataset(pendulum_expert_and_weak)
-    weak = float(np.mean([ep["rewards"].sum() for ep in _built[pendulum_expert_and_weak] if ep["rewards"].sum() < 150]))
+    weak = float(
+        np.mean(
+            [
+                ep["rewards"].sum()
+                for ep in _built[pendulum_expert_and_weak]
+                if ep["rewards"].sum() < 150
+            ]
+        )
+    )
     mean_return = {}
     for target in (weak, 200.0):
         policy = dt.make_act(dt.Args(**SMALL, **FAST, target_return=target), 1)
@@ -147,9 +199,14 @@ def test_the_evaluation_forward_pass_equals_the_full_context(pendulum_expert):
     newest step, on every context an evaluation meets: padded ones at an episode's start and full windows later."""
     args = dt.Args(**{**SMALL, "num_layers": 2, "context_len": 4}, dropout=0.0)
     _, info = dt.load_dataset(pendulum_expert)
-    model, inputs = dt.make_model(args, 1), random_context(args.context_len, obs_dim=4, action_dim=1)
+    model, inputs = (
+        dt.make_model(args, 1),
+        random_context(args.context_len, obs_dim=4, action_dim=1),
+    )
     params = model.init(jax.random.PRNGKey(0), *inputs)
-    params = jax.tree.map(lambda x: x * 5, params)  # larger weights than at initialisation: differences would show
+    params = jax.tree.map(
+        lambda x: x * 5, params
+    )  # larger weights than at initialisation: differences would show
     full = jax.jit(lambda p, *c: model.apply(p, *c)[:, -1])
     fast, seen = dt.make_act(args, 1), []
 
@@ -158,6 +215,12 @@ def test_the_evaluation_forward_pass_equals_the_full_context(pendulum_expert):
         return fast.predict(p, *context)
 
     dt.evaluate(fast._replace(predict=predict), untrained(params), info, 10, 2, seed=0)
-    assert len(seen) > 3 * args.context_len and any(c[4].all() for c in seen) and any(not c[4].all() for c in seen)
+    assert (
+        len(seen) > 3 * args.context_len
+        and any(c[4].all() for c in seen)
+        and any(not c[4].all() for c in seen)
+    )
     for context in seen:
-        np.testing.assert_allclose(fast.predict(params, *context), full(params, *context), atol=1e-5)
+        np.testing.assert_allclose(
+            fast.predict(params, *context), full(params, *context), atol=1e-5
+        )

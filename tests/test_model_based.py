@@ -22,36 +22,73 @@ from unifloral_kit.sweep import SweepArgs, sweep
 
 dyn, mopo, morel, combo = (load_method(m) for m in ("dynamics", "mopo", "morel", "combo"))
 SMALL_MODEL = dict(num_layers=3, layer_size=64, batch_size=64)
-FAST = dict(eval_interval=1000, eval_episodes=3, eval_workers=5, eval_final_episodes=10, batch_size=64,
-            hidden_dims=(64, 64), num_critics=5, rollout_batch_size=500, rollout_interval=250)
+FAST = dict(
+    eval_interval=1000,
+    eval_episodes=3,
+    eval_workers=5,
+    eval_final_episodes=10,
+    batch_size=64,
+    hidden_dims=(64, 64),
+    num_critics=5,
+    rollout_batch_size=500,
+    rollout_interval=250,
+)
 
 
 @pytest.fixture(scope="module")
 def pendulum_model(pendulum_random, tmp_path_factory):
     """(results_dir, checkpoint): a small ensemble trained on the random InvertedPendulum fixture (seconds)."""
     results = tmp_path_factory.mktemp("model-based")
-    return results, dyn.main(dyn.Args(dataset=pendulum_random, results_dir=str(results), num_epochs=60, patience=10, **SMALL_MODEL))
+    return results, dyn.main(
+        dyn.Args(
+            dataset=pendulum_random,
+            results_dir=str(results),
+            num_epochs=60,
+            patience=10,
+            **SMALL_MODEL,
+        )
+    )
 
 
 def linear_system(n=4000, seed=0):
-    system, rng = np.random.default_rng(0), np.random.default_rng(seed)  # one system; the seed draws its inputs
+    system, rng = (
+        np.random.default_rng(0),
+        np.random.default_rng(seed),
+    )  # one system; the seed draws its inputs
     A, B = 0.9 * np.linalg.qr(system.normal(size=(3, 3)))[0], system.normal(size=(3, 2))
     obs, action = rng.normal(size=(n, 3)), rng.uniform(-1, 1, (n, 2))
     next_obs = obs @ A.T + action @ B.T
     reward = obs @ np.array([1.0, -0.5, 0.2]) + action @ np.array([0.3, 0.1])
     f = lambda x: np.asarray(x, np.float32)  # noqa: E731
-    return Transitions(f(obs), f(action), f(reward), f(next_obs), np.zeros(n, np.float32), f(action), np.zeros(n, np.float32))
+    return Transitions(
+        f(obs),
+        f(action),
+        f(reward),
+        f(next_obs),
+        np.zeros(n, np.float32),
+        f(action),
+        np.zeros(n, np.float32),
+    )
 
 
 def test_dynamics_learns_a_linear_system():
     """s' = As + Ba, r = c.s + d.a: the holdout error (normalised units, where predicting the mean change scores
     1.0) falls below 1%, and the elites predict the true change and reward in data units."""
     data = linear_system()
-    args = dyn.Args(num_epochs=80, patience=80, **{**SMALL_MODEL, "num_layers": 2, "batch_size": 128})
+    args = dyn.Args(
+        num_epochs=80, patience=80, **{**SMALL_MODEL, "num_layers": 2, "batch_size": 128}
+    )
     params, norm, errors, elites, _ = dyn.train(args, data)
     assert errors[elites].max() < 0.01, errors
-    model = dyn.WorldModel(jax.tree.map(lambda p: p[elites], params), *(jnp.asarray(norm[k]) for k in norm), jnp.zeros(()),
-                           jnp.zeros(()), jnp.zeros(()), dyn.Member(4, 2, 64, "swish"), "")
+    model = dyn.WorldModel(
+        jax.tree.map(lambda p: p[elites], params),
+        *(jnp.asarray(norm[k]) for k in norm),
+        jnp.zeros(()),
+        jnp.zeros(()),
+        jnp.zeros(()),
+        dyn.Member(4, 2, 64, "swish"),
+        "",
+    )
     test = linear_system(500, seed=1)
     mean, std = model.predict(test.obs, test.action)
     truth = np.concatenate([test.next_obs - test.obs, test.reward[:, None]], 1)
@@ -60,7 +97,9 @@ def test_dynamics_learns_a_linear_system():
 
 
 def test_dynamics_beats_predicting_no_change_on_hopper(hopper_random, tmp_path):
-    path = dyn.main(dyn.Args(dataset=hopper_random, results_dir=str(tmp_path), num_epochs=30, **SMALL_MODEL))
+    path = dyn.main(
+        dyn.Args(dataset=hopper_random, results_dir=str(tmp_path), num_epochs=30, **SMALL_MODEL)
+    )
     model = dyn.load_world_model(str(path), str(tmp_path), hopper_random, 11, 3)
     env, rng, rows = gym.make("Hopper-v5"), np.random.default_rng(5), []
     obs, _ = env.reset(seed=123)  # fresh transitions, not the training data
@@ -74,35 +113,77 @@ def test_dynamics_beats_predicting_no_change_on_hopper(hopper_random, tmp_path):
     assert np.mean((predicted - (n - o)) ** 2) < 0.5 * np.mean((n - o) ** 2)
 
 
-def test_checkpoint_round_trip_and_refusals(pendulum_model, pendulum_random, pendulum_expert, tmp_path):
+def test_checkpoint_round_trip_and_refusals(
+    pendulum_model, pendulum_random, pendulum_expert, tmp_path
+):
     results, path = pendulum_model
     header, _ = dyn.read_header(path)
-    assert header["dataset_id"] == pendulum_random and header["termination"]["name"] == "inverted_pendulum"
-    assert len(header["elites"]) == 5 and len(header["holdout_errors"]) == 7 and header["mean_disagreement"] > 0
-    model = dyn.load_world_model(None, str(results), pendulum_random, 4, 1)  # the default: newest for the dataset
+    assert (
+        header["dataset_id"] == pendulum_random
+        and header["termination"]["name"] == "inverted_pendulum"
+    )
+    assert (
+        len(header["elites"]) == 5
+        and len(header["holdout_errors"]) == 7
+        and header["mean_disagreement"] > 0
+    )
+    model = dyn.load_world_model(
+        None, str(results), pendulum_random, 4, 1
+    )  # the default: newest for the dataset
     assert jax.tree.leaves(model.params)[0].shape[0] == 5
     data, _ = dyn.load_dataset(pendulum_random)
     mean, _ = model.predict(data.obs[:50], data.action[:50])
-    assert np.abs(np.asarray(mean[..., :-1]).mean(0) - (data.next_obs[:50] - data.obs[:50])).mean() < 0.05
+    assert (
+        np.abs(np.asarray(mean[..., :-1]).mean(0) - (data.next_obs[:50] - data.obs[:50])).mean()
+        < 0.05
+    )
 
     def refused(match, *args):
         with pytest.raises(SystemExit, match=match) as e:
             dyn.load_world_model(*args)
         assert "\n" not in str(e.value)
 
-    refused("trained for another dataset: dataset_id", str(path), str(results), pendulum_expert, 4, 1)
+    refused(
+        "trained for another dataset: dataset_id", str(path), str(results), pendulum_expert, 4, 1
+    )
     refused("obs_dim 4", str(path), str(results), pendulum_random, 5, 1)
-    refused("no dynamics checkpoint for .* train one with: python algorithms/dynamics.py", None, str(tmp_path), pendulum_random, 4, 1)
+    refused(
+        "no dynamics checkpoint for .* train one with: python algorithms/dynamics.py",
+        None,
+        str(tmp_path),
+        pendulum_random,
+        4,
+        1,
+    )
     raw = path.read_bytes()
-    for name, blob in [("truncated", raw[:-100]), ("flipped", raw[:-10] + bytes([raw[-10] ^ 1]) + raw[-9:])]:
+    for name, blob in [
+        ("truncated", raw[:-100]),
+        ("flipped", raw[:-10] + bytes([raw[-10] ^ 1]) + raw[-9:]),
+    ]:
         (tmp_path / name).write_bytes(blob)
         refused("corrupt or truncated", str(tmp_path / name), str(results), pendulum_random, 4, 1)
     (tmp_path / "other").write_bytes(b"PK\x03\x04 not a checkpoint")
-    refused("is not a unifloral dynamics checkpoint", str(tmp_path / "other"), str(results), pendulum_random, 4, 1)
+    refused(
+        "is not a unifloral dynamics checkpoint",
+        str(tmp_path / "other"),
+        str(results),
+        pendulum_random,
+        4,
+        1,
+    )
     (tmp_path / "headless").write_bytes(dyn.MAGIC + b'{"format": 1}\n' + b"payload")
-    refused("invalid header .fields missing", str(tmp_path / "headless"), str(results), pendulum_random, 4, 1)
-    first, rest = raw[len(dyn.MAGIC):].split(b"\n", 1)
-    (tmp_path / "newer").write_bytes(dyn.MAGIC + json.dumps({**json.loads(first), "format": 99}).encode() + b"\n" + rest)
+    refused(
+        "invalid header .fields missing",
+        str(tmp_path / "headless"),
+        str(results),
+        pendulum_random,
+        4,
+        1,
+    )
+    first, rest = raw[len(dyn.MAGIC) :].split(b"\n", 1)
+    (tmp_path / "newer").write_bytes(
+        dyn.MAGIC + json.dumps({**json.loads(first), "format": 99}).encode() + b"\n" + rest
+    )
     refused("format 99, newer", str(tmp_path / "newer"), str(results), pendulum_random, 4, 1)
 
 
@@ -117,11 +198,21 @@ def test_checkpoint_is_never_overwritten_unless_asked(pendulum_random, tmp_path)
     assert dyn.read_header(target)[0]["epochs"] == 1
 
 
-KEYWORDS = [dict(exclude_current_positions_from_observation=False), dict(terminate_when_unhealthy=False)]
+KEYWORDS = [
+    dict(exclude_current_positions_from_observation=False),
+    dict(terminate_when_unhealthy=False),
+]
 
 
-@pytest.mark.parametrize("env_id, kwargs", [(e, {}) for e in ("Hopper-v5", "Walker2d-v5", "Ant-v5", "HalfCheetah-v5", "InvertedPendulum-v5")]
-                         + [(e, KEYWORDS[0]) for e in ("Hopper-v5", "Walker2d-v5", "Ant-v5")] + [("Hopper-v5", KEYWORDS[1])])
+@pytest.mark.parametrize(
+    "env_id, kwargs",
+    [
+        (e, {})
+        for e in ("Hopper-v5", "Walker2d-v5", "Ant-v5", "HalfCheetah-v5", "InvertedPendulum-v5")
+    ]
+    + [(e, KEYWORDS[0]) for e in ("Hopper-v5", "Walker2d-v5", "Ant-v5")]
+    + [("Hopper-v5", KEYWORDS[1])],
+)
 def test_termination_rule_agrees_with_the_environment(env_id, kwargs):
     """Random actions, with resets, in the real environment (defaults, and the keyword arguments that move z in the
     observation or switch termination off): the rule's verdict on each next observation equals the environment's own
@@ -137,71 +228,109 @@ def test_termination_rule_agrees_with_the_environment(env_id, kwargs):
         if term or trunc:
             obs, _ = env.reset()
     assert verdicts == truth
-    assert any(truth) == (env_id != "HalfCheetah-v5" and kwargs.get("terminate_when_unhealthy", True))
+    assert any(truth) == (
+        env_id != "HalfCheetah-v5" and kwargs.get("terminate_when_unhealthy", True)
+    )
 
 
 def test_environment_without_a_rule_is_refused():
-    with pytest.raises(SystemExit, match="no termination rule for environment 'Pusher-v5'.*supported: Hopper-v5"):
+    with pytest.raises(
+        SystemExit, match="no termination rule for environment 'Pusher-v5'.*supported: Hopper-v5"
+    ):
         dyn.termination_rule(gym.spec("Pusher-v5"))
 
 
 def model_state(module, pendulum_model, pendulum_random, **overrides):
     results, path = pendulum_model
-    real = {"real_ratio": 0.05} if module is morel else {}  # MOReL's 0.01 of a 64-row batch would be no real row
+    real = (
+        {"real_ratio": 0.05} if module is morel else {}
+    )  # MOReL's 0.01 of a 64-row batch would be no real row
     args = module.Args(dataset=pendulum_random, dynamics=str(path), **{**FAST, **real, **overrides})
     data, _ = module.load_dataset(pendulum_random)
     return args, jax.device_put(data), module.create_state(args, 4, 1, jax.random.PRNGKey(0))
 
 
 def stored(state, slot):
-    return jax.tree.map(lambda x: np.asarray(x[slot, :int(state.buffer.sizes[slot])]), state.buffer.data)
+    return jax.tree.map(
+        lambda x: np.asarray(x[slot, : int(state.buffer.sizes[slot])]), state.buffer.data
+    )
 
 
 def test_model_buffer_is_a_fifo_of_the_newest_rollout_batches(pendulum_model, pendulum_random):
-    args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=16, rollout_length=3,
-                                    model_retain_epochs=3)
+    args, data, state = model_state(
+        mopo,
+        pendulum_model,
+        pendulum_random,
+        rollout_batch_size=16,
+        rollout_length=3,
+        model_retain_epochs=3,
+    )
     rollout = jax.jit(lambda s, k: mopo.rollout(args, s, data, k)[0])
     batches = []
     for k in range(5):  # five rollout batches into three slots
-        state = rollout(state._replace(actor=state.actor.replace(step=k * args.rollout_interval)), jax.random.PRNGKey(k))
+        state = rollout(
+            state._replace(actor=state.actor.replace(step=k * args.rollout_interval)),
+            jax.random.PRNGKey(k),
+        )
         batches.append(stored(state, k % 3))
     for k in (2, 3, 4):  # exactly the newest three remain, each in the slot it was written to
         np.testing.assert_array_equal(stored(state, k % 3).obs, batches[k].obs)
     rows = lambda t: np.concatenate([t.obs, t.action, t.next_obs], 1)  # noqa: E731 (a transition's identity)
     kept = np.concatenate([rows(b) for b in batches[2:]])
-    assert not any((kept == row).all(1).any() for row in rows(batches[0]))  # the oldest batch is gone
+    assert not any(
+        (kept == row).all(1).any() for row in rows(batches[0])
+    )  # the oldest batch is gone
     sample = rows(jax.tree.map(np.asarray, state.buffer.sample(2000, jax.random.PRNGKey(9))))
     assert all((kept == row).all(1).any() for row in sample)  # draws only stored transitions
-    assert len({tuple(r) for r in sample}) == len({tuple(r) for r in kept})  # ... and every one of them
+    assert len({tuple(r) for r in sample}) == len(
+        {tuple(r) for r in kept}
+    )  # ... and every one of them
 
 
 def test_no_stored_transition_follows_a_predicted_terminal(pendulum_model, pendulum_random):
     """An untrained policy topples the modelled pole within a few steps. Every stored transition must start from a
     non-terminal state (a step after a terminal would start from one), and some must end in one."""
-    args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=400, rollout_length=10)
+    args, data, state = model_state(
+        mopo, pendulum_model, pendulum_random, rollout_batch_size=400, rollout_length=10
+    )
     state = jax.jit(lambda s, k: mopo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(1))
     kept, rule = stored(state, 0), json.loads(state.model.termination)
     assert kept.done.sum() > 50 and len(kept.obs) < 400 * 10
     assert not np.asarray(dyn.terminated(rule, kept.obs)).any()
-    np.testing.assert_array_equal(kept.done, np.asarray(dyn.terminated(rule, kept.next_obs), np.float32))
+    np.testing.assert_array_equal(
+        kept.done, np.asarray(dyn.terminated(rule, kept.next_obs), np.float32)
+    )
 
 
-def test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise(pendulum_model, pendulum_random):
+def test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise(
+    pendulum_model, pendulum_random
+):
     _, data, state = model_state(morel, pendulum_model, pendulum_random)
     model = state.model
     obs, action = data.obs[:100], data.action[:100]
     assert (np.asarray(model.disagreement(model.predict(obs, action)[0][..., :-1])) > 0).all()
-    clones = model.replace(params=jax.tree.map(lambda p: jnp.broadcast_to(p[:1], p.shape), model.params))
-    np.testing.assert_array_equal(np.asarray(clones.disagreement(clones.predict(obs, action)[0][..., :-1])), 0.0)
-    by_hand = max(np.linalg.norm(m1 - m2) for m1 in np.asarray(model.predict(obs[:1], action[:1])[0][:, 0, :-1])
-                  for m2 in np.asarray(model.predict(obs[:1], action[:1])[0][:, 0, :-1]))
-    np.testing.assert_allclose(model.disagreement(model.predict(obs[:1], action[:1])[0][..., :-1])[0], by_hand, rtol=1e-5)
+    clones = model.replace(
+        params=jax.tree.map(lambda p: jnp.broadcast_to(p[:1], p.shape), model.params)
+    )
+    np.testing.assert_array_equal(
+        np.asarray(clones.disagreement(clones.predict(obs, action)[0][..., :-1])), 0.0
+    )
+    by_hand = max(
+        np.linalg.norm(m1 - m2)
+        for m1 in np.asarray(model.predict(obs[:1], action[:1])[0][:, 0, :-1])
+        for m2 in np.asarray(model.predict(obs[:1], action[:1])[0][:, 0, :-1])
+    )
+    np.testing.assert_allclose(
+        model.disagreement(model.predict(obs[:1], action[:1])[0][..., :-1])[0], by_hand, rtol=1e-5
+    )
 
 
 def test_morel_halts_unknown_transitions_with_the_penalty_reward(pendulum_model, pendulum_random):
     """Threshold 0: every transition is unknown (the elites always disagree a little): each rollout halts at its first
     step with the dataset's smallest reward plus the offset."""
-    args, data, state = model_state(morel, pendulum_model, pendulum_random, threshold_coef=0.0, term_penalty_offset=-50.0)
+    args, data, state = model_state(
+        morel, pendulum_model, pendulum_random, threshold_coef=0.0, term_penalty_offset=-50.0
+    )
     state = jax.jit(lambda s, k: morel.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(2))
     kept = stored(state, 0)
     assert len(kept.obs) == args.rollout_batch_size and kept.done.all()
@@ -213,8 +342,12 @@ def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random):
     args = mopo.Args(dataset=pendulum_random, num_updates=3000, results_dir=str(results), **FAST)
     rec = load_record(mopo.main(args))
     assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
-    _, info = mopo.load_dataset(pendulum_random)  # the record alone (no world model) reproduces its evaluation
-    again = mopo.evaluate(mopo.make_act(args, 1), rec.params, info, 10, args.eval_workers, args.seed * 100_003)
+    _, info = mopo.load_dataset(
+        pendulum_random
+    )  # the record alone (no world model) reproduces its evaluation
+    again = mopo.evaluate(
+        mopo.make_act(args, 1), rec.params, info, 10, args.eval_workers, args.seed * 100_003
+    )
     np.testing.assert_array_equal(again, rec.returns)
 
 
@@ -222,61 +355,146 @@ def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random):
 def test_morel_and_combo_run_end_to_end(module, pendulum_model, pendulum_random):
     results, _ = pendulum_model
     extra = {"cql_num_samples": 4} if module is combo else {"real_ratio": 0.05}
-    rec = load_record(module.main(module.Args(dataset=pendulum_random, num_updates=1000, results_dir=str(results), **FAST, **extra)))
-    assert rec.meta["algorithm"] == module.ALGORITHM and len(rec.returns) == 10 and np.isfinite(rec.returns).all()
+    rec = load_record(
+        module.main(
+            module.Args(
+                dataset=pendulum_random, num_updates=1000, results_dir=str(results), **FAST, **extra
+            )
+        )
+    )
+    assert (
+        rec.meta["algorithm"] == module.ALGORITHM
+        and len(rec.returns) == 10
+        and np.isfinite(rec.returns).all()
+    )
 
 
 def test_missing_checkpoint_names_the_command_that_trains_one(pendulum_random, tmp_path):
-    out = subprocess.run([sys.executable, str(REPO / "algorithms/mopo.py"), "--dataset", pendulum_random,
-                          "--results_dir", str(tmp_path)], capture_output=True, text=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "algorithms/mopo.py"),
+            "--dataset",
+            pendulum_random,
+            "--results_dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+    )
     last = out.stderr.strip().splitlines()[-1]
-    assert out.returncode == 1 and last.startswith("error: no dynamics checkpoint") and "algorithms/dynamics.py" in last
+    assert (
+        out.returncode == 1
+        and last.startswith("error: no dynamics checkpoint")
+        and "algorithms/dynamics.py" in last
+    )
 
 
 def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_random, tmp_path):
     """The world model and the rollout buffer travel in the checkpoint: a run stopped by SIGTERM after its first
     checkpoint and resumed gives the record of a run never stopped (rollouts every 250 updates, chunks of 250)."""
     _, path = pendulum_model
-    settings = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=750, eval_interval=250, eval_final_episodes=4)
-    flags = [x for k, v in settings.items() for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))]
+    settings = dict(
+        FAST,
+        dataset=pendulum_random,
+        dynamics=str(path),
+        num_updates=750,
+        eval_interval=250,
+        eval_final_episodes=4,
+    )
+    flags = [
+        x
+        for k, v in settings.items()
+        for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))
+    ]
     stopped = tmp_path / "stopped"
-    proc = subprocess.Popen([sys.executable, "-m", "unifloral_kit.run", "algorithms/mopo.py", *flags, "--results_dir",
-                             str(stopped), "--checkpoint_interval_s", "0"], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "unifloral_kit.run",
+            "algorithms/mopo.py",
+            *flags,
+            "--results_dir",
+            str(stopped),
+            "--checkpoint_interval_s",
+            "0",
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
-    while not list(stopped.glob(".inprogress/*/checkpoint.msgpack")) and time.time() < deadline and proc.poll() is None:
+    while (
+        not list(stopped.glob(".inprogress/*/checkpoint.msgpack"))
+        and time.time() < deadline
+        and proc.poll() is None
+    ):
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait() == 1 and "--resume_id" in proc.stderr.read() and not list(stopped.glob("*.npz"))
-    resumed = load_record(run(mopo, mopo.Args(**settings, results_dir=str(stopped)), Options(resume=True)))
+    assert (
+        proc.wait() == 1 and "--resume_id" in proc.stderr.read() and not list(stopped.glob("*.npz"))
+    )
+    resumed = load_record(
+        run(mopo, mopo.Args(**settings, results_dir=str(stopped)), Options(resume=True))
+    )
     straight = load_record(mopo.main(mopo.Args(**settings, results_dir=str(tmp_path / "straight"))))
-    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(straight.params)))
+    assert all(
+        np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(straight.params))
+    )
     np.testing.assert_array_equal(resumed.returns, straight.returns)
     assert resumed.meta["history"] == straight.meta["history"]
 
 
-def test_mopo_packs_two_policies_each_the_run_started_alone(pendulum_model, pendulum_random, tmp_path):
+def test_mopo_packs_two_policies_each_the_run_started_alone(
+    pendulum_model, pendulum_random, tmp_path
+):
     """The world model and the rollout buffer are in MOPO's state: packed, each policy rolls out in its own buffer.
     Policy 0 is the run started alone (float tolerance: the vmapped program may round sums differently)."""
     _, path = pendulum_model
-    settings = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=500, eval_interval=250,
-                    eval_final_episodes=4)
-    packed = run(mopo, mopo.Args(**settings, results_dir=str(tmp_path / "packed")), Options(num_policies=2),
-                 {"penalty_coef": [1.0, 5.0]})
+    settings = dict(
+        FAST,
+        dataset=pendulum_random,
+        dynamics=str(path),
+        num_updates=500,
+        eval_interval=250,
+        eval_final_episodes=4,
+    )
+    packed = run(
+        mopo,
+        mopo.Args(**settings, results_dir=str(tmp_path / "packed")),
+        Options(num_policies=2),
+        {"penalty_coef": [1.0, 5.0]},
+    )
     ours = [load_record(p) for p in packed]
     alone = load_record(mopo.main(mopo.Args(**settings, results_dir=str(tmp_path / "alone"))))
-    assert [r.meta["args"]["penalty_coef"] for r in ours] == [1.0, 5.0] and ours[1].meta["args"]["seed"] == 1
+    assert [r.meta["args"]["penalty_coef"] for r in ours] == [1.0, 5.0] and ours[1].meta["args"][
+        "seed"
+    ] == 1
     for a, b in zip(jax.tree.leaves(ours[0].params), jax.tree.leaves(alone.params)):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-4 * max(np.abs(b).max(), 1e-6))
 
 
-def test_the_runner_with_one_policy_writes_mopos_record_as_the_file_does(pendulum_model, pendulum_random, tmp_path):
+def test_the_runner_with_one_policy_writes_mopos_record_as_the_file_does(
+    pendulum_model, pendulum_random, tmp_path
+):
     _, path = pendulum_model
-    settings = dict(FAST, dataset=pendulum_random, dynamics=str(path), num_updates=500, eval_interval=250,
-                    eval_final_episodes=4)
+    settings = dict(
+        FAST,
+        dataset=pendulum_random,
+        dynamics=str(path),
+        num_updates=500,
+        eval_interval=250,
+        eval_final_episodes=4,
+    )
     alone = load_record(mopo.main(mopo.Args(**settings, results_dir=str(tmp_path / "file"))))
     ran = load_record(run(mopo, mopo.Args(**settings, results_dir=str(tmp_path / "runner"))))
-    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(alone.params), jax.tree.leaves(ran.params)))
+    assert all(
+        np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(alone.params), jax.tree.leaves(ran.params))
+    )
     np.testing.assert_array_equal(alone.returns, ran.returns)
     assert alone.meta["history"] == ran.meta["history"]
 
@@ -285,38 +503,85 @@ def test_dynamics_config_parses_with_its_args():
     cfg = yaml.safe_load((REPO / "configs/dynamics.yaml").read_text())
     assert cfg["program"] == "algorithms/dynamics.py"
     args = dyn.Args(**{k: v["value"] for k, v in cfg["parameters"].items()})
-    assert (args.num_members, args.num_elites, args.num_layers, args.layer_size, args.holdout_ratio) == (7, 5, 4, 200, 0.2)
+    assert (
+        args.num_members,
+        args.num_elites,
+        args.num_layers,
+        args.layer_size,
+        args.holdout_ratio,
+    ) == (7, 5, 4, 200, 0.2)
 
 
-def test_a_model_based_sweep_trains_one_world_model_first_and_shares_it(pendulum_random, tmp_path, capsys):
-    tiny_model = {"program": "algorithms/dynamics.py", "method": "grid",
-                  "parameters": {k: {"value": v} for k, v in {**SMALL_MODEL, "num_epochs": 5, "layer_size": 16}.items()}}
+def test_a_model_based_sweep_trains_one_world_model_first_and_shares_it(
+    pendulum_random, tmp_path, capsys
+):
+    tiny_model = {
+        "program": "algorithms/dynamics.py",
+        "method": "grid",
+        "parameters": {
+            k: {"value": v} for k, v in {**SMALL_MODEL, "num_epochs": 5, "layer_size": 16}.items()
+        },
+    }
     (tmp_path / "dynamics.yaml").write_text(yaml.safe_dump(tiny_model))
-    run = {"dataset": pendulum_random, "num_updates": 200, "eval_interval": 100, "eval_episodes": 1, "eval_workers": 2,
-           "eval_final_episodes": 2, "batch_size": 16, "hidden_dims": [16], "num_critics": 2, "rollout_interval": 100,
-           "rollout_batch_size": 50, "real_ratio": 0.25}
-    cfg = {"program": "algorithms/mopo.py", "method": "random", "parameters": {
-        **{k: {"value": v} for k, v in run.items()}, "penalty_coef": {"values": [0.5, 1.0]}, "seed": {"values": [0, 1, 2]}}}
+    run = {
+        "dataset": pendulum_random,
+        "num_updates": 200,
+        "eval_interval": 100,
+        "eval_episodes": 1,
+        "eval_workers": 2,
+        "eval_final_episodes": 2,
+        "batch_size": 16,
+        "hidden_dims": [16],
+        "num_critics": 2,
+        "rollout_interval": 100,
+        "rollout_batch_size": 50,
+        "real_ratio": 0.25,
+    }
+    cfg = {
+        "program": "algorithms/mopo.py",
+        "method": "random",
+        "parameters": {
+            **{k: {"value": v} for k, v in run.items()},
+            "penalty_coef": {"values": [0.5, 1.0]},
+            "seed": {"values": [0, 1, 2]},
+        },
+    }
     (tmp_path / "mopo.yaml").write_text(yaml.safe_dump(cfg))
     results = tmp_path / "results"
-    sweep_args = SweepArgs(config=str(tmp_path / "mopo.yaml"), runs=1, results_dir=str(results),
-                           dynamics_config=str(tmp_path / "dynamics.yaml"))
+    sweep_args = SweepArgs(
+        config=str(tmp_path / "mopo.yaml"),
+        runs=1,
+        results_dir=str(results),
+        dynamics_config=str(tmp_path / "dynamics.yaml"),
+    )
     assert sweep(sweep_args)["done"] == 1
     assert "no world model for" in capsys.readouterr().out
-    assert sweep(dataclasses.replace(sweep_args, runs=2))["done"] == 1  # the second run: the same model, no retraining
+    assert (
+        sweep(dataclasses.replace(sweep_args, runs=2))["done"] == 1
+    )  # the second run: the same model, no retraining
     out = capsys.readouterr().out
     assert "world model for" in out and "training one first" not in out
     models = list((results / "dynamics").glob("*.dynamics"))
-    assert len(models) == 1 and {r.meta["args"]["dynamics"] for r in iter_records(results)} == {str(models[0])}
+    assert len(models) == 1 and {r.meta["args"]["dynamics"] for r in iter_records(results)} == {
+        str(models[0])
+    }
 
 
-@pytest.mark.parametrize("overrides, message", [
-    (dict(rollout_length=0), "--rollout_length must be positive"),
-    (dict(real_ratio=1.0), "--real_ratio 1.0 of --batch_size 64 must give at least 1 real and 1 model row"),
-    (dict(real_ratio=0.01), "--real_ratio 0.01 of --batch_size 64 must give at least 1 real"),
-    (dict(normalize_obs=True), "--normalize_obs True is not supported"),
-])
-def test_bad_model_based_settings_fail_in_one_line(overrides, message, pendulum_model, pendulum_random):
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(rollout_length=0), "--rollout_length must be positive"),
+        (
+            dict(real_ratio=1.0),
+            "--real_ratio 1.0 of --batch_size 64 must give at least 1 real and 1 model row",
+        ),
+        (dict(real_ratio=0.01), "--real_ratio 0.01 of --batch_size 64 must give at least 1 real"),
+        (dict(normalize_obs=True), "--normalize_obs True is not supported"),
+    ],
+)
+def test_bad_model_based_settings_fail_in_one_line(
+    overrides, message, pendulum_model, pendulum_random
+):
     with pytest.raises(SystemExit, match=message) as e:
         model_state(mopo, pendulum_model, pendulum_random, **overrides)
     assert "\n" not in str(e.value)
@@ -330,60 +595,123 @@ def test_dynamics_recovers_the_noise_of_a_linear_system():
     is within 10% of it per dimension (an NLL with the wrong sign, or without its variance term, cannot learn it)."""
     clean, rng = linear_system(20_000), np.random.default_rng(3)
     noise = rng.normal(size=(len(clean.obs), 4)) * NOISE
-    data = clean._replace(next_obs=clean.next_obs + noise[:, :3].astype(np.float32), reward=clean.reward + noise[:, 3].astype(np.float32))
-    args = dyn.Args(num_epochs=60, patience=60, **{**SMALL_MODEL, "num_layers": 2, "batch_size": 256})
+    data = clean._replace(
+        next_obs=clean.next_obs + noise[:, :3].astype(np.float32),
+        reward=clean.reward + noise[:, 3].astype(np.float32),
+    )
+    args = dyn.Args(
+        num_epochs=60, patience=60, **{**SMALL_MODEL, "num_layers": 2, "batch_size": 256}
+    )
     params, norm, _, elites, _ = dyn.train(args, data)
-    model = dyn.WorldModel(jax.tree.map(lambda p: p[elites], params), *(jnp.asarray(norm[k]) for k in norm), jnp.zeros(()),
-                           jnp.zeros(()), jnp.zeros(()), dyn.Member(4, 2, 64, "swish"), "")
+    model = dyn.WorldModel(
+        jax.tree.map(lambda p: p[elites], params),
+        *(jnp.asarray(norm[k]) for k in norm),
+        jnp.zeros(()),
+        jnp.zeros(()),
+        jnp.zeros(()),
+        dyn.Member(4, 2, 64, "swish"),
+        "",
+    )
     test = linear_system(2000, seed=1)
     std = np.asarray(model.predict(test.obs, test.action)[1]).mean((0, 1))
     np.testing.assert_allclose(std, NOISE, rtol=0.1)
 
 
 def test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_holdout_error():
-    data, args = linear_system(3000), dyn.Args(num_epochs=300, patience=3, min_improvement=0.05, num_members=4, num_elites=2,
-                                               **{**SMALL_MODEL, "num_layers": 2})
+    data, args = (
+        linear_system(3000),
+        dyn.Args(
+            num_epochs=300,
+            patience=3,
+            min_improvement=0.05,
+            num_members=4,
+            num_elites=2,
+            **{**SMALL_MODEL, "num_layers": 2},
+        ),
+    )
     params, norm, best, elites, epochs = dyn.train(args, data)
     assert epochs < args.num_epochs  # it stopped
-    np.testing.assert_array_equal(elites, np.sort(np.argsort(best)[:2]))  # the lowest holdout errors
+    np.testing.assert_array_equal(
+        elites, np.sort(np.argsort(best)[:2])
+    )  # the lowest holdout errors
     # The returned parameters are each member's best snapshot: their holdout error is the best one recorded.
     x = np.concatenate([data.obs, data.action], 1)
     y = np.concatenate([data.next_obs - data.obs, data.reward[:, None]], 1)
-    hold = np.random.default_rng(args.seed).permutation(len(x))[:int(args.holdout_ratio * len(x))]
+    hold = np.random.default_rng(args.seed).permutation(len(x))[: int(args.holdout_ratio * len(x))]
     member = dyn.Member(4, 2, 64, "swish")
-    error = dyn.make_holdout_error(member, jnp.asarray((x[hold] - norm["in_mean"]) / norm["in_std"]),
-                                   jnp.asarray((y[hold] - norm["out_mean"]) / norm["out_std"]))
+    error = dyn.make_holdout_error(
+        member,
+        jnp.asarray((x[hold] - norm["in_mean"]) / norm["in_std"]),
+        jnp.asarray((y[hold] - norm["out_mean"]) / norm["out_std"]),
+    )
     np.testing.assert_allclose(np.asarray(error(params)), best, rtol=1e-4)
 
 
 @pytest.mark.parametrize("penalty_type", ["max_std", "ensemble_std"])
-def test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty(penalty_type, pendulum_model, pendulum_random):
+def test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty(
+    penalty_type, pendulum_model, pendulum_random
+):
     """Rollouts with the same key at eta = 2.5 and eta = 0 store the same transitions; the rewards differ by exactly
     eta x u(s, a), u by hand from the elites' predictions for the stored (s, a). At eta = 0 they are the prediction:
     COMBO's unpenalised rollout with the same actor and key stores the same rewards."""
     kept = {}
     for eta in (0.0, 2.5):
-        args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=300, rollout_length=3,
-                                        penalty_coef=eta, penalty_type=penalty_type)
-        kept[eta] = stored(jax.jit(lambda s, k: mopo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(4)), 0)
+        args, data, state = model_state(
+            mopo,
+            pendulum_model,
+            pendulum_random,
+            rollout_batch_size=300,
+            rollout_length=3,
+            penalty_coef=eta,
+            penalty_type=penalty_type,
+        )
+        kept[eta] = stored(
+            jax.jit(lambda s, k: mopo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(4)), 0
+        )
     np.testing.assert_array_equal(kept[0.0].next_obs, kept[2.5].next_obs)
     mean, std = (np.asarray(x) for x in state.model.predict(kept[0.0].obs, kept[0.0].action))
-    u = np.linalg.norm(std, axis=-1).max(0) if penalty_type == "max_std" else np.linalg.norm(mean[..., :-1].std(0), axis=-1)
+    u = (
+        np.linalg.norm(std, axis=-1).max(0)
+        if penalty_type == "max_std"
+        else np.linalg.norm(mean[..., :-1].std(0), axis=-1)
+    )
     assert u.min() > 0
     np.testing.assert_allclose(kept[0.0].reward - kept[2.5].reward, 2.5 * u, rtol=1e-4, atol=1e-6)
-    args, data, state = model_state(combo, pendulum_model, pendulum_random, rollout_batch_size=300, rollout_length=3)
-    unpenalised = stored(jax.jit(lambda s, k: combo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(4)), 0)
+    args, data, state = model_state(
+        combo, pendulum_model, pendulum_random, rollout_batch_size=300, rollout_length=3
+    )
+    unpenalised = stored(
+        jax.jit(lambda s, k: combo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(4)), 0
+    )
     np.testing.assert_array_equal(unpenalised.reward, kept[0.0].reward)
 
 
 @pytest.mark.parametrize("stat, coef", [("mean", 1.0), ("max", 0.3)])
-def test_morel_halts_exactly_the_transitions_above_its_threshold(stat, coef, pendulum_model, pendulum_random):
-    args, data, state = model_state(morel, pendulum_model, pendulum_random, rollout_batch_size=300, rollout_length=1,
-                                    threshold_coef=coef, threshold_stat=stat, term_penalty_offset=-50.0)
-    kept = stored(jax.jit(lambda s, k: morel.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(5)), 0)
-    threshold = coef * float(state.model.mean_disagreement if stat == "mean" else state.model.max_disagreement)
-    disagreement = np.asarray(state.model.disagreement(state.model.predict(kept.obs, kept.action)[0][..., :-1]))
-    clear = np.abs(disagreement - threshold) > 1e-4 * threshold  # leave out float ties at the threshold
+def test_morel_halts_exactly_the_transitions_above_its_threshold(
+    stat, coef, pendulum_model, pendulum_random
+):
+    args, data, state = model_state(
+        morel,
+        pendulum_model,
+        pendulum_random,
+        rollout_batch_size=300,
+        rollout_length=1,
+        threshold_coef=coef,
+        threshold_stat=stat,
+        term_penalty_offset=-50.0,
+    )
+    kept = stored(
+        jax.jit(lambda s, k: morel.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(5)), 0
+    )
+    threshold = coef * float(
+        state.model.mean_disagreement if stat == "mean" else state.model.max_disagreement
+    )
+    disagreement = np.asarray(
+        state.model.disagreement(state.model.predict(kept.obs, kept.action)[0][..., :-1])
+    )
+    clear = (
+        np.abs(disagreement - threshold) > 1e-4 * threshold
+    )  # leave out float ties at the threshold
     unknown = disagreement > threshold
     assert 0 < unknown[clear].sum() < clear.sum(), (threshold, disagreement)
     halted = kept.reward == np.float32(float(data.reward.min()) - 50.0)
@@ -391,37 +719,65 @@ def test_morel_halts_exactly_the_transitions_above_its_threshold(stat, coef, pen
     assert kept.done[unknown].all()
 
 
-def test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions_are_dropped(pendulum_model, pendulum_random):
+def test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions_are_dropped(
+    pendulum_model, pendulum_random
+):
     """Long rollouts of an untrained policy end early: the rows after each slot's stored count are zeros (not 1e5s
     from stepping on past a terminal). A model whose predictions overflow stores nothing and counts every drop."""
-    args, data, state = model_state(mopo, pendulum_model, pendulum_random, rollout_batch_size=200, rollout_length=50)
-    after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(state, jax.random.PRNGKey(6))
+    args, data, state = model_state(
+        mopo, pendulum_model, pendulum_random, rollout_batch_size=200, rollout_length=50
+    )
+    after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(
+        state, jax.random.PRNGKey(6)
+    )
     count = int(after.buffer.sizes[0])
     assert 0 < count < 200 * 50 and int(dropped) == 0
     assert all((np.asarray(x[0, count:]) == 0).all() for x in jax.tree.leaves(after.buffer.data))
     assert np.abs(np.asarray(after.buffer.data.next_obs[0, :count])).max() < 100
-    broken = state._replace(model=state.model.replace(out_std=state.model.out_std * 1e38))  # std * noise overflows
-    after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(broken, jax.random.PRNGKey(6))
+    broken = state._replace(
+        model=state.model.replace(out_std=state.model.out_std * 1e38)
+    )  # std * noise overflows
+    after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(
+        broken, jax.random.PRNGKey(6)
+    )
     assert int(after.buffer.sizes[0]) == 0 and int(dropped) == 200
 
 
-def test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for(pendulum_model, pendulum_random, monkeypatch):
-    sizes, model = {}, mopo.RolloutBuffer.sample  # one class: the three files import it from dynamics.py
+def test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for(
+    pendulum_model, pendulum_random, monkeypatch
+):
+    sizes, model = (
+        {},
+        mopo.RolloutBuffer.sample,
+    )  # one class: the three files import it from dynamics.py
     for module, ratio in ((mopo, 0.25), (combo, 0.5), (morel, 0.1)):
         args, data, state = model_state(module, pendulum_model, pendulum_random, real_ratio=ratio)
         real = module.sample_batch
-        monkeypatch.setattr(module, "sample_batch", lambda d, n, k, f=real: sizes.setdefault(module.ALGORITHM, []).append(n) or f(d, n, k))
-        monkeypatch.setattr(module.RolloutBuffer, "sample", lambda b, n, k, f=model: sizes[module.ALGORITHM].append(n) or f(b, n, k))
+        monkeypatch.setattr(
+            module,
+            "sample_batch",
+            lambda d, n, k, f=real: sizes.setdefault(module.ALGORITHM, []).append(n) or f(d, n, k),
+        )
+        monkeypatch.setattr(
+            module.RolloutBuffer,
+            "sample",
+            lambda b, n, k, f=model: sizes[module.ALGORITHM].append(n) or f(b, n, k),
+        )
         jax.eval_shape(module.make_train_step(args, data), state, jax.random.PRNGKey(0))
-        assert sizes[module.ALGORITHM] == [int(64 * ratio), 64 - int(64 * ratio)], (module.ALGORITHM, sizes)
+        assert sizes[module.ALGORITHM] == [int(64 * ratio), 64 - int(64 * ratio)], (
+            module.ALGORITHM,
+            sizes,
+        )
 
 
-def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(pendulum_model, pendulum_random, tmp_path, capsys):
+def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(
+    pendulum_model, pendulum_random, tmp_path, capsys
+):
     """Consistent-looking files with one thing wrong: each refused in one line naming it, and a results directory
     holding them still finds its good checkpoint (naming the files it skipped)."""
     results, path = pendulum_model
     raw = path.read_bytes()
-    first, payload = raw[len(dyn.MAGIC):].split(b"\n", 1)
+    first, payload = raw[len(dyn.MAGIC) :].split(b"\n", 1)
     header = json.loads(first)
     (tmp_path / "dynamics").mkdir()
     good = tmp_path / "dynamics" / "good.dynamics"
@@ -429,32 +785,54 @@ def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(pe
 
     def crafted(name, payload=payload, **changes):
         blob = payload
-        h = {**header, **changes, "payload_bytes": len(blob), "payload_sha256": __import__("hashlib").sha256(blob).hexdigest()}
+        h = {
+            **header,
+            **changes,
+            "payload_bytes": len(blob),
+            "payload_sha256": __import__("hashlib").sha256(blob).hexdigest(),
+        }
         out = tmp_path / "dynamics" / f"{name}.dynamics"
         out.write_bytes(dyn.MAGIC + json.dumps(h).encode() + b"\n" + blob)
         return out
 
     from flax import serialization
-    cases = {"format-string": (dict(format="1"), "wrong type: format='1'"),
-             "format-null": (dict(format=None), "wrong type: format=None"),
-             "elite-out-of-range": (dict(elites=[0, 9]), r"elites \[0, 9\] must be"),
-             "elite-repeated": (dict(elites=[1, 1, 2]), r"elites \[1, 1, 2\] must be"),
-             "one-elite": (dict(elites=[0]), r"elites \[0\] must be at least 2"),
-             "bad-rule": (dict(termination={"name": "hopper"}), "termination rule"),
-             "bad-range": (dict(termination={"name": "ant", "z_index": 0, "z_range": "0.2-1.0"}), "termination rule"),
-             "bad-width": (dict(member=[3, -64, "swish"]), "member"),
-             "bad-activation": (dict(member=[3, 64, "tanh"]), "member"),
-             "wrong-shapes": (dict(obs_dim=4, payload=serialization.msgpack_serialize({"params": {}, "in_mean": np.zeros(3)})),
-                              "payload that does not match"),
-             "garbage": (dict(payload=b"\xc1\xc1 not msgpack"), "payload that does not match")}
+
+    cases = {
+        "format-string": (dict(format="1"), "wrong type: format='1'"),
+        "format-null": (dict(format=None), "wrong type: format=None"),
+        "elite-out-of-range": (dict(elites=[0, 9]), r"elites \[0, 9\] must be"),
+        "elite-repeated": (dict(elites=[1, 1, 2]), r"elites \[1, 1, 2\] must be"),
+        "one-elite": (dict(elites=[0]), r"elites \[0\] must be at least 2"),
+        "bad-rule": (dict(termination={"name": "hopper"}), "termination rule"),
+        "bad-range": (
+            dict(termination={"name": "ant", "z_index": 0, "z_range": "0.2-1.0"}),
+            "termination rule",
+        ),
+        "bad-width": (dict(member=[3, -64, "swish"]), "member"),
+        "bad-activation": (dict(member=[3, 64, "tanh"]), "member"),
+        "wrong-shapes": (
+            dict(
+                obs_dim=4,
+                payload=serialization.msgpack_serialize({"params": {}, "in_mean": np.zeros(3)}),
+            ),
+            "payload that does not match",
+        ),
+        "garbage": (dict(payload=b"\xc1\xc1 not msgpack"), "payload that does not match"),
+    }
     for name, (changes, message) in cases.items():
         file = crafted(name, **{"payload": changes.pop("payload", payload), **changes})
         with pytest.raises(SystemExit, match=message) as e:
             dyn.load_world_model(str(file), str(tmp_path), pendulum_random, 4, 1)
         assert "\n" not in str(e.value) and str(e.value).startswith("error: "), name
     import os
-    for file in (tmp_path / "dynamics").glob("*.dynamics"):  # the bad headers newer than the good file, the bad payloads
-        older = file == good or file.stem in ("wrong-shapes", "garbage")  # older (discovery reads headers, not payloads)
+
+    for file in (tmp_path / "dynamics").glob(
+        "*.dynamics"
+    ):  # the bad headers newer than the good file, the bad payloads
+        older = file == good or file.stem in (
+            "wrong-shapes",
+            "garbage",
+        )  # older (discovery reads headers, not payloads)
         os.utime(file, (1e9, 1e9) if file == good else (5e8, 5e8) if older else (2e9, 2e9))
     capsys.readouterr()
     model = dyn.load_world_model(None, str(tmp_path), pendulum_random, 4, 1)
@@ -468,9 +846,21 @@ def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_mode
     buffer's (s, a) falls relative to Q at the dataset's (s, a) (COMBO eq. 2; a sign flip raises it instead)."""
     gaps = {}
     for weight in (0.0, 5.0):
-        args, data, state = model_state(combo, pendulum_model, pendulum_random, cql_min_q_weight=weight, cql_num_samples=4, lr=1e-3,
-                                        rollout_batch_size=200, rollout_interval=100)
-        step = jax.jit(lambda s, k: jax.lax.scan(combo.make_train_step(args, data), s, jax.random.split(k, 300))[0])
+        args, data, state = model_state(
+            combo,
+            pendulum_model,
+            pendulum_random,
+            cql_min_q_weight=weight,
+            cql_num_samples=4,
+            lr=1e-3,
+            rollout_batch_size=200,
+            rollout_interval=100,
+        )
+        step = jax.jit(
+            lambda s, k: jax.lax.scan(
+                combo.make_train_step(args, data), s, jax.random.split(k, 300)
+            )[0]
+        )
         state = step(state, jax.random.PRNGKey(7))
         real = jax.tree.map(lambda x: x[:500], data)
         model = state.buffer.sample(500, jax.random.PRNGKey(8))

@@ -9,64 +9,111 @@ from conftest import episode_mean_return, load_method
 from unifloral_kit.records import load_record
 
 iql, rebrac, sac_n, edac, cql = (load_method(m) for m in ("iql", "rebrac", "sac_n", "edac", "cql"))
-FAST = dict(eval_interval=1000, eval_episodes=3, eval_workers=5, eval_final_episodes=10, batch_size=64, hidden_dims=(64, 64))
+FAST = dict(
+    eval_interval=1000,
+    eval_episodes=3,
+    eval_workers=5,
+    eval_final_episodes=10,
+    batch_size=64,
+    hidden_dims=(64, 64),
+)
 
 
-@pytest.mark.parametrize("method, overrides", [
-    (iql, {}),
-    (rebrac, {"actor_bc_coef": 0.1}),  # a value from ReBRAC's swept range that clones fast enough for 3000 updates
-])
+@pytest.mark.parametrize(
+    "method, overrides",
+    [
+        (iql, {}),
+        (
+            rebrac,
+            {"actor_bc_coef": 0.1},
+        ),  # a value from ReBRAC's swept range that clones fast enough for 3000 updates
+    ],
+)
 def test_bc_regularised_methods_beat_the_mixed_dataset(method, overrides, pendulum_mixed, tmp_path):
-    args = method.Args(dataset=pendulum_mixed, num_updates=3000, results_dir=str(tmp_path), **FAST, **overrides)
+    args = method.Args(
+        dataset=pendulum_mixed, num_updates=3000, results_dir=str(tmp_path), **FAST, **overrides
+    )
     rec = load_record(method.main(args))
     assert rec.returns.mean() > episode_mean_return(pendulum_mixed) + 20, rec.returns
 
 
-@pytest.mark.parametrize("method, overrides", [
-    (sac_n, {"num_critics": 5}),
-    (edac, {"num_critics": 5}),
-    # The top of CQL's swept actor_lr range; judged on the policy's mean: after 2000 updates its std is still wide
-    # enough that sampled actions topple the pole (a sampled evaluation then scores ~12 against the bar of ~11).
-    (cql, {"num_critics": 2, "cql_num_samples": 4, "actor_lr": 3e-4, "deterministic_eval": True}),
-])
+@pytest.mark.parametrize(
+    "method, overrides",
+    [
+        (sac_n, {"num_critics": 5}),
+        (edac, {"num_critics": 5}),
+        # The top of CQL's swept actor_lr range; judged on the policy's mean: after 2000 updates its std is still wide
+        # enough that sampled actions topple the pole (a sampled evaluation then scores ~12 against the bar of ~11).
+        (
+            cql,
+            {"num_critics": 2, "cql_num_samples": 4, "actor_lr": 3e-4, "deterministic_eval": True},
+        ),
+    ],
+)
 def test_ensemble_methods_beat_the_random_dataset(method, overrides, pendulum_random, tmp_path):
     """The random fixture: uniform actions topple the pole in ~6 steps (mean return ~6), so a value-based
     policy that learns to push the cart under the pole beats it in 2000 updates. Reaching the expert-heavy
     mixed fixture's mean needs far longer for these methods (no BC term), so that is not the bar here."""
-    args = method.Args(dataset=pendulum_random, num_updates=2000, results_dir=str(tmp_path), **FAST, **overrides)
+    args = method.Args(
+        dataset=pendulum_random, num_updates=2000, results_dir=str(tmp_path), **FAST, **overrides
+    )
     rec = load_record(method.main(args))
     assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
 
 
 def test_expectile_loss_matches_hand_values():
-    np.testing.assert_allclose(iql.expectile_loss(jnp.array([-2.0, 1.0, 0.0]), 0.7), [0.3 * 4, 0.7 * 1, 0.0])
-    np.testing.assert_allclose(iql.expectile_loss(jnp.array([-2.0, 1.0]), 0.5), [2.0, 0.5])  # tau 0.5: half MSE
+    np.testing.assert_allclose(
+        iql.expectile_loss(jnp.array([-2.0, 1.0, 0.0]), 0.7), [0.3 * 4, 0.7 * 1, 0.0]
+    )
+    np.testing.assert_allclose(
+        iql.expectile_loss(jnp.array([-2.0, 1.0]), 0.5), [2.0, 0.5]
+    )  # tau 0.5: half MSE
 
 
 def test_awr_weights_and_their_clip():
-    np.testing.assert_allclose(iql.awr_weights(jnp.array([0.0, 1.0, -1.0, 10.0]), 3.0, 100.0),
-                               [1.0, np.exp(3.0), np.exp(-3.0), 100.0], rtol=1e-6)
+    np.testing.assert_allclose(
+        iql.awr_weights(jnp.array([0.0, 1.0, -1.0, 10.0]), 3.0, 100.0),
+        [1.0, np.exp(3.0), np.exp(-3.0), 100.0],
+        rtol=1e-6,
+    )
 
 
 def one_transition(obs_dim=3, action_dim=2, seed=0):
     """A dataset of one transition: every sampled batch is that row repeated, so losses are exact."""
     r = np.random.default_rng(seed)
-    f = lambda *shape: jnp.asarray(r.uniform(-1, 1, shape), jnp.float32)
-    return rebrac.Transitions(f(1, obs_dim), f(1, action_dim), jnp.array([0.7]), f(1, obs_dim), jnp.array([0.0]),
-                              f(1, action_dim), jnp.array([0.0]))
+
+    def f(*shape):
+        return jnp.asarray(r.uniform(-1, 1, shape), jnp.float32)
+
+    return rebrac.Transitions(
+        f(1, obs_dim),
+        f(1, action_dim),
+        jnp.array([0.7]),
+        f(1, obs_dim),
+        jnp.array([0.0]),
+        f(1, action_dim),
+        jnp.array([0.0]),
+    )
 
 
 @pytest.mark.parametrize("critic_bc_coef", [0.0, 0.5])
 def test_rebrac_critic_bc_term_inside_the_target(critic_bc_coef):
     data = one_transition()
-    args = rebrac.Args(hidden_dims=(16, 16), batch_size=4, policy_noise=0.0, critic_bc_coef=critic_bc_coef,
-                       critic_updates_per_step=1)
+    args = rebrac.Args(
+        hidden_dims=(16, 16),
+        batch_size=4,
+        policy_noise=0.0,
+        critic_bc_coef=critic_bc_coef,
+        critic_updates_per_step=1,
+    )
     state = rebrac.create_state(args, 3, 2, jax.random.PRNGKey(0))
     _, metrics = jax.jit(rebrac.make_train_step(args, data))(state, jax.random.PRNGKey(1))
     # By hand: y = r + gamma * (min_i Q'_i(s', pi'(s')) - beta_2 * ||pi'(s') - a'||^2).
     next_action = np.clip(state.actor.apply_fn(state.actor_target, data.next_obs), -1, 1)
     next_q = np.min(state.critic.apply_fn(state.critic_target, data.next_obs, next_action), axis=0)
-    target = 0.7 + 0.99 * (next_q - critic_bc_coef * ((next_action - data.next_action) ** 2).sum(-1))
+    target = 0.7 + 0.99 * (
+        next_q - critic_bc_coef * ((next_action - data.next_action) ** 2).sum(-1)
+    )
     q = state.critic.apply_fn(state.critic.params, data.obs, data.action)
     np.testing.assert_allclose(metrics["critic_loss"], ((q - target) ** 2).sum(), rtol=1e-5)
 
@@ -79,7 +126,7 @@ def brute_force_diversity(module, params, obs, action, num):
     for i in range(num):
         p = {"params": jax.tree.map(lambda x: x[i], members)}
         for b in range(len(obs)):
-            grads[i, b] = jax.grad(lambda a: critic.apply(p, obs[b:b + 1], a[None])[0])(action[b])
+            grads[i, b] = jax.grad(lambda a: critic.apply(p, obs[b : b + 1], a[None])[0])(action[b])
     g = grads / (np.linalg.norm(grads, axis=-1, keepdims=True) + 1e-6)
     total = sum((g[i] * g[j]).sum(-1) for i in range(num) for j in range(num) if i != j)
     return grads, (total / (num - 1)).mean()
@@ -87,12 +134,17 @@ def brute_force_diversity(module, params, obs, action, num):
 
 def test_edac_diversity_equals_brute_force_pairwise_computation():
     num, r = 4, np.random.default_rng(0)
-    obs, action = jnp.asarray(r.normal(size=(5, 3)), jnp.float32), jnp.asarray(r.uniform(-1, 1, (5, 2)), jnp.float32)
+    obs, action = (
+        jnp.asarray(r.normal(size=(5, 3)), jnp.float32),
+        jnp.asarray(r.uniform(-1, 1, (5, 2)), jnp.float32),
+    )
     ensemble = edac.Ensemble((16, 16), num)
     params = ensemble.init(jax.random.PRNGKey(0), obs, action)
     q, grads = edac.action_gradients(ensemble.apply, params, obs, action)
     expected_grads, expected = brute_force_diversity(edac, params, obs, action, num)
-    np.testing.assert_allclose(q, ensemble.apply(params, obs, action), rtol=1e-6)  # the Bellman forward comes with them
+    np.testing.assert_allclose(
+        q, ensemble.apply(params, obs, action), rtol=1e-6
+    )  # the Bellman forward comes with them
     np.testing.assert_allclose(grads, expected_grads, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(edac.ensemble_diversity(grads), expected, rtol=1e-4)
 
@@ -107,22 +159,44 @@ def test_cql_conservative_term_equals_numpy_and_passes_gradients():
     assert actions.shape == (15, 3, 2) and log_density.shape == (15, 3)
     # The same samples, drawn by hand with the same keys: uniform, then the policy at s and at s' (one actor call).
     rng_rand, rng_pi = jax.random.split(rng)
-    np.testing.assert_array_equal(actions[:5], jax.random.uniform(rng_rand, (5, 3, 2), minval=-1, maxval=1))
+    np.testing.assert_array_equal(
+        actions[:5], jax.random.uniform(rng_rand, (5, 3, 2), minval=-1, maxval=1)
+    )
     np.testing.assert_allclose(log_density[:5], 2 * np.log(0.5))
-    pi, pi_lp = cql.sample_action(state.actor.apply_fn, state.actor.params, jnp.concatenate([batch.obs, batch.next_obs]), rng_pi, 5)
+    pi, pi_lp = cql.sample_action(
+        state.actor.apply_fn,
+        state.actor.params,
+        jnp.concatenate([batch.obs, batch.next_obs]),
+        rng_pi,
+        5,
+    )
     np.testing.assert_allclose(actions[5:10], pi[:, :3], rtol=1e-6)
     np.testing.assert_allclose(actions[10:], pi[:, 3:], rtol=1e-6)
     np.testing.assert_allclose(log_density[10:], pi_lp[:, 3:], rtol=1e-5)
     # Every sample is scored at Q(s, .); the logsumexp done by hand in numpy.
     obs = jnp.broadcast_to(batch.obs, (15, 3, 3))
-    q = np.asarray(state.critic.apply_fn(state.critic.params, obs, actions), np.float64)  # (N, 15, batch)
+    q = np.asarray(
+        state.critic.apply_fn(state.critic.params, obs, actions), np.float64
+    )  # (N, 15, batch)
     scores = q - np.asarray(log_density, np.float64)
     m = scores.max(1, keepdims=True)
     expected = 0.7 * (np.log(np.exp((scores - m) / 0.7).sum(1)) + m[:, 0] / 0.7)
-    np.testing.assert_allclose(cql.conservative_penalty(jnp.asarray(q, jnp.float32), log_density, 0.7), expected, rtol=1e-5)
+    np.testing.assert_allclose(
+        cql.conservative_penalty(jnp.asarray(q, jnp.float32), log_density, 0.7), expected, rtol=1e-5
+    )
+
     # Gradients reach the critic through the logsumexp (a stop_gradient there would zero them).
-    penalty = lambda p: cql.conservative_penalty(state.critic.apply_fn(p, obs, actions), log_density, 0.7).sum()
-    assert sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(jax.grad(penalty)(state.critic.params))) > 0
+    def penalty(p):
+        return cql.conservative_penalty(
+            state.critic.apply_fn(p, obs, actions), log_density, 0.7
+        ).sum()
+
+    assert (
+        sum(
+            float(jnp.abs(g).sum()) for g in jax.tree.leaves(jax.grad(penalty)(state.critic.params))
+        )
+        > 0
+    )
 
 
 @pytest.mark.parametrize("log_std_bias, direction", [(0.0, -1), (-5.0, +1)])
@@ -132,8 +206,13 @@ def test_sac_entropy_coefficient_moves_toward_the_target(log_std_bias, direction
     args = sac_n.Args(hidden_dims=(16, 16), num_critics=3, batch_size=8)
     state = sac_n.create_state(args, 3, 2, jax.random.PRNGKey(0))
     params = jax.tree.map(lambda x: x, state.actor.params)
-    head = params["params"][f"Dense_{len(args.hidden_dims)}"]  # the log-std head comes first after the trunk
-    head["kernel"], head["bias"] = jnp.zeros_like(head["kernel"]), jnp.full_like(head["bias"], log_std_bias)
+    head = params["params"][
+        f"Dense_{len(args.hidden_dims)}"
+    ]  # the log-std head comes first after the trunk
+    head["kernel"], head["bias"] = (
+        jnp.zeros_like(head["kernel"]),
+        jnp.full_like(head["bias"], log_std_bias),
+    )
     state = state._replace(actor=state.actor.replace(params=params))
     _, metrics = jax.jit(sac_n.make_train_step(args, data))(state, jax.random.PRNGKey(1))
     assert np.sign(float(metrics["alpha"]) - args.init_entropy_coef) == direction
@@ -150,33 +229,52 @@ def test_one_update_is_two_critic_steps_then_one_actor_step(method):
     args = method.Args(hidden_dims=(16, 16), batch_size=4)
     state = method.create_state(args, 3, 2, jax.random.PRNGKey(0))
     step = method.make_train_step(args, data)
-    state, metrics = jax.jit(lambda s, k: jax.lax.scan(step, s, jax.random.split(k, 7)))(state, jax.random.PRNGKey(1))
+    state, metrics = jax.jit(lambda s, k: jax.lax.scan(step, s, jax.random.split(k, 7)))(
+        state, jax.random.PRNGKey(1)
+    )
     assert int(state.critic.step) == 2 * 7 and int(state.actor.step) == 7
     assert np.isfinite(metrics["actor_loss"]).all()  # an actor step in every update, none skipped
 
 
-@pytest.mark.parametrize("method", [rebrac, sac_n, edac, cql], ids=["rebrac", "sac_n", "edac", "cql"])
+@pytest.mark.parametrize(
+    "method", [rebrac, sac_n, edac, cql], ids=["rebrac", "sac_n", "edac", "cql"]
+)
 def test_released_initialisation(method):
     """Hidden-layer biases 0.1; output layers uniform in +-3e-3 (critics) and +-1e-3 (actors)."""
     args = method.Args(num_critics=3) if hasattr(method.Args, "num_critics") else method.Args()
     state = method.create_state(args, 5, 2, jax.random.PRNGKey(0))
-    for params, bound, outputs in [(state.actor.params, 1e-3, 1 if method is rebrac else 2), (state.critic.params, 3e-3, 1)]:
-        dense = {k: v for k, v in jax.tree_util.tree_leaves_with_path(params) if "Dense" in jax.tree_util.keystr(k)}
-        layers = sorted({jax.tree_util.keystr(k).split("'Dense_")[1].split("'")[0] for k in dense}, key=int)
+    for params, bound, outputs in [
+        (state.actor.params, 1e-3, 1 if method is rebrac else 2),
+        (state.critic.params, 3e-3, 1),
+    ]:
+        dense = {
+            k: v
+            for k, v in jax.tree_util.tree_leaves_with_path(params)
+            if "Dense" in jax.tree_util.keystr(k)
+        }
+        layers = sorted(
+            {jax.tree_util.keystr(k).split("'Dense_")[1].split("'")[0] for k in dense}, key=int
+        )
         hidden, heads = layers[:-outputs], layers[-outputs:]
         for k, v in dense.items():
             name = jax.tree_util.keystr(k).split("'Dense_")[1].split("'")[0]
             if name in hidden and "bias" in jax.tree_util.keystr(k):
                 np.testing.assert_array_equal(v, np.float32(0.1))
             if name in heads:
-                assert np.abs(v).max() <= bound and np.abs(v).max() > bound / 10, (jax.tree_util.keystr(k), np.abs(v).max())
+                assert np.abs(v).max() <= bound and np.abs(v).max() > bound / 10, (
+                    jax.tree_util.keystr(k),
+                    np.abs(v).max(),
+                )
 
 
 def test_rebrac_critic_is_dense_relu_layernorm():
     args = rebrac.Args(hidden_dims=(32, 32))
     critic = rebrac.Critic(args.hidden_dims)
     r = np.random.default_rng(0)
-    obs, action = jnp.asarray(r.normal(size=(6, 5)), jnp.float32), jnp.asarray(r.uniform(-1, 1, (6, 2)), jnp.float32)
+    obs, action = (
+        jnp.asarray(r.normal(size=(6, 5)), jnp.float32),
+        jnp.asarray(r.uniform(-1, 1, (6, 2)), jnp.float32),
+    )
     params = critic.init(jax.random.PRNGKey(0), obs, action)
     _, inter = critic.apply(params, obs, action, capture_intermediates=True)
     pre = np.asarray(inter["intermediates"]["Dense_0"]["__call__"][0], np.float64)
@@ -192,13 +290,24 @@ def test_sac_family_evaluates_a_sample_unless_deterministic(method):
     state = method.create_state(args, 3, 2, jax.random.PRNGKey(0))
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(4, 3)), jnp.float32)
     act = method.make_act(args, 2)
-    a, b = act(state.actor.params, obs, jax.random.PRNGKey(1)), act(state.actor.params, obs, jax.random.PRNGKey(2))
+    a, b = (
+        act(state.actor.params, obs, jax.random.PRNGKey(1)),
+        act(state.actor.params, obs, jax.random.PRNGKey(2)),
+    )
     assert not np.allclose(a, b) and np.abs(a).max() <= 1
-    np.testing.assert_array_equal(a, act(state.actor.params, obs, jax.random.PRNGKey(1)))  # the key decides
-    mean_act = method.make_act(method.Args(hidden_dims=(16,), num_critics=2, deterministic_eval=True), 2)
+    np.testing.assert_array_equal(
+        a, act(state.actor.params, obs, jax.random.PRNGKey(1))
+    )  # the key decides
+    mean_act = method.make_act(
+        method.Args(hidden_dims=(16,), num_critics=2, deterministic_eval=True), 2
+    )
     mean = jnp.tanh(state.actor.apply_fn(state.actor.params, obs)[0])
-    np.testing.assert_allclose(mean_act(state.actor.params, obs, jax.random.PRNGKey(1)), mean, rtol=1e-6)
-    np.testing.assert_allclose(mean_act(state.actor.params, obs, jax.random.PRNGKey(2)), mean, rtol=1e-6)
+    np.testing.assert_allclose(
+        mean_act(state.actor.params, obs, jax.random.PRNGKey(1)), mean, rtol=1e-6
+    )
+    np.testing.assert_allclose(
+        mean_act(state.actor.params, obs, jax.random.PRNGKey(2)), mean, rtol=1e-6
+    )
 
 
 def test_iql_cosine_schedule_reaches_zero_for_actor_critics_and_value():
@@ -211,11 +320,19 @@ def test_iql_cosine_schedule_reaches_zero_for_actor_critics_and_value():
         before = state
         state, _ = step(state, jax.random.PRNGKey(k))
         for name in ("actor", "critic", "value"):  # every network still learns before the end
-            assert not all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(getattr(before, name).params),
-                                                                 jax.tree.leaves(getattr(state, name).params))), (k, name)
+            assert not all(
+                np.array_equal(x, y)
+                for x, y in zip(
+                    jax.tree.leaves(getattr(before, name).params),
+                    jax.tree.leaves(getattr(state, name).params),
+                )
+            ), (k, name)
     after, _ = step(state, jax.random.PRNGKey(9))
     for name in ("actor", "critic", "value"):
-        for x, y in zip(jax.tree.leaves(getattr(state, name).params), jax.tree.leaves(getattr(after, name).params)):
+        for x, y in zip(
+            jax.tree.leaves(getattr(state, name).params),
+            jax.tree.leaves(getattr(after, name).params),
+        ):
             np.testing.assert_array_equal(x, y)
 
 

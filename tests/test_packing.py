@@ -17,8 +17,15 @@ from unifloral_kit.run import Options, listed_values, policy_args, run
 from unifloral_kit.sweep import SweepArgs, sweep
 
 td3_bc = load_method("td3_bc")
-TINY = dict(num_updates=400, eval_interval=200, eval_episodes=2, eval_workers=2, eval_final_episodes=4, batch_size=32,
-            hidden_dims=(16,))
+TINY = dict(
+    num_updates=400,
+    eval_interval=200,
+    eval_episodes=2,
+    eval_workers=2,
+    eval_final_episodes=4,
+    batch_size=32,
+    hidden_dims=(16,),
+)
 
 
 def test_two_policies_in_one_program_are_two_separate_runs(pendulum_mixed, tmp_path):
@@ -27,14 +34,29 @@ def test_two_policies_in_one_program_are_two_separate_runs(pendulum_mixed, tmp_p
     started alone with that seed and value."""
     args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "packed"), seed=5, **TINY)
     packed = run(td3_bc, args, Options(num_policies=2), {"td3_alpha": [1.0, 4.0]})
-    alone = [td3_bc.main(td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "alone"), seed=5 + i, td3_alpha=a, **TINY))
-             for i, a in enumerate((1.0, 4.0))]
+    alone = [
+        td3_bc.main(
+            td3_bc.Args(
+                dataset=pendulum_mixed,
+                results_dir=str(tmp_path / "alone"),
+                seed=5 + i,
+                td3_alpha=a,
+                **TINY,
+            )
+        )
+        for i, a in enumerate((1.0, 4.0))
+    ]
     assert len(packed) == 2 and len({p.name for p in packed}) == 2
     for p, q in zip(packed, alone):
         ours, theirs = load_record(p), load_record(q)
-        assert {**ours.meta["args"], "results_dir": None} == {**theirs.meta["args"], "results_dir": None}
+        assert {**ours.meta["args"], "results_dir": None} == {
+            **theirs.meta["args"],
+            "results_dir": None,
+        }
         assert ours.meta.keys() == theirs.meta.keys()
-        assert [h.keys() for h in ours.meta["history"]] == [h.keys() for h in theirs.meta["history"]]
+        assert [h.keys() for h in ours.meta["history"]] == [
+            h.keys() for h in theirs.meta["history"]
+        ]
         np.testing.assert_array_equal(ours.returns, theirs.returns)
         a, b = flatten_dict(ours.params["actor"]), flatten_dict(theirs.params["actor"])
         for k in b:
@@ -42,11 +64,18 @@ def test_two_policies_in_one_program_are_two_separate_runs(pendulum_mixed, tmp_p
 
 
 def test_listed_settings_are_floats_or_the_seed_and_one_value_per_policy():
-    argv, varied = listed_values(td3_bc.Args, ["--td3_alpha", "1.0,2.5", "--seed", "3,9", "--batch_size", "64"])
-    assert argv == ["--td3_alpha", "1.0", "--seed", "3", "--batch_size", "64"] and varied == {"td3_alpha": [1.0, 2.5], "seed": [3, 9]}
+    argv, varied = listed_values(
+        td3_bc.Args, ["--td3_alpha", "1.0,2.5", "--seed", "3,9", "--batch_size", "64"]
+    )
+    assert argv == ["--td3_alpha", "1.0", "--seed", "3", "--batch_size", "64"] and varied == {
+        "td3_alpha": [1.0, 2.5],
+        "seed": [3, 9],
+    }
     runs = policy_args(td3_bc.Args(), 2, varied)
     assert [(r.seed, r.td3_alpha) for r in runs] == [(3, 1.0), (9, 2.5)]
-    with pytest.raises(SystemExit, match="--batch_size cannot differ between the policies of one program"):
+    with pytest.raises(
+        SystemExit, match="--batch_size cannot differ between the policies of one program"
+    ):
         listed_values(td3_bc.Args, ["--batch_size", "64,128"])
     with pytest.raises(SystemExit, match="--lr cannot differ between packed policies"):
         policy_args(td3_bc.Args(), 2, {"lr": [1e-3, 3e-4]})
@@ -62,7 +91,9 @@ def test_a_packed_sweep_writes_the_records_an_unpacked_one_would(sweep_config, t
     packed = sweep(SweepArgs(config=str(path), runs=6, results_dir=str(results), pack=4))
     assert packed["done"] == 6 and not packed["failed"]
     assert any(p.name.startswith("bc-pack-") for p in (results / "logs").iterdir())
-    again = sweep(dataclasses.replace(SweepArgs(config=str(path), runs=6, results_dir=str(results)), pack=1))
+    again = sweep(
+        dataclasses.replace(SweepArgs(config=str(path), runs=6, results_dir=str(results)), pack=1)
+    )
     assert again == {"done": 0, "skipped": 6, "failed": []}
     assert len(list(iter_records(results))) == 6
 
@@ -71,22 +102,57 @@ def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_m
     """The pack is killed after its first checkpoint; continued with the same arguments and listed values (the CLI's
     comma lists), both policies' records equal those of a pack never stopped."""
     run_args = dict(TINY, num_updates=1200, eval_interval=100)
-    flags = [x for k, v in run_args.items() for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))]
+    flags = [
+        x
+        for k, v in run_args.items()
+        for x in (f"--{k}", *map(str, v if isinstance(v, tuple) else (v,)))
+    ]
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "unifloral_kit.run", "algorithms/td3_bc.py", "--dataset", pendulum_mixed, *flags,
-                             "--num_policies", "2", "--td3_alpha", "1.0,4.0", "--results_dir", str(killed),
-                             "--checkpoint_interval_s", "0"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "unifloral_kit.run",
+            "algorithms/td3_bc.py",
+            "--dataset",
+            pendulum_mixed,
+            *flags,
+            "--num_policies",
+            "2",
+            "--td3_alpha",
+            "1.0,4.0",
+            "--results_dir",
+            str(killed),
+            "--checkpoint_interval_s",
+            "0",
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 180
-    while not list(killed.glob(".inprogress/*/checkpoint.msgpack")) and proc.poll() is None and time.time() < deadline:
+    while (
+        not list(killed.glob(".inprogress/*/checkpoint.msgpack"))
+        and proc.poll() is None
+        and time.time() < deadline
+    ):
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert list(killed.glob(".inprogress/*/checkpoint.msgpack")) and not list(killed.glob("*.npz"))
     listed = {"td3_alpha": [1.0, 4.0]}
-    resumed = run(td3_bc, td3_bc.Args(dataset=pendulum_mixed, results_dir=str(killed), **run_args),
-                  Options(num_policies=2, resume=True), listed)
-    straight = run(td3_bc, td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "straight"), **run_args),
-                   Options(num_policies=2), listed)
+    resumed = run(
+        td3_bc,
+        td3_bc.Args(dataset=pendulum_mixed, results_dir=str(killed), **run_args),
+        Options(num_policies=2, resume=True),
+        listed,
+    )
+    straight = run(
+        td3_bc,
+        td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "straight"), **run_args),
+        Options(num_policies=2),
+        listed,
+    )
     for p, q in zip(resumed, straight):
         ours, theirs = load_record(p), load_record(q)
         np.testing.assert_array_equal(ours.returns, theirs.returns)
@@ -95,10 +161,53 @@ def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_m
         assert all(np.array_equal(a[k], b[k]) for k in b)
 
 
-def test_a_listed_float_the_program_branches_on_is_refused_before_training(pendulum_mixed, tmp_path):
+def test_a_listed_float_the_program_branches_on_is_refused_before_training(
+    pendulum_mixed, tmp_path
+):
     """unifloral.py compiles a term out when its coefficient is exactly 0, so diversity_coef 0,5 cannot share a program."""
     uni = load_method("unifloral")
-    args = uni.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), batch_size=32,
-                    actor_hidden_dims=(16,), critic_hidden_dims=(16,))
-    with pytest.raises(SystemExit, match="--diversity_coef: one of these decides the program's structure"):
+    args = uni.Args(
+        dataset=pendulum_mixed,
+        results_dir=str(tmp_path),
+        batch_size=32,
+        actor_hidden_dims=(16,),
+        critic_hidden_dims=(16,),
+    )
+    with pytest.raises(
+        SystemExit, match="--diversity_coef: one of these decides the program's structure"
+    ):
         run(uni, args, Options(num_policies=2), {"diversity_coef": [0.0, 5.0]})
+
+
+def test_the_runner_splits_its_flags_from_the_methods_and_refuses_unknown_ones(capsys):
+    from unifloral_kit.run import parse
+
+    module, args, options, varied = parse(
+        [
+            "algorithms/td3_bc.py",
+            "--num_policies",
+            "2",
+            "--td3_alpha",
+            "1.0,3.0",
+            "--resume",
+            "True",
+            "--batch_size",
+            "64",
+        ]
+    )
+    assert (options.num_policies, options.resume, args.batch_size, args.td3_alpha) == (
+        2,
+        True,
+        64,
+        1.0,
+    )
+    assert varied == {"td3_alpha": [1.0, 3.0]} and module.ALGORITHM == "td3_bc"
+    for bad in (
+        ["algorithms/td3_bc.py", "--no_such_flag", "1"],
+        ["algorithms/no_such_method.py"],
+        [],
+    ):
+        with pytest.raises(SystemExit) as e:
+            parse(bad)
+        assert e.value.code not in (0, None)
+    assert "no_such_flag" in capsys.readouterr().err

@@ -19,9 +19,11 @@ def curves_for(arm_episodes, policies, max_pulls=50, repeats=400, seed=0):
     counts = np.array([len(e) for e in arm_episodes])
     episodes = np.zeros((len(arm_episodes), counts.max()))
     for i, e in enumerate(arm_episodes):
-        episodes[i, :len(e)] = e
+        episodes[i, : len(e)] = e
     means = np.array([np.mean(e) for e in arm_episodes])
-    return bandit.ucb_curves(episodes, counts, means, policies, max_pulls, 2.0, repeats, np.random.default_rng(seed))
+    return bandit.ucb_curves(
+        episodes, counts, means, policies, max_pulls, 2.0, repeats, np.random.default_rng(seed)
+    )
 
 
 def test_ucb_finds_the_best_deterministic_arm_once_all_are_pulled_and_stays():
@@ -35,14 +37,22 @@ def test_negative_returns_never_report_an_unpulled_arm():
     curve, pulled, reported = curves_for(arms, policies=4, max_pulls=10)
     for t in range(4):
         for r in range(len(curve)):
-            assert reported[r, t] in pulled[r, :t + 1]
+            assert reported[r, t] in pulled[r, : t + 1]
     np.testing.assert_array_equal(curve[:, 0], np.array(arms)[pulled[:, 0], 0])
-    assert (np.diff(curve, axis=1) >= 0).all()  # deterministic arms: the best pulled so far only improves
+    assert (
+        np.diff(curve, axis=1) >= 0
+    ).all()  # deterministic arms: the best pulled so far only improves
 
 
 def test_a_distractor_is_preferred_early_then_the_curve_recovers():
-    best, distractor, weak = [1.0] * 10, [0.0, 1.8] * 5, [0.2] * 10  # distractor: lower mean, higher max
-    curve, _, reported = curves_for([best, distractor, weak], policies=3, max_pulls=300, repeats=600)
+    best, distractor, weak = (
+        [1.0] * 10,
+        [0.0, 1.8] * 5,
+        [0.2] * 10,
+    )  # distractor: lower mean, higher max
+    curve, _, reported = curves_for(
+        [best, distractor, weak], policies=3, max_pulls=300, repeats=600
+    )
     early, late = (reported[:, 2] == 1).mean(), (reported[:, -1] == 1).mean()
     assert early > late + 0.2, (early, late)
     assert curve[:, 2].mean() < curve[:, -1].mean() and curve[:, -1].mean() > 0.97
@@ -56,26 +66,33 @@ def exact_released_curve(det, noisy, alpha=2.0, max_pulls=200):
     lo, hi, true_noisy = noisy[0], noisy[1], (noisy[0] + noisy[1]) / 2
     n_c, h_c = np.meshgrid(np.arange(max_pulls + 1), np.arange(max_pulls + 1), indexing="ij")
     prob = np.zeros((max_pulls + 1, max_pulls + 1))
-    prob[0, 0], prob[1, 0], prob[1, 1] = 0.5, 0.25, 0.25  # first pull: the deterministic arm or the noisy one
+    prob[0, 0], prob[1, 0], prob[1, 1] = (
+        0.5,
+        0.25,
+        0.25,
+    )  # first pull: the deterministic arm or the noisy one
     mean, second = np.zeros(max_pulls), np.zeros(max_pulls)
     for t in range(1, max_pulls + 1):  # t pulls done
         n_det = t - n_c
         emp = np.where(n_c > 0, (h_c * hi + (n_c - h_c) * lo) / np.maximum(n_c, 1), -np.inf)
         reported = np.where((n_det > 0) & (emp < det), det, true_noisy)
-        mean[t - 1], second[t - 1] = (prob * reported).sum(), (prob * reported ** 2).sum()
+        mean[t - 1], second[t - 1] = (prob * reported).sum(), (prob * reported**2).sum()
         if t == max_pulls:
             break
         if t == 1:  # the second pull takes the arm not yet pulled
             pull_noisy = n_c == 0
         else:
-            bonus = lambda n: np.sqrt(alpha * np.log(t + 1) / np.maximum(n, 1))
+
+            def bonus(n):
+                return np.sqrt(alpha * np.log(t + 1) / np.maximum(n, 1))
+
             pull_noisy = emp + bonus(n_c) > det + bonus(n_det)
         stay = np.where(pull_noisy, 0.0, prob)
         moved = np.where(pull_noisy, prob, 0.0) / 2
         prob = stay.copy()
         prob[1:, :] += moved[:-1, :]  # a low episode
         prob[1:, 1:] += moved[:-1, :-1]  # a high one
-    return mean, np.sqrt(np.maximum(second - mean ** 2, 0))
+    return mean, np.sqrt(np.maximum(second - mean**2, 0))
 
 
 def test_curve_matches_the_released_protocol_within_its_interval():
@@ -85,12 +102,19 @@ def test_curve_matches_the_released_protocol_within_its_interval():
     curve (20,000 repeats) must lie inside it at every pull count from 1 to 200. Rescaling the rewards to [0, 1] by the
     group's range (the previous protocol here) moves it outside."""
     pairs = [exact_released_curve(61.3, (20.1, 90.2)), exact_released_curve(40.7, (20.1, 90.2))]
-    pairs.append((np.r_[51.0, np.full(199, 61.3)], np.r_[10.3, np.zeros(199)]))  # A and B: exact by hand
+    pairs.append(
+        (np.r_[51.0, np.full(199, 61.3)], np.r_[10.3, np.zeros(199)])
+    )  # A and B: exact by hand
     mean = np.mean([m for m, _ in pairs], axis=0)
-    sigma = np.sqrt(np.mean([s ** 2 + m ** 2 for m, s in pairs], axis=0) - mean ** 2)
-    curve, _, _ = curves_for([[61.3, 61.3], [40.7, 40.7], [20.1, 90.2]], policies=2, max_pulls=200, repeats=20_000)
+    sigma = np.sqrt(np.mean([s**2 + m**2 for m, s in pairs], axis=0) - mean**2)
+    curve, _, _ = curves_for(
+        [[61.3, 61.3], [40.7, 40.7], [20.1, 90.2]], policies=2, max_pulls=200, repeats=20_000
+    )
     gap = np.abs(curve.mean(0) - mean)
-    assert (gap <= 1.96 * sigma / np.sqrt(1000) + 1e-9).all(), (np.flatnonzero(gap > 1.96 * sigma / np.sqrt(1000)), gap.max())
+    assert (gap <= 1.96 * sigma / np.sqrt(1000) + 1e-9).all(), (
+        np.flatnonzero(gap > 1.96 * sigma / np.sqrt(1000)),
+        gap.max(),
+    )
 
 
 def test_bootstrap_ci_contains_the_mean_and_shrinks_with_repeats():
@@ -105,17 +129,35 @@ def test_bootstrap_ci_contains_the_mean_and_shrinks_with_repeats():
 
 
 def write_record(bc, tmp_path, algorithm, dataset, returns):
-    info = DatasetInfo(dataset, gym.spec("InvertedPendulum-v5"), np.array([-3.0]), np.array([3.0]), 0.0, 100.0,
-                       np.array([10]))
+    info = DatasetInfo(
+        dataset,
+        gym.spec("InvertedPendulum-v5"),
+        np.array([-3.0]),
+        np.array([3.0]),
+        0.0,
+        100.0,
+        np.array([10]),
+    )
     args = bc.Args(results_dir=str(tmp_path))
-    return records.write_record(f"{algorithm}.py", args, info, np.asarray(returns, float),
-                                {"actor": {"w": np.zeros(2)}}, [], None, 1.0)
+    return records.write_record(
+        f"{algorithm}.py",
+        args,
+        info,
+        np.asarray(returns, float),
+        {"actor": {"w": np.zeros(2)}},
+        [],
+        None,
+        1.0,
+    )
 
 
 def test_grouping_reads_content_and_skips_foreign_or_truncated_files(tmp_path, capsys):
     bc = load_method("bc")
-    names = [("td3_bc", "ns/my_env-x/data_set-v0"), ("td3-bc_v2", "ns/my_env-x/data_set-v0"),
-             ("td3_bc", "D4RL/antmaze/large-diverse-v1")]
+    names = [
+        ("td3_bc", "ns/my_env-x/data_set-v0"),
+        ("td3-bc_v2", "ns/my_env-x/data_set-v0"),
+        ("td3_bc", "D4RL/antmaze/large-diverse-v1"),
+    ]
     for algo, ds in names:
         for k in range(3):
             write_record(bc, tmp_path, algo, ds, [10.0 * k, 10.0 * k + 2])
@@ -124,12 +166,19 @@ def test_grouping_reads_content_and_skips_foreign_or_truncated_files(tmp_path, c
     (tmp_path / "truncated.npz").write_bytes(good.read_bytes()[:200])
     with pytest.warns(UserWarning, match="skipping"):
         groups = bandit.load_groups(tmp_path)
-    assert sorted((g.algorithm, g.dataset, len(g.counts)) for g in groups) == sorted((a, d, 3) for a, d in names)
-    csv_path = bandit.run(bandit.BanditArgs(results_dir=str(tmp_path), repeats=50, bootstrap=100, max_pulls=20))
+    assert sorted((g.algorithm, g.dataset, len(g.counts)) for g in groups) == sorted(
+        (a, d, 3) for a, d in names
+    )
+    csv_path = bandit.run(
+        bandit.BanditArgs(results_dir=str(tmp_path), repeats=50, bootstrap=100, max_pulls=20)
+    )
     out = capsys.readouterr().out
     assert "N=1" in out and "N=20" in out and "normalised score" in out
     assert len(csv_path.read_text().splitlines()) == 1 + 3 * 20
-    assert len(list(csv_path.parent.glob("tuning-*.png"))) == 2 and len(list(csv_path.parent.glob("policies-*.png"))) == 3
+    assert (
+        len(list(csv_path.parent.glob("tuning-*.png"))) == 2
+        and len(list(csv_path.parent.glob("policies-*.png"))) == 3
+    )
 
 
 def test_sweep_runs_resumes_and_survives_a_failing_run(sweep_config, tmp_path):
@@ -145,7 +194,9 @@ def test_sweep_runs_resumes_and_survives_a_failing_run(sweep_config, tmp_path):
     # A run made to fail (num_updates not a multiple of eval_interval) does not stop the others.
     cfg["parameters"]["num_updates"] = {"values": [200, 250]}
     path.write_text(yaml.safe_dump(cfg))
-    mixed = sweep(SweepArgs(config=str(path), runs=6, workers=2, results_dir=str(tmp_path / "mixed")))
+    mixed = sweep(
+        SweepArgs(config=str(path), runs=6, workers=2, results_dir=str(tmp_path / "mixed"))
+    )
     assert mixed["failed"] and mixed["done"] + len(mixed["failed"]) == 6 and mixed["done"] > 0
     assert all("must be a multiple" in Path(log).read_text() for log in mixed["failed"])
     assert len(list(iter_records(tmp_path / "mixed"))) == mixed["done"]
@@ -153,9 +204,11 @@ def test_sweep_runs_resumes_and_survives_a_failing_run(sweep_config, tmp_path):
 
 def test_sweep_rejects_bad_configs_before_running(sweep_config, tmp_path):
     path, cfg = sweep_config
-    for change, message in [({"learning_rate": {"value": 1e-3}}, "unknown parameter"),
-                            ({"batch_size": {"value": "big"}}, "batch_size='big' is not accepted"),
-                            ({"seed": {"value": 0}}, "'seed' must be a swept value")]:
+    for change, message in [
+        ({"learning_rate": {"value": 1e-3}}, "unknown parameter"),
+        ({"batch_size": {"value": "big"}}, "batch_size='big' is not accepted"),
+        ({"seed": {"value": 0}}, "'seed' must be a swept value"),
+    ]:
         bad = {**cfg, "parameters": {**cfg["parameters"], **change}}
         path.write_text(yaml.safe_dump(bad))
         with pytest.raises(ConfigError, match=message):
@@ -169,30 +222,47 @@ def test_sweep_rejects_bad_configs_before_running(sweep_config, tmp_path):
 CONFIG_PROGRAMS = {"lb_sac": "sac_n"}  # configs of a method file named otherwise
 
 
-@pytest.mark.parametrize("config", sorted((REPO / "configs" / "algorithms").glob("*.yaml")), ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "config", sorted((REPO / "configs" / "algorithms").glob("*.yaml")), ids=lambda p: p.stem
+)
 def test_every_config_parses_with_its_methods_args(config):
     program, Args, fixed, swept = load_config(str(config), None, ())
     assert program.stem == CONFIG_PROGRAMS.get(config.stem, config.stem) and "seed" in swept
     raw = yaml.safe_load(config.read_text())
-    assert raw["method"] == "random" and all(set(v) & {"value", "values"} for v in raw["parameters"].values())
+    assert raw["method"] == "random" and all(
+        set(v) & {"value", "values"} for v in raw["parameters"].values()
+    )
     for key, values in swept.items():
         for v in values:
             assert getattr(parse_method_args(Args, {**fixed, key: v}), key) == v
 
 
 def test_lb_sac_is_sac_n_with_the_published_large_batch_settings():
-    program, Args, fixed, swept = load_config(str(REPO / "configs" / "algorithms" / "lb_sac.yaml"), None, ())
+    program, Args, fixed, swept = load_config(
+        str(REPO / "configs" / "algorithms" / "lb_sac.yaml"), None, ()
+    )
     args = parse_method_args(Args, fixed)
     assert program.name == "sac_n.py" and set(swept) == {"seed"}
-    assert (args.batch_size, args.lr, args.num_critics, args.num_updates) == (10_000, 0.0018, 10, 300_000)
+    assert (args.batch_size, args.lr, args.num_critics, args.num_updates) == (
+        10_000,
+        0.0018,
+        10,
+        300_000,
+    )
     assert args.hidden_dims == (256, 256, 256) and args.num_updates % args.eval_interval == 0
 
 
 def test_booleans_reach_the_cli_as_wandb_passes_them():
     import tyro
+
     Args = load_method("td3_bc").Args
     for text, value in [("False", False), ("True", True)]:
-        parsed = tyro.cli(Args, args=[f"--normalize_obs={text}"], config=(tyro.conf.FlagConversionOff,), use_underscores=True)
+        parsed = tyro.cli(
+            Args,
+            args=[f"--normalize_obs={text}"],
+            config=(tyro.conf.FlagConversionOff,),
+            use_underscores=True,
+        )
         assert parsed.normalize_obs is value
     assert parse_method_args(Args, {"normalize_obs": False}).normalize_obs is False
 
@@ -201,29 +271,59 @@ def test_sweep_groups_records_and_never_mixes_fixed_arguments(sweep_config, tmp_
     path, cfg = sweep_config
     results = tmp_path / "results"
     sweep(SweepArgs(config=str(path), runs=2, workers=2, results_dir=str(results)))
-    assert {r.meta["group"] for r in iter_records(results)} == {"bc"}  # default group: the config file's stem
-    with pytest.raises(ConfigError, match=r"other fixed arguments \(eval_final_episodes=3 there, 4 here\).*--group"):
-        sweep(SweepArgs(config=str(path), runs=2, results_dir=str(results), set=("eval_final_episodes=4",)))
-    sweep(SweepArgs(config=str(path), runs=2, workers=2, results_dir=str(results), set=("eval_final_episodes=4",),
-                    group="bc-long"))
+    assert {r.meta["group"] for r in iter_records(results)} == {
+        "bc"
+    }  # default group: the config file's stem
+    with pytest.raises(
+        ConfigError, match=r"other fixed arguments \(eval_final_episodes=3 there, 4 here\).*--group"
+    ):
+        sweep(
+            SweepArgs(
+                config=str(path), runs=2, results_dir=str(results), set=("eval_final_episodes=4",)
+            )
+        )
+    sweep(
+        SweepArgs(
+            config=str(path),
+            runs=2,
+            workers=2,
+            results_dir=str(results),
+            set=("eval_final_episodes=4",),
+            group="bc-long",
+        )
+    )
     groups = bandit.load_groups(results)
     assert sorted((g.label, len(g.counts)) for g in groups) == [("bc", 2), ("bc [bc-long]", 2)]
     assert all("seed" in g.varying and "eval_final_episodes" not in g.varying for g in groups)
-    csv_path = bandit.run(bandit.BanditArgs(results_dir=str(results), repeats=20, bootstrap=20, max_pulls=5, plots=False))
+    csv_path = bandit.run(
+        bandit.BanditArgs(
+            results_dir=str(results), repeats=20, bootstrap=20, max_pulls=5, plots=False
+        )
+    )
     out = capsys.readouterr().out
     assert "2 group(s)" in out and "bc [bc-long] on" in out and "arguments that vary:" in out
-    assert {line.split(",")[1] for line in csv_path.read_text().splitlines()[1:]} == {"bc", "bc-long"}
+    assert {line.split(",")[1] for line in csv_path.read_text().splitlines()[1:]} == {
+        "bc",
+        "bc-long",
+    }
 
 
-@pytest.mark.parametrize("command, flags", [
-    (["-m", "unifloral_kit.bandit"], ["--results_dir", "--max_pulls", "--plots {True,False}"]),
-    (["-m", "unifloral_kit.sweep"], ["--results_dir", "--sweep_seed", "--group"]),
-    (["benchmarks/throughput.py"], ["--chunk_updates", "--eval_workers"]),
-], ids=["bandit", "sweep", "throughput"])
+@pytest.mark.parametrize(
+    "command, flags",
+    [
+        (["-m", "unifloral_kit.bandit"], ["--results_dir", "--max_pulls", "--plots {True,False}"]),
+        (["-m", "unifloral_kit.sweep"], ["--results_dir", "--sweep_seed", "--group"]),
+        (["benchmarks/throughput.py"], ["--chunk_updates", "--eval_workers"]),
+    ],
+    ids=["bandit", "sweep", "throughput"],
+)
 def test_scripts_take_flags_as_the_method_files_do(command, flags):
     import subprocess
     import sys
-    out = subprocess.run([sys.executable, *command, "--help"], capture_output=True, text=True, cwd=REPO)
+
+    out = subprocess.run(
+        [sys.executable, *command, "--help"], capture_output=True, text=True, cwd=REPO
+    )
     assert out.returncode == 0, out.stderr
     for flag in flags:
         assert flag in out.stdout, flag
@@ -233,27 +333,57 @@ def test_scripts_take_flags_as_the_method_files_do(command, flags):
 def test_bandit_cli_takes_boolean_values(tmp_path):
     import subprocess
     import sys
-    out = subprocess.run([sys.executable, "-m", "unifloral_kit.bandit", "--results_dir", str(tmp_path), "--plots", "False"],
-                         capture_output=True, text=True, cwd=REPO)
+
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "unifloral_kit.bandit",
+            "--results_dir",
+            str(tmp_path),
+            "--plots",
+            "False",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
     assert out.returncode != 0 and "no result records" in out.stderr, out.stderr
 
 
 def test_summary_figure_and_table_for_two_methods_on_two_datasets(tmp_path):
     bc = load_method("bc")
-    for algorithm, dataset, base in [("td3_bc", "ns/a-v0", 50), ("bc", "ns/a-v0", 30), ("td3_bc", "ns/b-v0", 10),
-                                     ("bc", "ns/b-v0", 20)]:
+    for algorithm, dataset, base in [
+        ("td3_bc", "ns/a-v0", 50),
+        ("bc", "ns/a-v0", 30),
+        ("td3_bc", "ns/b-v0", 10),
+        ("bc", "ns/b-v0", 20),
+    ]:
         for k in range(3):
             write_record(bc, tmp_path, algorithm, dataset, [base + k, base + k + 1.0])
-    bandit.run(bandit.BanditArgs(results_dir=str(tmp_path), repeats=50, bootstrap=50, max_pulls=100))
+    bandit.run(
+        bandit.BanditArgs(results_dir=str(tmp_path), repeats=50, bootstrap=50, max_pulls=100)
+    )
     out = tmp_path / "bandit"
     assert (out / "summary.png").stat().st_size > 10_000
     lines = (out / "summary.md").read_text().splitlines()
-    header = [c.strip() for c in next(ln for ln in lines if ln.startswith("| method")).split("|")[2:-1]]
-    assert header == [f"ns/{d}-v0 @ {p}" for d in "ab" for p in (1, 10, 100)] + [f"IQM @ {p}" for p in (1, 10, 100)]
-    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]]
-            for ln in lines if ln.startswith("| ") and not ln.startswith("| method")}
-    assert set(rows) == {"bc", "td3_bc"} and all(len(r) == 9 and all("[" in c for c in r) for r in rows.values())
-    assert all(c.startswith("**") for c in rows["td3_bc"][:3] + rows["bc"][3:6])  # the better method, bold
+    header = [
+        c.strip() for c in next(ln for ln in lines if ln.startswith("| method")).split("|")[2:-1]
+    ]
+    assert header == [f"ns/{d}-v0 @ {p}" for d in "ab" for p in (1, 10, 100)] + [
+        f"IQM @ {p}" for p in (1, 10, 100)
+    ]
+    rows = {
+        ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]]
+        for ln in lines
+        if ln.startswith("| ") and not ln.startswith("| method")
+    }
+    assert set(rows) == {"bc", "td3_bc"} and all(
+        len(r) == 9 and all("[" in c for c in r) for r in rows.values()
+    )
+    assert all(
+        c.startswith("**") for c in rows["td3_bc"][:3] + rows["bc"][3:6]
+    )  # the better method, bold
     assert not any(c.startswith("**") for c in rows["bc"][:3] + rows["td3_bc"][3:6])
 
 
@@ -270,13 +400,25 @@ def test_sweep_through_submitits_local_executor_and_rerun_submits_nothing(sweep_
 def test_slurm_needs_a_partition(sweep_config, tmp_path):
     path, _ = sweep_config
     with pytest.raises(ConfigError, match="--slurm_partition"):
-        sweep(SweepArgs(config=str(path), runs=1, results_dir=str(tmp_path / "r"), executor="slurm"))
+        sweep(
+            SweepArgs(config=str(path), runs=1, results_dir=str(tmp_path / "r"), executor="slurm")
+        )
 
 
 def test_slurm_off_a_cluster_says_what_to_use_instead(sweep_config, tmp_path):
     if shutil.which("srun"):
         pytest.skip("this machine has SLURM")
     path, _ = sweep_config
-    with pytest.raises(ConfigError, match="srun and sbatch.*--executor subprocess.*--executor local") as e:
-        sweep(SweepArgs(config=str(path), runs=1, results_dir=str(tmp_path / "r"), executor="slurm", slurm_partition="gpu"))
+    with pytest.raises(
+        ConfigError, match="srun and sbatch.*--executor subprocess.*--executor local"
+    ) as e:
+        sweep(
+            SweepArgs(
+                config=str(path),
+                runs=1,
+                results_dir=str(tmp_path / "r"),
+                executor="slurm",
+                slurm_partition="gpu",
+            )
+        )
     assert "\n" not in str(e.value) and not (tmp_path / "r" / "submitit").exists()

@@ -12,20 +12,37 @@ from flax import serialization
 from flax.traverse_util import flatten_dict
 
 from conftest import REPO, episode_mean_return, load_method
-from unifloral_kit.methods import UNIFLORAL_NAMES, unifloral_args, unifloral_config_args as config_args
+from unifloral_kit.methods import (
+    UNIFLORAL_NAMES,
+    unifloral_args,
+    unifloral_config_args as config_args,
+)
 from unifloral_kit.records import iter_records, load_record
 from unifloral_kit.sweep import SweepArgs, load_config, sweep
 
 uni = load_method("unifloral")
 PRIOR = ("bc", "td3_bc", "iql", "rebrac", "sac_n", "edac")
 NEW = ("td3_awr", "mobrac")
-SWEPT_VALUES = {"rebrac": dict(actor_bc_coef=0.1), "sac_n": dict(num_critics=3), "edac": dict(num_critics=3, eta=5.0)}
-RUN = dict(eval_interval=1000, eval_episodes=3, eval_workers=5, eval_final_episodes=10, batch_size=64,
-           actor_hidden_dims=(64, 64), critic_hidden_dims=(64, 64))
+SWEPT_VALUES = {
+    "rebrac": dict(actor_bc_coef=0.1),
+    "sac_n": dict(num_critics=3),
+    "edac": dict(num_critics=3, eta=5.0),
+}
+RUN = dict(
+    eval_interval=1000,
+    eval_episodes=3,
+    eval_workers=5,
+    eval_final_episodes=10,
+    batch_size=64,
+    actor_hidden_dims=(64, 64),
+    critic_hidden_dims=(64, 64),
+)
 
 
 def config(name: str) -> dict:
-    return yaml.safe_load((REPO / "configs" / "unifloral" / f"{name}.yaml").read_text())["parameters"]
+    return yaml.safe_load((REPO / "configs" / "unifloral" / f"{name}.yaml").read_text())[
+        "parameters"
+    ]
 
 
 def assert_same(standalone_state, unified_state, rtol):
@@ -37,7 +54,9 @@ def assert_same(standalone_state, unified_state, rtol):
         assert theirs.keys() == ours.keys(), (part, sorted(set(theirs) ^ set(ours)))
         for key in theirs:
             x, y = np.asarray(ours[key], np.float64), np.asarray(theirs[key], np.float64)
-            np.testing.assert_allclose(x, y, rtol=0, atol=rtol * np.abs(y).max() + 1e-30, err_msg=f"{part}/{key}")
+            np.testing.assert_allclose(
+                x, y, rtol=0, atol=rtol * np.abs(y).max() + 1e-30, err_msg=f"{part}/{key}"
+            )
 
 
 @pytest.mark.parametrize("name", PRIOR)
@@ -48,67 +67,121 @@ def test_config_is_the_standalone_method(name, hopper_random):
     is 0.1 x the gradient, the second 0.001 x its square) and, after 20 updates, the same parameters and optimiser state."""
     method = load_method(name)
     depth = len(method.Args().hidden_dims)
-    standalone = method.Args(batch_size=32, hidden_dims=(16,) * depth, num_updates=100, **SWEPT_VALUES.get(name, {}))
+    standalone = method.Args(
+        batch_size=32, hidden_dims=(16,) * depth, num_updates=100, **SWEPT_VALUES.get(name, {})
+    )
     unified = unifloral_args(name, standalone)
     data = jax.device_put(method.load_dataset(hopper_random)[0])
     key = jax.random.PRNGKey(0)
-    theirs, ours = method.create_state(standalone, 11, 3, key), uni.create_state(unified, 11, 3, key)
+    theirs, ours = (
+        method.create_state(standalone, 11, 3, key),
+        uni.create_state(unified, 11, 3, key),
+    )
     assert_same(theirs, ours, rtol=0)  # initialisation: bit for bit
 
-    their_step, our_step = jax.jit(method.make_train_step(standalone, data)), jax.jit(uni.make_train_step(unified, data))
-    (theirs_1, their_losses), (ours_1, our_losses) = their_step(theirs, jax.random.PRNGKey(1)), our_step(ours, jax.random.PRNGKey(1))
+    their_step, our_step = (
+        jax.jit(method.make_train_step(standalone, data)),
+        jax.jit(uni.make_train_step(unified, data)),
+    )
+    (theirs_1, their_losses), (ours_1, our_losses) = (
+        their_step(theirs, jax.random.PRNGKey(1)),
+        our_step(ours, jax.random.PRNGKey(1)),
+    )
     assert their_losses.keys() == our_losses.keys()
     for k in their_losses:
         np.testing.assert_allclose(our_losses[k], their_losses[k], rtol=1e-5, err_msg=k)
     assert_same(theirs_1, ours_1, rtol=1e-5)
 
     keys = jax.random.split(jax.random.PRNGKey(2), 20)
-    theirs_20 = jax.jit(lambda s: jax.lax.scan(method.make_train_step(standalone, data), s, keys)[0])(theirs)
+    theirs_20 = jax.jit(
+        lambda s: jax.lax.scan(method.make_train_step(standalone, data), s, keys)[0]
+    )(theirs)
     ours_20 = jax.jit(lambda s: jax.lax.scan(uni.make_train_step(unified, data), s, keys)[0])(ours)
     assert_same(theirs_20, ours_20, rtol=1e-4)
 
 
 @pytest.mark.parametrize("name", PRIOR)
 def test_config_keeps_the_standalone_methods_settings_and_ranges(name):
-    theirs = yaml.safe_load((REPO / "configs" / "algorithms" / f"{name}.yaml").read_text())["parameters"]
+    theirs = yaml.safe_load((REPO / "configs" / "algorithms" / f"{name}.yaml").read_text())[
+        "parameters"
+    ]
     ours = config(name)
     for key, spec in theirs.items():
         assert ours[UNIFLORAL_NAMES.get(key, key)] == spec, key
     assert ours["actor_lr"] == theirs["lr"]
 
 
-MODEL_SETTINGS = {"dynamics", "rollout_interval", "rollout_batch_size", "rollout_length", "model_retain_epochs",
-                  "real_ratio", "penalty_coef", "penalty_type"}
+MODEL_SETTINGS = {
+    "dynamics",
+    "rollout_interval",
+    "rollout_batch_size",
+    "rollout_length",
+    "model_retain_epochs",
+    "real_ratio",
+    "penalty_coef",
+    "penalty_type",
+}
 
 
 @pytest.mark.parametrize("name", PRIOR + NEW + ("rebrac_paper",))
 def test_every_config_sets_every_switch_and_passes_the_sweep_runners_checks(name):
-    program, Args, fixed, swept = load_config(str(REPO / "configs" / "unifloral" / f"{name}.yaml"), None, ())
+    program, Args, fixed, swept = load_config(
+        str(REPO / "configs" / "unifloral" / f"{name}.yaml"), None, ()
+    )
     fields = [f.name for f in dataclasses.fields(Args)]
-    switches = set(fields[fields.index("lr"):]) - ({"dynamics"} if fixed["model_based"] else MODEL_SETTINGS)
-    assert program.stem == "unifloral" and "seed" in swept and switches <= set(fixed) | set(swept), switches - set(fixed) - set(swept)
+    switches = set(fields[fields.index("lr") :]) - (
+        {"dynamics"} if fixed["model_based"] else MODEL_SETTINGS
+    )
+    assert (
+        program.stem == "unifloral" and "seed" in swept and switches <= set(fixed) | set(swept)
+    ), switches - set(fixed) - set(swept)
 
 
 def test_one_compiled_program_serves_every_value_of_a_traced_switch(pendulum_random):
-    args = config_args("td3_bc", actor_q_coef=2.5, batch_size=16, actor_hidden_dims=(8,), critic_hidden_dims=(8,))
+    args = config_args(
+        "td3_bc", actor_q_coef=2.5, batch_size=16, actor_hidden_dims=(8,), critic_hidden_dims=(8,)
+    )
     data = jax.device_put(uni.load_dataset(pendulum_random)[0])
     state = uni.create_state(args, 4, 1, jax.random.PRNGKey(0))
     step = jax.jit(uni.make_train_step(args, data))
-    results = [step(state._replace(hyper={**state.hyper, "actor_q_coef": np.float32(a)}), jax.random.PRNGKey(1))[1]["actor_loss"]
-               for a in (1.0, 2.5, 4.0)]
+    results = [
+        step(
+            state._replace(hyper={**state.hyper, "actor_q_coef": np.float32(a)}),
+            jax.random.PRNGKey(1),
+        )[1]["actor_loss"]
+        for a in (1.0, 2.5, 4.0)
+    ]
     assert step._cache_size() == 1 and len(set(map(float, results))) == 3
 
 
-@pytest.mark.parametrize("overrides, messages", [
-    (dict(deterministic=True, entropy_loss=True), ["--entropy_loss True needs a stochastic actor"]),
-    (dict(deterministic=True, tanh_mean=False), ["--deterministic True needs --tanh_mean True"]),
-    (dict(use_awr=True, actor_bc_coef=0.0), ["--use_awr True weights the BC term"]),
-    (dict(actor_q_coef=0.0, actor_bc_coef=0.0), ["the actor loss is empty"]),
-    (dict(diversity_coef=1.0, num_critics=1, value_expectile=1.0),
-     ["--diversity_coef needs --num_critics of at least 2", r"--value_expectile must be in \(0, 1\)"]),
-    (dict(model_based=True, normalize_obs=True, rollout_length=0),  # the world model's settings: one line
-     ["--rollout_length must be positive.*--normalize_obs True is not supported"]),
-])
+@pytest.mark.parametrize(
+    "overrides, messages",
+    [
+        (
+            dict(deterministic=True, entropy_loss=True),
+            ["--entropy_loss True needs a stochastic actor"],
+        ),
+        (
+            dict(deterministic=True, tanh_mean=False),
+            ["--deterministic True needs --tanh_mean True"],
+        ),
+        (dict(use_awr=True, actor_bc_coef=0.0), ["--use_awr True weights the BC term"]),
+        (dict(actor_q_coef=0.0, actor_bc_coef=0.0), ["the actor loss is empty"]),
+        (
+            dict(diversity_coef=1.0, num_critics=1, value_expectile=1.0),
+            [
+                "--diversity_coef needs --num_critics of at least 2",
+                r"--value_expectile must be in \(0, 1\)",
+            ],
+        ),
+        (
+            dict(
+                model_based=True, normalize_obs=True, rollout_length=0
+            ),  # the world model's settings: one line
+            ["--rollout_length must be positive.*--normalize_obs True is not supported"],
+        ),
+    ],
+)
 def test_contradictory_switches_fail_before_compiling_one_line_each(overrides, messages):
     with pytest.raises(SystemExit) as e:
         uni.create_state(uni.Args(**overrides), 4, 1, jax.random.PRNGKey(0))
@@ -120,8 +193,17 @@ def test_contradictory_switches_fail_before_compiling_one_line_each(overrides, m
 
 def test_td3_awr_beats_the_random_dataset(pendulum_random, tmp_path):
     """The config's fixed settings, values from its swept ranges, small networks and batches: 2000 updates."""
-    args = config_args("td3_awr", dataset=pendulum_random, num_updates=2000, results_dir=str(tmp_path), **RUN,
-                       actor_bc_coef=0.1, critic_bc_coef=0.01, awr_temperature=3.0, value_expectile=0.7)
+    args = config_args(
+        "td3_awr",
+        dataset=pendulum_random,
+        num_updates=2000,
+        results_dir=str(tmp_path),
+        **RUN,
+        actor_bc_coef=0.1,
+        critic_bc_coef=0.01,
+        awr_temperature=3.0,
+        value_expectile=0.7,
+    )
     rec = load_record(uni.main(args))
     assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
 
@@ -131,26 +213,55 @@ def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(pendulum_
     one, trained here first), passes it to the run, and the policy beats the random dataset."""
     results = tmp_path / "results"
     dyn = load_method("dynamics")
-    model = dyn.main(dyn.Args(dataset=pendulum_random, results_dir=str(results), num_epochs=60, patience=10,
-                              num_layers=3, layer_size=64, batch_size=64))
-    small = {**RUN, "num_updates": 2000, "rollout_batch_size": 500, "rollout_interval": 250, "rollout_length": 5,
-             "actor_bc_coef": 0.1, "critic_bc_coef": 0.01, "penalty_coef": 1.0}
-    out = sweep(SweepArgs(config=str(REPO / "configs/unifloral/mobrac.yaml"), dataset=pendulum_random, runs=1, workers=1,
-                          results_dir=str(results), set=tuple(f"{k}={list(v) if isinstance(v, tuple) else v}" for k, v in small.items())))
+    model = dyn.main(
+        dyn.Args(
+            dataset=pendulum_random,
+            results_dir=str(results),
+            num_epochs=60,
+            patience=10,
+            num_layers=3,
+            layer_size=64,
+            batch_size=64,
+        )
+    )
+    small = {
+        **RUN,
+        "num_updates": 2000,
+        "rollout_batch_size": 500,
+        "rollout_interval": 250,
+        "rollout_length": 5,
+        "actor_bc_coef": 0.1,
+        "critic_bc_coef": 0.01,
+        "penalty_coef": 1.0,
+    }
+    out = sweep(
+        SweepArgs(
+            config=str(REPO / "configs/unifloral/mobrac.yaml"),
+            dataset=pendulum_random,
+            runs=1,
+            workers=1,
+            results_dir=str(results),
+            set=tuple(f"{k}={list(v) if isinstance(v, tuple) else v}" for k, v in small.items()),
+        )
+    )
     assert out["done"] == 1
     (rec,) = list(iter_records(results))
     assert rec.meta["args"]["dynamics"] == str(model) and rec.meta["args"]["model_based"] is True
     assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
 
 
-IMPLIED = {"iql": {"deterministic_eval": True}}  # what a file does without a setting for it: IQL evaluates the mean
+IMPLIED = {
+    "iql": {"deterministic_eval": True}
+}  # what a file does without a setting for it: IQL evaluates the mean
 
 
 def standalone_values(name: str) -> dict:
     """What a standalone run of `name` uses, in unifloral's names: its Args defaults, overridden by the fixed values of
     configs/algorithms/<name>.yaml (its swept settings left out: their ranges are compared above)."""
     method = load_method(name)
-    spec = yaml.safe_load((REPO / "configs" / "algorithms" / f"{name}.yaml").read_text())["parameters"]
+    spec = yaml.safe_load((REPO / "configs" / "algorithms" / f"{name}.yaml").read_text())[
+        "parameters"
+    ]
     values = dict(IMPLIED.get(name, {}))
     for field in dataclasses.fields(method.Args):
         if "values" in spec.get(field.name, {}):
@@ -172,10 +283,20 @@ def test_every_fixed_value_of_a_prior_config_is_the_standalone_files(name):
     unified config share has the same value in both (the equivalence test above sets the sizes itself, so it cannot)."""
     theirs, ours = standalone_values(name), config(name)
     shared = [k for k in theirs if k in ours and "value" in ours[k]]
-    assert {"actor_hidden_dims", "critic_hidden_dims", "batch_size", "actor_lr", "num_updates"} <= set(shared), shared
+    assert {
+        "actor_hidden_dims",
+        "critic_hidden_dims",
+        "batch_size",
+        "actor_lr",
+        "num_updates",
+    } <= set(shared), shared
     for key in shared:
         value = ours[key]["value"]
-        assert (tuple(value) if isinstance(value, list) else value) == theirs[key], (key, value, theirs[key])
+        assert (tuple(value) if isinstance(value, list) else value) == theirs[key], (
+            key,
+            value,
+            theirs[key],
+        )
 
 
 def actor_objective(args, state, batch, actor_params):
@@ -187,50 +308,101 @@ def actor_objective(args, state, batch, actor_params):
     bc = error.mean(-1) if args.bc_mean_over_actions else error.sum(-1)
     weight = 1.0
     if args.use_awr:
-        advantage = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0) - state.value.apply_fn(state.value.params, batch.obs)
-        weight = jax.numpy.minimum(jax.numpy.exp(args.awr_temperature * advantage), args.awr_exp_adv_clip)
-    q_all = state.critic.apply_fn(state.critic_target if args.q_target_in_actor else state.critic.params, batch.obs, policy_action)
+        advantage = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(
+            0
+        ) - state.value.apply_fn(state.value.params, batch.obs)
+        weight = jax.numpy.minimum(
+            jax.numpy.exp(args.awr_temperature * advantage), args.awr_exp_adv_clip
+        )
+    q_all = state.critic.apply_fn(
+        state.critic_target if args.q_target_in_actor else state.critic.params,
+        batch.obs,
+        policy_action,
+    )
     q = {"min": q_all.min(0), "mean": q_all.mean(0), "first": q_all[0]}[args.aggregate_q]
     scale = jax.lax.stop_gradient(1 / (jax.numpy.abs(q).mean() + 1e-7))
     return (args.actor_bc_coef * weight * bc - args.actor_q_coef * scale * q).mean()
 
 
-@pytest.mark.parametrize("name, overrides", [
-    ("td3_awr", {}),
-    ("td3_awr", dict(q_target_in_actor=True, aggregate_q="mean")),
-    ("td3_bc", dict(actor_q_coef=2.5, q_target_in_actor=True)),
-])
+@pytest.mark.parametrize(
+    "name, overrides",
+    [
+        ("td3_awr", {}),
+        ("td3_awr", dict(q_target_in_actor=True, aggregate_q="mean")),
+        ("td3_bc", dict(actor_q_coef=2.5, q_target_in_actor=True)),
+    ],
+)
 def test_the_actor_loss_and_its_gradient_are_the_formula(name, overrides, hopper_random):
     """One update with the critics' and value's learning rate 0, so the actor step reads the initial networks; the
     target critics are moved away from the critics, so reading one for the other shows. The logged actor loss is the
     formula's value and Adam's first moment after one step is 0.1 x the formula's gradient."""
-    args = config_args(name, **{**overrides, **dict(lr=0.0, batch_size=32, actor_hidden_dims=(16, 16), critic_hidden_dims=(16, 16))},
-                       **({} if name != "td3_awr" else dict(actor_bc_coef=0.1, critic_bc_coef=0.01, awr_temperature=3.0, value_expectile=0.7)))
+    args = config_args(
+        name,
+        **{
+            **overrides,
+            **dict(lr=0.0, batch_size=32, actor_hidden_dims=(16, 16), critic_hidden_dims=(16, 16)),
+        },
+        **(
+            {}
+            if name != "td3_awr"
+            else dict(
+                actor_bc_coef=0.1, critic_bc_coef=0.01, awr_temperature=3.0, value_expectile=0.7
+            )
+        ),
+    )
     data = jax.device_put(uni.load_dataset(hopper_random)[0])
     state = uni.create_state(args, 11, 3, jax.random.PRNGKey(0))
-    state = state._replace(critic_target=jax.tree.map(lambda x: 1.5 * x + 0.01, state.critic_target))
-    if args.use_awr:  # a value network far from the critics: advantages of order 1, some weights clipped
-        state = state._replace(value=state.value.replace(params=jax.tree.map(lambda x: 30 * x, state.value.params)))
+    state = state._replace(
+        critic_target=jax.tree.map(lambda x: 1.5 * x + 0.01, state.critic_target)
+    )
+    if (
+        args.use_awr
+    ):  # a value network far from the critics: advantages of order 1, some weights clipped
+        state = state._replace(
+            value=state.value.replace(params=jax.tree.map(lambda x: 30 * x, state.value.params))
+        )
     rng = jax.random.PRNGKey(1)
     after, metrics = jax.jit(uni.make_train_step(args, data))(state, rng)
-    batch = uni.sample_batch(data, args.batch_size, jax.random.split(rng, 5)[0])  # the update's batch key
-    loss, grads = jax.value_and_grad(lambda p: actor_objective(args, state, batch, p))(state.actor.params)
+    batch = uni.sample_batch(
+        data, args.batch_size, jax.random.split(rng, 5)[0]
+    )  # the update's batch key
+    loss, grads = jax.value_and_grad(lambda p: actor_objective(args, state, batch, p))(
+        state.actor.params
+    )
     np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-5)
     mu = flatten_dict(after.actor.opt_state[0].mu, sep="/")
     for key, g in flatten_dict(grads, sep="/").items():
-        np.testing.assert_allclose(mu[key], 0.1 * g, rtol=1e-4, atol=1e-7 * np.abs(g).max(), err_msg=key)
+        np.testing.assert_allclose(
+            mu[key], 0.1 * g, rtol=1e-4, atol=1e-7 * np.abs(g).max(), err_msg=key
+        )
     if args.use_awr:
-        weights = np.asarray(jax.numpy.exp(3.0 * (state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)
-                                                  - state.value.apply_fn(state.value.params, batch.obs))))
-        assert weights.std() > 0.1, weights  # the weights differ between transitions, so dropping them shows
+        weights = np.asarray(
+            jax.numpy.exp(
+                3.0
+                * (
+                    state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)
+                    - state.value.apply_fn(state.value.params, batch.obs)
+                )
+            )
+        )
+        assert weights.std() > 0.1, (
+            weights
+        )  # the weights differ between transitions, so dropping them shows
 
 
-@pytest.mark.parametrize("name, deterministic_eval", [("iql", True), ("iql", False), ("sac_n", True), ("sac_n", False)])
-def test_stochastic_evaluation_actions_are_the_standalone_files(name, deterministic_eval, hopper_random):
+@pytest.mark.parametrize(
+    "name, deterministic_eval", [("iql", True), ("iql", False), ("sac_n", True), ("sac_n", False)]
+)
+def test_stochastic_evaluation_actions_are_the_standalone_files(
+    name, deterministic_eval, hopper_random
+):
     """make_act's stochastic branches on the standalone file's parameters and keys: SAC-N's sample and tanh(mean) are
     its file's; IQL's mean is its file's, and its sample (which its file never draws) is Normal(tanh(mu), std)'s."""
     method = load_method(name)
-    standalone = method.Args(hidden_dims=(16, 16), **({"deterministic_eval": deterministic_eval} if name == "sac_n" else {}))
+    standalone = method.Args(
+        hidden_dims=(16, 16),
+        **({"deterministic_eval": deterministic_eval} if name == "sac_n" else {}),
+    )
     unified = unifloral_args(name, standalone)
     unified = dataclasses.replace(unified, deterministic_eval=deterministic_eval)
     params = method.create_state(standalone, 11, 3, jax.random.PRNGKey(0)).actor.params
@@ -242,20 +414,35 @@ def test_stochastic_evaluation_actions_are_the_standalone_files(name, determinis
     else:
         theirs = method.make_act(standalone, 3)(params, obs, key)
     np.testing.assert_allclose(ours, theirs, rtol=1e-6, atol=1e-6)
-    assert deterministic_eval or not np.allclose(ours, uni.make_act(dataclasses.replace(unified, deterministic_eval=True), 3)(params, obs, key))
+    assert deterministic_eval or not np.allclose(
+        ours,
+        uni.make_act(dataclasses.replace(unified, deterministic_eval=True), 3)(params, obs, key),
+    )
 
 
 def test_the_critics_cosine_schedule_spans_all_its_steps(pendulum_random):
     """With 2 critic steps an update, the critics' cosine schedule runs over 2 x num_updates steps: the last update
     still moves the critics (a schedule over num_updates would have reached 0 halfway)."""
-    args = config_args("iql", awr_temperature=3.0, value_expectile=0.7, batch_size=16, actor_hidden_dims=(8,), critic_hidden_dims=(8,),
-                       num_updates=10, critic_updates_per_step=2, lr_schedule="cosine")
+    args = config_args(
+        "iql",
+        awr_temperature=3.0,
+        value_expectile=0.7,
+        batch_size=16,
+        actor_hidden_dims=(8,),
+        critic_hidden_dims=(8,),
+        num_updates=10,
+        critic_updates_per_step=2,
+        lr_schedule="cosine",
+    )
     data = jax.device_put(uni.load_dataset(pendulum_random)[0])
     step = jax.jit(uni.make_train_step(args, data))
     state = uni.create_state(args, 4, 1, jax.random.PRNGKey(0))
     for i in range(args.num_updates):
         before, (state, _) = state, step(state, jax.random.PRNGKey(i))
-    moved = [float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(state.critic.params), jax.tree.leaves(before.critic.params))]
+    moved = [
+        float(np.abs(a - b).max())
+        for a, b in zip(jax.tree.leaves(state.critic.params), jax.tree.leaves(before.critic.params))
+    ]
     assert max(moved) > 0 and int(state.critic.opt_state[0].count) == 2 * args.num_updates
 
 
@@ -264,6 +451,9 @@ def test_the_new_methods_differ_from_the_papers_rebrac_only_in_what_they_add():
     switches, MoBRAC the world model, and nothing else differs (rebrac.yaml, without the LayerNorm, is the file's)."""
     base = config("rebrac_paper")
     assert base["actor_ln"] == {"value": True} and config("rebrac")["actor_ln"] == {"value": False}
-    for name, added in (("td3_awr", {"use_awr", "awr_temperature", "value_expectile"}), ("mobrac", {"model_based"} | MODEL_SETTINGS)):
+    for name, added in (
+        ("td3_awr", {"use_awr", "awr_temperature", "value_expectile"}),
+        ("mobrac", {"model_based"} | MODEL_SETTINGS),
+    ):
         other = config(name)
         assert {k for k in base.keys() | other.keys() if base.get(k) != other.get(k)} <= added, name

@@ -232,9 +232,10 @@ def train_behaviour_policy(args: Args):
             state, _ = sac.update(state, buffer.sample(np_rng, 256), k)
         if step % args.eval_every == 0:
             actor = jax.device_get(state.actor)
-            policy = lambda o, _rng, p=actor: np.asarray(
-                sac.act_deterministic(p, o[None].astype(np.float32))[0]
-            )
+
+            def policy(o, _rng, p=actor):
+                return np.asarray(sac.act_deterministic(p, o[None].astype(np.float32))[0])
+
             last_eval = float(
                 episode_returns(eval_env, policy, args.eval_episodes, 10_000 + step).mean()
             )
@@ -361,9 +362,12 @@ def build_levels(args: Args):
         params = {"medium": medium["params"], "expert": expert["params"]}
         env = gym.make(args.env_id)
         t0 = time.time()
-        expert_policy = lambda o, _rng: np.asarray(
-            sac.act_deterministic(params["expert"], o[None].astype(np.float32))[0]
-        )
+
+        def expert_policy(o, _rng):
+            return np.asarray(
+                sac.act_deterministic(params["expert"], o[None].astype(np.float32))[0]
+            )
+
         ref_max = float(episode_returns(env, expert_policy, args.ref_episodes, 20_000).mean())
         ref_min = float(
             episode_returns(
@@ -397,7 +401,10 @@ def build_levels(args: Args):
 
     env_id = meta["env_id"]
     env = gym.make(env_id)
-    random_policy = lambda o, r: r.uniform(env.action_space.low, env.action_space.high)
+
+    def random_policy(o, r):
+        return r.uniform(env.action_space.low, env.action_space.high)
+
     ref = (meta["ref_min_score"], meta["ref_max_score"])
     collected = {}
 
