@@ -1,7 +1,4 @@
-"""Behaviour cloning (BC): regress a deterministic tanh actor onto the dataset's actions.
-
-python algorithms/bc.py --dataset hopper-medium --num_updates 1000000
-"""
+"""Behaviour cloning (BC): regress a deterministic tanh actor onto the dataset's actions."""
 
 # === shared: imports ===
 import time
@@ -65,13 +62,11 @@ class State(NamedTuple):
 
 def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     actor = Actor(action_dim, args.hidden_dims)
-    rng_actor, _ = jax.random.split(
-        rng
-    )  # every method's first key initialises its actor (unifloral.py reproduces each)
+    # every method's first key initialises its actor (unifloral.py reproduces each)
+    rng_actor, _ = jax.random.split(rng)
     params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))
-    return State(
-        TrainState.create(apply_fn=actor.apply, params=params, tx=optax.adam(args.lr, eps=1e-5))
-    )
+    adam = optax.adam(args.lr, eps=1e-5)
+    return State(TrainState.create(apply_fn=actor.apply, params=params, tx=adam))
 
 
 def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:

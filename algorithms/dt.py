@@ -1,8 +1,6 @@
-"""Decision Transformer (Chen et al., 2021): a causal transformer over (return-to-go, state, action) tokens, trained
-to predict each action from the tokens before it; at evaluation it is conditioned on a target return.
-
-    python algorithms/dt.py --dataset hopper-medium --num_updates 100000
-"""
+"""Decision Transformer (Chen et al., 2021): a causal transformer over (return-to-go, state,
+action) tokens, trained to predict each action from the tokens before it; at evaluation it is
+conditioned on a target return."""
 
 # === shared: imports ===
 import time

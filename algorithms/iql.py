@@ -1,7 +1,5 @@
-"""IQL (Kostrikov et al., 2021): expectile value regression, in-sample Q-learning, advantage-weighted actor.
-
-python algorithms/iql.py --dataset hopper-medium --num_updates 1000000
-"""
+"""IQL (Kostrikov et al., 2021): expectile value regression, in-sample Q-learning, an
+advantage-weighted actor."""
 
 # === shared: imports ===
 import time
@@ -41,9 +39,7 @@ class Args:
     wandb_entity: str | None = None  # wandb entity (user or team)
     wandb_mode: Literal["online", "offline", "disabled"] = "online"  # offline, disabled: no network
     # --- Optimisation ---
-    lr: float = (
-        3e-4  # Adam learning rate, cosine-decayed to 0 over training (actor, critics and value)
-    )
+    lr: float = 3e-4  # Adam learning rate, cosine-decayed to 0 (actor, critics and value)
     batch_size: int = 256  # transitions per update
     gamma: float = 0.99  # discount factor
     polyak_step: float = 0.005  # target network update rate (tau)
@@ -118,24 +114,18 @@ class State(NamedTuple):
 
 
 def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
-    actor, critic, value = (
-        Actor(action_dim, args.hidden_dims),
-        Ensemble(args.hidden_dims),
-        Value(args.hidden_dims),
-    )
+    actor, critic = Actor(action_dim, args.hidden_dims), Ensemble(args.hidden_dims)
+    value = Value(args.hidden_dims)
     rng_actor, rng_critic, rng_value = jax.random.split(rng, 3)
     actor_params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))
     critic_params = critic.init(rng_critic, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim)))
-    tx = optax.adam(
-        optax.cosine_decay_schedule(args.lr, args.num_updates), eps=1e-5
-    )  # actor, critics and value alike
+    value_params = value.init(rng_value, jnp.zeros((1, obs_dim)))
+    adam = optax.adam(optax.cosine_decay_schedule(args.lr, args.num_updates), eps=1e-5)
     return State(
-        TrainState.create(apply_fn=actor.apply, params=actor_params, tx=tx),
-        TrainState.create(apply_fn=critic.apply, params=critic_params, tx=tx),
+        TrainState.create(apply_fn=actor.apply, params=actor_params, tx=adam),
+        TrainState.create(apply_fn=critic.apply, params=critic_params, tx=adam),
         critic_params,
-        TrainState.create(
-            apply_fn=value.apply, params=value.init(rng_value, jnp.zeros((1, obs_dim))), tx=tx
-        ),
+        TrainState.create(apply_fn=value.apply, params=value_params, tx=adam),
     )
 
 
@@ -167,11 +157,8 @@ def make_train_step(args, data):
 
     def update_critic(state: State, batch: Transitions, target):
         def critic_loss(params):
-            return (
-                ((state.critic.apply_fn(params, batch.obs, batch.action) - target) ** 2)
-                .mean(1)
-                .sum()
-            )
+            q = state.critic.apply_fn(params, batch.obs, batch.action)
+            return ((q - target) ** 2).mean(1).sum()
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)
         return state._replace(critic=state.critic.apply_gradients(grads=grads)), loss
@@ -181,11 +168,8 @@ def make_train_step(args, data):
 
         def actor_loss(params):
             mean, log_std = state.actor.apply_fn(params, batch.obs)
-            log_prob = (
-                -0.5 * ((batch.action - mean) / jnp.exp(log_std)) ** 2
-                - log_std
-                - 0.5 * jnp.log(2 * jnp.pi)
-            ).sum(-1)
+            z = (batch.action - mean) / jnp.exp(log_std)
+            log_prob = (-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
             return -(weights * log_prob).mean()
 
         loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
@@ -194,20 +178,19 @@ def make_train_step(args, data):
     def train_step(state: State, rng):
         rng_batch, _ = jax.random.split(rng)  # every method's first key samples its batch
         batch = sample_batch(data, args.batch_size, rng_batch)
-        # The value, critic and actor steps all read the networks from before this update (eq. 5's Q from the target
-        # critic, eq. 6's V(s') and eq. 7's advantage); the target critic is Polyak-averaged last.
-        # Eq. 6: in-sample target through V(s'), never querying out-of-distribution actions.
-        target = batch.reward + args.gamma * (1 - batch.done) * state.value.apply_fn(
-            state.value.params, batch.next_obs
-        )
+        # The value, critic and actor steps all read the networks from before this update (eq. 5's
+        # Q from the target critic, eq. 6's V(s') and eq. 7's advantage); the target critic is
+        # Polyak-averaged last. Eq. 6: an in-sample target through V(s'), never querying
+        # out-of-distribution actions.
+        next_v = state.value.apply_fn(state.value.params, batch.next_obs)
+        target = batch.reward + args.gamma * (1 - batch.done) * next_v
         state, value_loss, advantage = update_value(state, batch)
         state, critic_loss = update_critic(state, batch, target)
         state, actor_loss = update_actor(state, batch, advantage)
-        state = state._replace(
-            critic_target=optax.incremental_update(
-                state.critic.params, state.critic_target, args.polyak_step
-            )
+        critic = optax.incremental_update(
+            state.critic.params, state.critic_target, args.polyak_step
         )
+        state = state._replace(critic_target=critic)
         return state, {
             "critic_loss": critic_loss,
             "actor_loss": actor_loss,
@@ -218,7 +201,8 @@ def make_train_step(args, data):
 
 
 def make_act(args, action_dim: int):
-    """Evaluation action in [-1, 1]: the policy mean (deterministic, as the paper evaluates IQL; the key is unused)."""
+    """Evaluation action in [-1, 1]: the policy mean (deterministic, as the paper evaluates IQL;
+    the key is unused)."""
     actor = Actor(action_dim, args.hidden_dims)
     return jax.jit(lambda params, obs, rng: actor.apply(params, obs)[0])
 

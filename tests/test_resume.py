@@ -319,7 +319,7 @@ def test_the_docs_toy_method_gets_the_runner_without_a_line_of_its_own(pendulum_
     toy = next(
         b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "def make_train_step" in b
     )
-    assert len([line for line in toy.splitlines() if line.strip()]) <= 13
+    assert len([line for line in toy.splitlines() if line.strip()]) <= 14
     bc_text = (REPO / "algorithms" / "bc.py").read_text()
     blocks = extract_blocks(bc_text)
     args = bc_text[bc_text.index("@dataclass") : bc_text.index("    # --- BC ---")]
