@@ -58,7 +58,9 @@ def run(bench: Bench, method_argv: list[str]):
     state, data = pack.state, jax.device_put(data)
     chunk_args = dataclasses.replace(args, eval_interval=bench.chunk_updates)
     train_chunk = runner.make_train_chunk(m, chunk_args, pack, {})
-    keys = lambda i: jax.random.split(jax.random.PRNGKey(i), n)  # noqa: E731
+
+    def keys(i):
+        return pack.keys(jax.random.split(jax.random.PRNGKey(i), n))
 
     t0 = time.time()
     compiled = train_chunk.lower(state, data, keys(1), {}).compile()

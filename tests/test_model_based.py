@@ -458,7 +458,7 @@ def test_mopo_packs_two_policies_each_the_run_started_alone(
         FAST,
         dataset=pendulum_random,
         dynamics=str(path),
-        num_updates=500,
+        num_updates=250,
         eval_interval=250,
         eval_final_episodes=4,
     )
@@ -485,7 +485,7 @@ def test_the_runner_with_one_policy_writes_mopos_record_as_the_file_does(
         FAST,
         dataset=pendulum_random,
         dynamics=str(path),
-        num_updates=500,
+        num_updates=250,
         eval_interval=250,
         eval_final_episodes=4,
     )

@@ -16,6 +16,7 @@ says which). Unlike the released script, an arm that was never pulled is never r
 import csv
 import json
 import sys
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,6 +110,84 @@ def bootstrap_ci(curves, confidence, resamples, rng):
     means = weights @ curves / repeats
     tail = 100 * (1 - confidence) / 2
     return np.percentile(means, tail, axis=0), np.percentile(means, 100 - tail, axis=0)
+
+
+def episode_matrix(returns) -> tuple[np.ndarray, np.ndarray]:
+    """(policies, max episodes) matrix, zero-padded, and each policy's episode count, from a 2-D
+    array or from one 1-D array per policy (ragged: policies with different episode counts)."""
+    if isinstance(returns, np.ndarray) and returns.dtype != object:
+        if returns.ndim != 2:
+            raise ValueError(
+                f"returns must be 2-D, (policies, episodes), or one 1-D array per policy; got shape "
+                f"{returns.shape}"
+            )
+        rows = list(returns)
+    else:
+        rows = [np.asarray(r, float) for r in returns]
+    if not rows or any(r.ndim != 1 or len(r) == 0 for r in rows):
+        raise ValueError("returns need at least one policy, each with a 1-D array of episodes")
+    if not all(np.isfinite(r).all() for r in rows):
+        raise ValueError("returns hold NaN or inf: drop those episodes or policies first")
+    counts = np.array([len(r) for r in rows])
+    matrix = np.zeros((len(rows), counts.max()))
+    for i, r in enumerate(rows):
+        matrix[i, : len(r)] = r
+    return matrix, counts
+
+
+def tuning_curves(returns, policies, max_pulls, alpha, repeats, resamples, confidence, seed):
+    """(curves of every repeat, mean curve, CI low, CI high): the bandit on one score matrix, with
+    its own generator from `seed` (the command runs every group so, one generator each)."""
+    episodes, counts = returns
+    true_means = np.array([row[:n].mean() for row, n in zip(episodes, counts)])
+    rng = np.random.default_rng(seed)
+    curves, _, _ = ucb_curves(
+        episodes, counts, true_means, policies, max_pulls, alpha, repeats, rng
+    )
+    low, high = bootstrap_ci(curves, confidence, resamples, rng)
+    return curves, curves.mean(0), low, high
+
+
+def bootstrap_bandit_trials(
+    returns_array,
+    num_subsample: int = 8,
+    num_repeats: int = 1000,
+    max_pulls: int = 200,
+    ucb_alpha: float = 2.0,
+    n_bootstraps: int = 1000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict:
+    """The released script's bandit on an array of returns (or scores), (policies, rollouts), or a
+    list of one 1-D array per policy; the command's curve for a group is this function's on that
+    group's score matrix, for the same seed.
+
+        from unifloral_kit import bootstrap_bandit_trials
+        out = bootstrap_bandit_trials(scores, num_subsample=8, num_repeats=1000, max_pulls=200)
+        out["pulls"], out["estimated_bests_mean"], out["estimated_bests_ci_low"]
+
+    Returns `pulls` (1..max_pulls) and, after each pull, the mean over repeats of the true mean of
+    the arm UCB reports (`estimated_bests_mean`) with its bootstrap interval
+    (`estimated_bests_ci_low`, `estimated_bests_ci_high`)."""
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1); got {confidence}")
+    if min(num_subsample, num_repeats, max_pulls, n_bootstraps) <= 0:
+        raise ValueError("num_subsample, num_repeats, max_pulls and n_bootstraps must be positive")
+    matrix = episode_matrix(returns_array)
+    if len(matrix[1]) < num_subsample:
+        warnings.warn(
+            f"only {len(matrix[1])} policies (< num_subsample={num_subsample}): every bandit run "
+            "uses all of them",
+            stacklevel=2,
+        )
+    args = (num_subsample, max_pulls, ucb_alpha, num_repeats, n_bootstraps, confidence, seed)
+    _, mean, low, high = tuning_curves(matrix, *args)
+    return {
+        "pulls": np.arange(1, max_pulls + 1),
+        "estimated_bests_mean": mean,
+        "estimated_bests_ci_low": low,
+        "estimated_bests_ci_high": high,
+    }
 
 
 def load_groups(results_dir):
@@ -293,7 +372,6 @@ def run(args: BanditArgs):
         )
     out_dir = Path(args.out_dir or Path(args.results_dir) / "bandit")
     out_dir.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(args.seed)
     rows, by_dataset, table, curves_by_key, normalised = [], defaultdict(list), [], {}, {}
     groups = load_groups(args.results_dir)
     print(
@@ -311,19 +389,11 @@ def run(args: BanditArgs):
                 f"every bandit run uses all of them",
                 file=sys.stderr,
             )
-        curves, _, _ = ucb_curves(
-            g.episodes,
-            g.counts,
-            g.true_means,
-            args.policies,
-            args.max_pulls,
-            args.ucb_alpha,
-            args.repeats,
-            rng,
-        )
+        settings = (args.policies, args.max_pulls, args.ucb_alpha, args.repeats, args.bootstrap)
+        # each group with a generator of its own from the seed: bootstrap_bandit_trials' curve
+        matrix = (g.episodes, g.counts)
+        curves, mean, low, high = tuning_curves(matrix, *settings, args.confidence, args.seed)
         curves_by_key[g.label, g.dataset], normalised[g.label, g.dataset] = curves, g.normalised
-        mean = curves.mean(0)
-        low, high = bootstrap_ci(curves, args.confidence, args.bootstrap, rng)
         by_dataset[g.dataset].append((g, mean, low, high))
         rows += [
             (g.algorithm, g.group, g.dataset, t + 1, mean[t], low[t], high[t], g.units)

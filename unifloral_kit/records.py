@@ -148,3 +148,30 @@ def write_record(
     os.link(tmp, final)  # fails rather than overwrite an existing record
     os.unlink(tmp)
     return final
+
+
+def load_results_dataframe(results_dir):
+    """Every record under `results_dir` as a pandas DataFrame, one row per record: algorithm,
+    dataset, group, run_id, every argument as its own column, mean_return, mean_score (NaN where
+    unnormalised), num_episodes, diverged, wall_time_s, and the per-episode `returns` and `scores`
+    (None where unnormalised) as array cells. Unreadable files are skipped with a warning each.
+
+        from unifloral_kit import load_results_dataframe
+        df = load_results_dataframe("results/hopper")
+        df.groupby("lr")["mean_score"].mean()
+    """
+    import pandas as pd
+
+    rows = []
+    for rec in iter_records(results_dir):
+        meta = rec.meta
+        row = {k: meta.get(k) for k in ("algorithm", "dataset", "group", "run_id")}
+        row.update({k: tuple(v) if isinstance(v, list) else v for k, v in meta["args"].items()})
+        row.update(algorithm=meta["algorithm"], dataset=meta["dataset"], group=meta.get("group"))
+        mean_score = meta["mean_score"] if meta["mean_score"] is not None else float("nan")
+        row.update(mean_return=meta["mean_return"], mean_score=mean_score)
+        row.update(num_episodes=meta["num_episodes"], diverged=bool(meta.get("diverged")))
+        row.update(wall_time_s=meta.get("wall_time_s"), returns=rec.returns, scores=rec.scores)
+        row["path"] = str(rec.path)
+        rows.append(row)
+    return pd.DataFrame(rows)

@@ -241,6 +241,10 @@ class Pack:
         picked = [x[i] if b else x for x, b in zip(leaves, mask)]
         return jax.tree.unflatten(jax.tree.structure(tree), picked)
 
+    def keys(self, rngs):
+        """The chunk's keys as its program takes them: one per policy, or policy 0's alone."""
+        return rngs if self.n > 1 else rngs[0]
+
     def freeze(self, state, last_finite, frozen: list[int]):
         """Policies `frozen` keep their last finite state."""
         if self.n == 1:
@@ -255,13 +259,13 @@ def make_train_chunk(module, args, pack: Pack, traced: dict):
     """eval_interval updates of every policy in one compiled call; listed settings are traced
     values, so one program serves every policy's."""
 
-    def train(state, data, rng, traced):
+    def train_chunk(state, data, rng, traced):
         step = module.make_train_step(replace(args, **traced), data)
         return jax.lax.scan(step, state, jax.random.split(rng, args.eval_interval))
 
-    if pack.n == 1:
-        return jax.jit(lambda state, data, rng, traced: train(state, data, rng[0], traced))
-    vmapped = jax.vmap(train, in_axes=(pack.axes, None, 0, 0), out_axes=(pack.axes, 0))
+    if pack.n == 1:  # the file's own program, so a program compiled for it is reused
+        return jax.jit(train_chunk)
+    vmapped = jax.vmap(train_chunk, in_axes=(pack.axes, None, 0, 0), out_axes=(pack.axes, 0))
     return jax.jit(vmapped)
 
 
@@ -337,7 +341,7 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
     state = pack.state
     traced = {k: jnp.asarray(v, jnp.float32) for k, v in varied.items() if k != "seed"}
     train_chunk = make_train_chunk(module, args, pack, traced)
-    refuse_untraceable(train_chunk, state, data, rng_train, traced)
+    refuse_untraceable(train_chunk, state, data, pack.keys(rng_train), traced)
 
     same = run_args(args, options, varied)
     run_id = resumable_run(args.results_dir, algorithm, options, same)
@@ -371,7 +375,9 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
         for chunk in range(first, num_chunks + 1):
             t0, last_finite = time.time(), state
             rngs = jax.vmap(jax.random.fold_in, (0, None))(rng_train, chunk)
-            state, metrics = jax.block_until_ready(train_chunk(state, data, rngs, traced))
+            state, metrics = jax.block_until_ready(
+                train_chunk(state, data, pack.keys(rngs), traced)
+            )
             train_time += time.time() - t0
             for i in [i for i, d in enumerate(diverged) if d is None]:
                 bad = module.first_nonfinite(pack.policy(state, i), pack.policy(metrics, i))
