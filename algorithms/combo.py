@@ -348,12 +348,12 @@ def normalise(data, normalize_obs: bool):
     return jax.device_put(data), mean, std
 
 
-def first_nonfinite(state, metrics) -> int | None:
+def first_nonfinite(metrics, state_finite) -> int | None:
     """The chunk's first update whose metrics are not finite (its last if only the state is not)."""
     finite = np.all([np.isfinite(v).reshape(len(v), -1).all(1) for v in metrics.values()], 0)
-    if finite.all() and all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(state)):
-        return None
-    return int(np.argmin(finite)) if not finite.all() else len(finite) - 1
+    if not finite.all():
+        return int(np.argmin(finite))
+    return None if state_finite else len(finite) - 1
 
 
 def history_entry(updates: int, returns, info, metrics) -> dict:
@@ -378,7 +378,9 @@ def main(args):
     @jax.jit
     def train_chunk(state, data, rng):  # eval_interval updates in one compiled scan
         rngs = jax.random.split(rng, args.eval_interval)
-        return jax.lax.scan(make_train_step(args, data), state, rngs)
+        state, metrics = jax.lax.scan(make_train_step(args, data), state, rngs)
+        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves(state)]
+        return state, metrics, jnp.all(jnp.stack(finite))  # on the device: no state copied out
 
     if args.wandb:
         import wandb
@@ -389,12 +391,11 @@ def main(args):
         )
     history, diverged, start, trained = [], None, time.time(), 0.0
     policy = {"actor": state.actor.params, "obs_mean": obs_mean, "obs_std": obs_std}
-    num_chunks = args.num_updates // args.eval_interval
-    for chunk in range(1, num_chunks + 1):
+    for chunk in range(1, args.num_updates // args.eval_interval + 1):
         t0, rng = time.time(), jax.random.fold_in(rng_train, chunk)
-        new_state, metrics = jax.block_until_ready(train_chunk(state, data, rng))
+        new_state, metrics, finite = jax.block_until_ready(train_chunk(state, data, rng))
         trained += time.time() - t0
-        bad = first_nonfinite(new_state, metrics)
+        bad = first_nonfinite(metrics, finite)
         if bad is not None:  # the record keeps the last finite parameters and says where it broke
             diverged = (chunk - 1) * args.eval_interval + bad + 1
             print(f"[{ALGORITHM}] diverged at update {diverged}; keeping the last finite state")
@@ -404,7 +405,7 @@ def main(args):
         returns = evaluate(act, policy, info, args.eval_episodes, args.eval_workers, seed)
         history.append(history_entry(updates, returns, info, metrics))
         score = history[-1].get("eval/score", float("nan"))
-        rate, eta = updates / trained, (time.time() - start) / chunk * (num_chunks - chunk) / 60
+        rate, eta = updates / trained, (time.time() - start) * (args.num_updates / updates - 1) / 60
         progress = f"{updates}/{args.num_updates} updates, {rate:.0f}/s, ETA {eta:.1f} min"
         print(f"[{ALGORITHM}] {progress} | score {score:.1f} | return {returns.mean():.1f}")
         if args.wandb:

@@ -65,11 +65,11 @@ def run(bench: Bench, method_argv: list[str]):
     t0 = time.time()
     compiled = train_chunk.lower(state, data, keys(1), {}).compile()
     compile_time = time.time() - t0
-    state, _ = jax.block_until_ready(compiled(state, data, keys(1), {}))  # warm-up
+    state, *_ = jax.block_until_ready(compiled(state, data, keys(1), {}))  # warm-up
     times = []
     for i in range(bench.chunks):
         t0 = time.time()
-        state, _ = jax.block_until_ready(compiled(state, data, keys(2 + i), {}))
+        state, *_ = jax.block_until_ready(compiled(state, data, keys(2 + i), {}))
         times.append(time.time() - t0)
     steady = bench.chunk_updates / np.median(times)
     flops = update_flops(m, args, pack.policy(state, 0), data)

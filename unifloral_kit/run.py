@@ -259,13 +259,16 @@ def make_train_chunk(module, args, pack: Pack, traced: dict):
     """eval_interval updates of every policy in one compiled call; listed settings are traced
     values, so one program serves every policy's."""
 
-    def train_chunk(state, data, rng, traced):
+    def train_chunk(state, data, rng, traced):  # the file's train_chunk, op for op
+        rngs = jax.random.split(rng, args.eval_interval)
         step = module.make_train_step(replace(args, **traced), data)
-        return jax.lax.scan(step, state, jax.random.split(rng, args.eval_interval))
+        state, metrics = jax.lax.scan(step, state, rngs)
+        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves(state)]
+        return state, metrics, jnp.all(jnp.stack(finite))
 
     if pack.n == 1:  # the file's own program, so a program compiled for it is reused
         return jax.jit(train_chunk)
-    vmapped = jax.vmap(train_chunk, in_axes=(pack.axes, None, 0, 0), out_axes=(pack.axes, 0))
+    vmapped = jax.vmap(train_chunk, in_axes=(pack.axes, None, 0, 0), out_axes=(pack.axes, 0, 0))
     return jax.jit(vmapped)
 
 
@@ -375,12 +378,14 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
         for chunk in range(first, num_chunks + 1):
             t0, last_finite = time.time(), state
             rngs = jax.vmap(jax.random.fold_in, (0, None))(rng_train, chunk)
-            state, metrics = jax.block_until_ready(
-                train_chunk(state, data, pack.keys(rngs), traced)
+            chunk_keys = pack.keys(rngs)
+            state, metrics, finite = jax.block_until_ready(
+                train_chunk(state, data, chunk_keys, traced)
             )
             train_time += time.time() - t0
+            finite = np.atleast_1d(np.asarray(finite))  # one flag per policy
             for i in [i for i, d in enumerate(diverged) if d is None]:
-                bad = module.first_nonfinite(pack.policy(state, i), pack.policy(metrics, i))
+                bad = module.first_nonfinite(pack.policy(metrics, i), bool(finite[i]))
                 if bad is not None:
                     diverged[i] = (chunk - 1) * args.eval_interval + bad + 1
                     tag = f" policy {i} (seed {runs[i].seed})" if pack.n > 1 else ""
