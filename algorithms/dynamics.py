@@ -34,9 +34,7 @@ class Args:
     # --- Experiment ---
     seed: int = 0  # seeds initialisation, the holdout split and minibatch order
     dataset: str = "unifloral-local/hopper/medium-v0"  # Minari id, D4RL-style name or local build
-    results_dir: str = (
-        "results"  # the checkpoint goes to <results_dir>/dynamics/ (methods look there)
-    )
+    results_dir: str = "results"  # the checkpoint goes to <results_dir>/dynamics/
     checkpoint: str | None = None  # write the checkpoint here instead
     overwrite: bool = False  # replace an existing file at --checkpoint (never done otherwise)
     # --- Model ---
@@ -50,9 +48,7 @@ class Args:
     weight_decay: float = 2.5e-5  # AdamW weight decay
     batch_size: int = 256  # transitions per member per step
     logvar_bound_coef: float = 0.01  # penalty on sum(max_logvar - min_logvar): tight learned bounds
-    holdout_ratio: float = (
-        0.2  # transitions held out to measure each member's error, pick the elites
-    )
+    holdout_ratio: float = 0.2  # transitions held out to pick the elites and stop early
     num_epochs: int = 400  # upper bound; training stops once the holdout error stops improving
     patience: int = 5  # stop after this many epochs in which no member improved by min_improvement
     min_improvement: float = 0.01  # relative improvement that counts (MBPO: 1%)

@@ -49,9 +49,7 @@ class Args:
     normalize_q: bool = True  # divide the actor's Q term by mean|Q| (TD3-BC's lambda)
     policy_noise: float = 0.2  # std of target policy smoothing noise
     noise_clip: float = 0.5  # clip of target policy smoothing noise
-    critic_updates_per_step: int = (
-        2  # critic steps on each batch before its actor step (TD3's delay)
-    )
+    critic_updates_per_step: int = 2  # critic steps per batch before the actor step (TD3's delay)
 
 
 def uniform(scale: float):

@@ -47,9 +47,7 @@ class Args:
     td3_alpha: float = 2.5  # alpha in eq. 3: lambda = alpha / mean|Q|
     policy_noise: float = 0.2  # std of target policy smoothing noise
     noise_clip: float = 0.5  # clip of target policy smoothing noise
-    critic_updates_per_step: int = (
-        2  # critic steps on each batch before its actor step (TD3's delay)
-    )
+    critic_updates_per_step: int = 2  # critic steps per batch before the actor step (TD3's delay)
 
 
 class Actor(nn.Module):

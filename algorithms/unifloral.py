@@ -46,16 +46,12 @@ class Args:
     # --- Optimisation ---
     lr: float = 1e-3  # Adam learning rate of the critics, the value network and the entropy coef
     actor_lr: float = 1e-3  # Adam learning rate of the actor
-    lr_schedule: Literal["constant", "cosine"] = (
-        "constant"  # cosine: decay to 0 over training (IQL)
-    )
+    lr_schedule: Literal["constant", "cosine"] = "constant"  # cosine: decays to 0 (IQL)
     batch_size: int = 1024  # transitions per update
     gamma: float = 0.99  # discount factor
     polyak_step: float = 0.005  # target network update rate (tau)
     # --- Model design (the defaults are ReBRAC's file) ---
-    init: Literal["default", "released"] = (
-        "released"  # released: biases 0.1, U(+-1e-3 / 3e-3) heads
-    )
+    init: Literal["default", "released"] = "released"  # released: biases 0.1, uniform heads
     actor_hidden_dims: tuple[int, ...] = (256, 256, 256)  # actor layers x width
     actor_ln: bool = False  # LayerNorm after each actor hidden layer
     deterministic: bool = True  # deterministic policy (TD3); False: a Gaussian (SAC, IQL)
@@ -65,11 +61,7 @@ class Args:
     log_std_min: float = -5.0  # lower clip of the log-std
     log_std_max: float = 2.0  # upper clip of the log-std
     num_critics: int = 2  # N: critics in the ensemble
-    critic_hidden_dims: tuple[int, ...] = (
-        256,
-        256,
-        256,
-    )  # critic (and value network) layers x width
+    critic_hidden_dims: tuple[int, ...] = (256, 256, 256)  # critic and value layers x width
     critic_ln: bool = True  # LayerNorm after each critic (and value network) hidden layer
     # --- Actor objective: beta_q * L_q + beta_BC * L_BC - beta_H * entropy ---
     actor_q_coef: float = 1.0  # beta_q (0: no Q term)
@@ -77,16 +69,12 @@ class Args:
     normalize_q: bool = True  # divide the actor's Q term by mean|Q| (TD3-BC's lambda)
     q_target_in_actor: bool = False  # L_q from the target critics (AWR always reads the targets)
     actor_bc_coef: float = 1e-3  # beta_BC; L_BC = squared error (deterministic) or -log pi(a|s)
-    bc_mean_over_actions: bool = (
-        False  # squared error averaged over actions (BC, TD3-BC), not summed
-    )
+    bc_mean_over_actions: bool = False  # mean over actions (BC, TD3-BC), not sum
     use_awr: bool = False  # weight L_BC by min(A_max, exp(eta (q(s,a) - V(s)))) (IQL; a value net)
     awr_temperature: float = 1.0  # eta
     awr_exp_adv_clip: float = 100.0  # A_max
     # --- Critic objective: sum_n (q_n(s,a) - (r + gamma (1-d) v_hat))^2 + alpha_div * diversity ---
-    critic_updates_per_step: int = (
-        2  # critic steps on each batch before its actor step (TD3's delay)
-    )
+    critic_updates_per_step: int = 2  # critic steps per batch before the actor step (TD3's delay)
     target_actor: bool = True  # a' from a Polyak-averaged target policy (TD3), not the policy
     policy_noise: float = 0.2  # std of target policy smoothing noise (0 with a sampling policy)
     noise_clip: float = 0.5  # clip of target policy smoothing noise

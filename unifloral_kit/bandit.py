@@ -42,9 +42,7 @@ class BanditArgs:
     bootstrap: int = 1000  # bootstrap resamples
     seed: int = 0  # seeds subsampling, pulls and bootstrap
     plots: bool = True  # write PNG plots (tuning curves, ranked policies, aggregates)
-    aggregate_pulls: tuple[int, ...] = (
-        DEFAULT_PULLS  # budgets for the aggregates across datasets (IQM, profiles, ...)
-    )
+    aggregate_pulls: tuple[int, ...] = DEFAULT_PULLS  # budgets of the aggregates across datasets
 
 
 class Group:

@@ -48,14 +48,10 @@ from unifloral_kit.records import write_record
 class Options:
     """The runner's own flags; every other flag goes to the method file's Args."""
 
-    num_policies: int = (
-        1  # N policies in one compiled program: seed + i each, the i-th of listed floats
-    )
+    num_policies: int = 1  # policies in one program: seed + i, the i-th of each listed float
     resume: bool = False  # continue the newest unfinished run in results_dir with these arguments
     resume_id: str | None = None  # continue this unfinished run (the id an interrupted run prints)
-    checkpoint_interval_s: float = (
-        600.0  # checkpoint at the first evaluation after this long (0: each)
-    )
+    checkpoint_interval_s: float = 600.0  # checkpoint at the first evaluation this long after
     # evaluation environments here or in subprocesses (auto: async for 100+ episodes on 3+ cores)
     eval_backend: Literal["auto", "sync", "async"] = "auto"
 

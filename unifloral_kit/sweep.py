@@ -51,22 +51,16 @@ class SweepArgs:
     results_dir: str = "results"  # where every run writes its record
     sweep_seed: int = 0  # seeds the sampling of configurations and run seeds
     set: tuple[str, ...] = ()  # fixed overrides KEY=VALUE for every run, e.g. num_updates=5000
-    group: str | None = (
-        None  # sweep group written into every record (the bandit compares one group); default: the config's stem
-    )
-    executor: Literal["subprocess", "local", "slurm"] = (
-        "subprocess"  # here, W at a time; or a submitit job array
-    )
+    group: str | None = None  # sweep group of every record (the bandit's unit); default: stem
+    executor: Literal["subprocess", "local", "slurm"] = "subprocess"  # here, or a submitit array
     slurm_partition: str | None = None  # --executor slurm: the partition to submit to
     slurm_time: int = 240  # --executor slurm/local: minutes per run before it is killed
     slurm_gpus: int = 0  # GPUs per run
     slurm_cpus: int = 4  # CPU cores per run
     slurm_mem_gb: int = 16  # memory per run
-    wait: bool | None = (
-        None  # wait for submitted jobs to finish (default: yes for local, no for slurm)
-    )
+    wait: bool | None = None  # wait for submitted jobs (default: yes for local, no for slurm)
     dynamics_config: str = "configs/dynamics.yaml"  # model-based methods: settings of the world model trained if missing
-    pack: int = 1  # up to this many runs share one program (--num_policies) when only their seeds and floats differ
+    pack: int = 1  # runs per program (runner's --num_policies): only seeds, floats differ
 
 
 class ConfigError(SystemExit):
