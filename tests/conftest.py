@@ -39,7 +39,7 @@ from unifloral_kit.methods import load_method  # noqa: E402,F401
 
 def pytest_xdist_auto_num_workers(config):
     """`-n auto` (pyproject.toml): one test process more than cores, since tests wait on the processes they start and on
-    environment steps; at most 4 (each holds JAX and its fixture datasets). 2 cores: 7.7 minutes with 3, 8.8 with 2."""
+    environment steps; at most 4 (each holds JAX and its fixture datasets). on 2 cores 3 processes finish sooner than 2."""
     return min(4, (os.cpu_count() or 1) + 1)
 
 
