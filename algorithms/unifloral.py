@@ -625,8 +625,8 @@ def history_entry(updates: int, returns, info, metrics) -> dict:
 
 def main(args):
     """Train, evaluating every eval_interval updates; write the final policy's record (returned)."""
-    if args.num_updates % args.eval_interval:
-        raise SystemExit("error: --num_updates must be a multiple of --eval_interval")
+    if min(args.num_updates, args.eval_interval) <= 0 or args.num_updates % args.eval_interval:
+        raise SystemExit("error: --num_updates must be a positive multiple of --eval_interval")
     data, info = load_dataset(args.dataset)
     data, obs_mean, obs_std = normalise(data, args.normalize_obs)
     print(f"[{ALGORITHM}] {info.dataset_id}: {len(data.obs)} transitions, env {info.env_spec.id}")

@@ -1,6 +1,7 @@
 """BC and TD3-BC: learning, evaluation, result records, CLI and the shared-block contract."""
 
 import dataclasses
+import re
 import subprocess
 import sys
 
@@ -177,9 +178,38 @@ def test_bad_budgets_fail_in_one_line_before_loading(overrides, message, tmp_pat
     assert message in str(e.value) and "\n" not in str(e.value)
 
 
-def test_the_plain_file_refuses_a_budget_it_would_cut_short(tmp_path):
-    with pytest.raises(SystemExit, match="must be a multiple of --eval_interval"):
-        td3_bc.main(td3_bc.Args(dataset="never-loaded", num_updates=1000, eval_interval=300))
+@pytest.mark.parametrize(
+    "budget",
+    [dict(num_updates=1000, eval_interval=300), dict(num_updates=0), dict(eval_interval=0)],
+)
+def test_the_plain_file_refuses_a_budget_it_would_cut_short(budget):
+    with pytest.raises(SystemExit, match="must be a positive multiple of --eval_interval"):
+        td3_bc.main(td3_bc.Args(dataset="never-loaded", **budget))
+
+
+def test_a_record_that_cannot_reach_results_dir_is_kept_and_named(tmp_path):
+    """The run is over when the record is written: an unwritable --results_dir must not lose it."""
+    from unifloral_kit import records
+    from unifloral_kit.data import DatasetInfo
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    info = DatasetInfo(
+        "ns/env/level-v0",
+        gym.spec("InvertedPendulum-v5"),
+        np.array([-3.0]),
+        np.array([3.0]),
+        0.0,
+        100.0,
+        np.array([10.0]),
+    )
+    args = bc.Args(results_dir=str(blocker / "sub"))
+    with pytest.raises(SystemExit, match="cannot write the record") as e:
+        records.write_record(
+            "bc.py", args, info, np.array([1.0, 2.0]), {"actor": {"w": np.zeros(2)}}, [], None, 1.0
+        )
+    saved = re.search(r"saved as (\S+\.npz)", str(e.value)).group(1)
+    np.testing.assert_array_equal(load_record(saved).returns, [1.0, 2.0])
 
 
 def test_unwritable_results_dir_fails_before_loading(tmp_path):

@@ -20,6 +20,7 @@ A record holds
 import dataclasses
 import json
 import os
+import tempfile
 import time
 import uuid
 import warnings
@@ -138,7 +139,20 @@ def write_record(
         **({} if scores is None else {"scores": scores}),
         **{f"params/{k}": np.asarray(v) for k, v in flat.items()},
     }
-    results = Path(args.results_dir)
+    try:
+        return save_atomically(Path(args.results_dir), run_id, meta, arrays)
+    except OSError as e:  # the run is over: keep its record somewhere, and say where
+        elsewhere = save_atomically(
+            Path(tempfile.mkdtemp(prefix="unifloral-")), run_id, meta, arrays
+        )
+        raise SystemExit(
+            f"error: cannot write the record to --results_dir {args.results_dir} ({e.strerror}); "
+            f"it is saved as {elsewhere}: move it where it belongs"
+        ) from None
+
+
+def save_atomically(results: Path, run_id: str, meta: dict, arrays: dict) -> Path:
+    """A temporary file, fsync, then a hard link that fails rather than replace another record."""
     results.mkdir(parents=True, exist_ok=True)
     tmp, final = results / f".{run_id}.tmp", results / f"{run_id}.npz"
     with open(tmp, "wb") as f:
