@@ -111,6 +111,17 @@ def episode_mean_return(dataset_id):
 
 
 @pytest.fixture(scope="session")
+def pendulum_model(pendulum_random, tmp_path_factory):
+    """(results_dir, checkpoint): a small ensemble trained on the random InvertedPendulum fixture (seconds)."""
+    results = tmp_path_factory.mktemp("model-based")
+    dynamics = load_method("dynamics")
+    args = dict(num_epochs=60, patience=10, num_layers=3, layer_size=64, batch_size=64)
+    return results, dynamics.main(
+        dynamics.Args(dataset=pendulum_random, results_dir=str(results), **args)
+    )
+
+
+@pytest.fixture(scope="session")
 def minari_root():
     return _ROOT
 

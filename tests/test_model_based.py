@@ -35,21 +35,6 @@ FAST = dict(
 )
 
 
-@pytest.fixture(scope="module")
-def pendulum_model(pendulum_random, tmp_path_factory):
-    """(results_dir, checkpoint): a small ensemble trained on the random InvertedPendulum fixture (seconds)."""
-    results = tmp_path_factory.mktemp("model-based")
-    return results, dyn.main(
-        dyn.Args(
-            dataset=pendulum_random,
-            results_dir=str(results),
-            num_epochs=60,
-            patience=10,
-            **SMALL_MODEL,
-        )
-    )
-
-
 def linear_system(n=4000, seed=0):
     system, rng = (
         np.random.default_rng(0),

@@ -1,0 +1,147 @@
+# Mutation testing's catalogue (benchmarks/mutation.py): the mistakes offline RL code has shipped
+# with, as edits of our own lines. Each entry: file (algorithms/<file>.py), find (text on exactly
+# one of the file's own lines), replace (what that text becomes), models (the mistake).
+catalogue:
+  # --- BC ---
+  - {file: bc, find: "return ((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()", replace: "return -((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()", models: "behaviour cloning term's sign flipped"}
+  - {file: bc, find: "state.actor.apply_fn(params, batch.obs) - batch.action", replace: "state.actor.apply_fn(params, batch.obs) - batch.next_action", models: "regressed onto the wrong action (the next one)"}
+  - {file: bc, find: "return jnp.tanh(nn.Dense(self.action_dim)(x))", replace: "return nn.Dense(self.action_dim)(x)", models: "actor output not squashed into the action range"}
+  - {file: bc, find: "jax.value_and_grad(actor_loss)(state.actor.params)", replace: "jax.value_and_grad(lambda p: jax.lax.stop_gradient(actor_loss(p)))(state.actor.params)", models: "stop-gradient added to the loss"}
+  - {file: bc, find: "return State(state.actor.apply_gradients(grads=grads))", replace: "return State(state.actor)", models: "gradients computed but never applied"}
+  # --- TD3-BC ---
+  - {file: td3_bc, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
+  - {file: td3_bc, find: "next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).min(0)", replace: "next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).max(0)", models: "max over the critics instead of the min (clipped double Q)"}
+  - {file: td3_bc, find: "state.critic.apply_fn(state.critic_target, batch.next_obs, next_action)", replace: "state.critic.apply_fn(state.critic.params, batch.next_obs, next_action)", models: "target critic not used"}
+  - {file: td3_bc, find: "state.critic.apply_fn(state.critic_target, batch.next_obs, next_action)", replace: "state.critic.apply_fn(state.critic_target, batch.obs, next_action)", models: "target computed at the current observation instead of the next"}
+  - {file: td3_bc, find: "next_action = state.actor.apply_fn(state.actor_target, batch.next_obs)", replace: "next_action = state.actor.apply_fn(state.actor.params, batch.next_obs)", models: "target actor not used"}
+  - {file: td3_bc, find: "actor_target = optax.incremental_update(actor.params, state.actor_target, args.polyak_step)", replace: "actor_target = state.actor_target", models: "target actor never updated"}
+  - {file: td3_bc, find: "state.critic.params, state.critic_target, args.polyak_step", replace: "state.critic_target, state.critic_target, args.polyak_step", models: "target critics never updated"}
+  - {file: td3_bc, find: "return -lmbda * q.mean() + ((action - batch.action) ** 2).mean()", replace: "return -lmbda * q.mean() - ((action - batch.action) ** 2).mean()", models: "behaviour cloning term's sign flipped"}
+  - {file: td3_bc, find: "lmbda = jax.lax.stop_gradient(args.td3_alpha / (jnp.abs(q).mean() + 1e-7))", replace: "lmbda = args.td3_alpha / (jnp.abs(q).mean() + 1e-7)", models: "stop-gradient removed from lambda (eq. 3)"}
+  - {file: td3_bc, find: "noise = jnp.clip(noise, -args.noise_clip, args.noise_clip)", replace: "noise = noise", models: "target policy noise not clipped"}
+  # --- IQL ---
+  - {file: iql, find: "return jnp.abs(expectile - (diff < 0)) * diff**2", replace: "return jnp.abs(expectile - (diff > 0)) * diff**2", models: "expectile weight inverted (tau on the wrong side)"}
+  - {file: iql, find: "next_v = state.value.apply_fn(state.value.params, batch.next_obs)", replace: "next_v = state.value.apply_fn(state.value.params, batch.obs)", models: "value target at the current observation instead of the next"}
+  - {file: iql, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_v", replace: "target = batch.reward + args.gamma * next_v", models: "done mask dropped from the bootstrapped target"}
+  - {file: iql, find: "q = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)", replace: "q = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).max(0)", models: "max over the critics instead of the min"}
+  - {file: iql, find: "q = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)", replace: "q = state.critic.apply_fn(state.critic.params, batch.obs, batch.action).min(0)", models: "target critics not used for the value's regression"}
+  - {file: iql, find: "state.critic.params, state.critic_target, args.polyak_step", replace: "state.critic_target, state.critic_target, args.polyak_step", models: "target critics never updated"}
+  - {file: iql, find: "return jnp.minimum(jnp.exp(beta * advantage), clip)", replace: "return jnp.minimum(jnp.exp(-beta * advantage), clip)", models: "AWR weight's sign flipped (worse actions weighted up)"}
+  - {file: iql, find: "return jnp.minimum(jnp.exp(beta * advantage), clip)", replace: "return jnp.exp(beta * advantage)", models: "AWR weight not clipped"}
+  - {file: iql, find: "return -(weights * log_prob).mean()", replace: "return (weights * log_prob).mean()", models: "actor loss's sign flipped (likelihood minimised)"}
+  - {file: iql, find: "log_prob = (-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)", replace: "log_prob = (-0.5 * z**2 - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)", models: "log-probability without its log-std normaliser"}
+  - {file: iql, find: "advantage = q - state.value.apply_fn(params, batch.obs)", replace: "advantage = state.value.apply_fn(params, batch.obs) - q", models: "advantage's sign flipped (V - Q)"}
+  # --- ReBRAC ---
+  - {file: rebrac, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
+  - {file: rebrac, find: "next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).min(0)", replace: "next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).max(0)", models: "max over the critics instead of the min"}
+  - {file: rebrac, find: "next_q -= args.critic_bc_coef", replace: "next_q += args.critic_bc_coef", models: "critic behaviour cloning term's sign flipped"}
+  - {file: rebrac, find: "((next_action - batch.next_action) ** 2)", replace: "((next_action - batch.action) ** 2)", models: "critic BC term against the current action instead of the next"}
+  - {file: rebrac, find: "return (args.actor_bc_coef * ((action - batch.action) ** 2).sum(-1) - lmbda * q).mean()", replace: "return (-args.actor_bc_coef * ((action - batch.action) ** 2).sum(-1) - lmbda * q).mean()", models: "actor behaviour cloning term's sign flipped"}
+  - {file: rebrac, find: "jax.lax.stop_gradient(1 / (jnp.abs(q).mean() + 1e-7)) if args.normalize_q else 1.0", replace: "1 / (jnp.abs(q).mean() + 1e-7) if args.normalize_q else 1.0", models: "stop-gradient removed from the Q normaliser"}
+  - {file: rebrac, find: "q = state.critic.apply_fn(state.critic.params, batch.obs, action).min(0)", replace: "q = state.critic.apply_fn(state.critic.params, batch.obs, action).max(0)", models: "actor maximises the max over critics instead of the min"}
+  - {file: rebrac, find: "x = nn.LayerNorm()(x)  # LayerNorm in the critic only", replace: "x = x  # LayerNorm in the critic only", models: "critic LayerNorm left out"}
+  - {file: rebrac, find: "state.critic.params, state.critic_target, args.polyak_step", replace: "state.critic_target, state.critic_target, args.polyak_step", models: "target critics never updated"}
+  - {file: rebrac, find: "next_action = state.actor.apply_fn(state.actor_target, batch.next_obs)", replace: "next_action = state.actor.apply_fn(state.actor.params, batch.next_obs)", models: "target actor not used"}
+  # --- SAC-N ---
+  - {file: sac_n, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
+  - {file: sac_n, find: "batch.next_obs, next_action).min(0)", replace: "batch.next_obs, next_action).max(0)", models: "max over the ensemble instead of the min"}
+  - {file: sac_n, find: "next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action)", replace: "next_q = state.critic.apply_fn(state.critic.params, batch.next_obs, next_action)", models: "target critics not used"}
+  - {file: sac_n, find: "next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob", replace: "next_q += state.alpha.apply_fn(state.alpha.params) * next_log_prob", models: "entropy term's sign flipped in the target"}
+  - {file: sac_n, find: "return (alpha * log_prob - q).mean(), log_prob.mean()", replace: "return (-alpha * log_prob - q).mean(), log_prob.mean()", models: "entropy term's sign flipped in the actor loss"}
+  - {file: sac_n, find: "return -jnp.log(state.alpha.apply_fn(params)) * (log_prob + target_entropy)", replace: "return jnp.log(state.alpha.apply_fn(params)) * (log_prob + target_entropy)", models: "temperature loss's sign flipped"}
+  - {file: sac_n, find: "log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(-1)", replace: "log_prob -= 0.0", models: "tanh change of variables left out of the log-probability"}
+  - {file: sac_n, find: "q = state.critic.apply_fn(state.critic.params, batch.obs, action).min(0)", replace: "q = state.critic.apply_fn(state.critic.params, batch.obs, action).mean(0)", models: "actor reads the ensemble mean instead of the min"}
+  - {file: sac_n, find: "critic.params, state.critic_target, args.polyak_step", replace: "state.critic_target, state.critic_target, args.polyak_step", models: "target critics never updated"}
+  - {file: sac_n, find: "state = update_alpha(state, jax.lax.stop_gradient(log_prob))", replace: "state = state", models: "temperature never updated"}
+  # --- EDAC ---
+  - {file: edac, find: "return ((q - target) ** 2).mean(1).sum() + args.eta * ensemble_diversity(grads)", replace: "return ((q - target) ** 2).mean(1).sum() - args.eta * ensemble_diversity(grads)", models: "diversity term's sign flipped (gradients aligned, not diversified)"}
+  - {file: edac, find: "return ((sum_all - (g**2).sum((0, 2))) / (g.shape[0] - 1)).mean()", replace: "return (sum_all / (g.shape[0] - 1)).mean()", models: "diversity term counts each critic's gradient with itself (i = j pairs)"}
+  - {file: edac, find: "g = grads / (jnp.linalg.norm(grads, axis=-1, keepdims=True) + 1e-6)", replace: "g = grads", models: "gradients not normalised (cosine similarity becomes a dot product)"}
+  - {file: edac, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
+  - {file: edac, find: "next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob", replace: "next_q += state.alpha.apply_fn(state.alpha.params) * next_log_prob", models: "entropy term's sign flipped in the target"}
+  - {file: edac, find: "batch.next_obs, next_action).min(0)", replace: "batch.next_obs, next_action).max(0)", models: "max over the ensemble instead of the min"}
+  - {file: edac, find: "return q, pullback(jnp.ones_like(q))[0]", replace: "return q, jax.lax.stop_gradient(pullback(jnp.ones_like(q))[0])", models: "stop-gradient added to the diversity term's gradients (the term no longer trains)"}
+  # --- CQL ---
+  - {file: cql, find: "args.cql_min_q_weight * (lse - q[:, 0]).mean(1).sum()", replace: "args.cql_min_q_weight * (q[:, 0] - lse).mean(1).sum()", models: "conservative term's sign flipped (OOD Q pushed up, data Q down)"}
+  - {file: cql, find: "uniform_density = jnp.full((n, batch_size), action_dim * jnp.log(0.5))", replace: "uniform_density = jnp.zeros((n, batch_size))", models: "density correction left out of CQL(H) (uniform samples)"}
+  - {file: cql, find: "return jax.lax.stop_gradient(actions), jax.lax.stop_gradient(log_density)", replace: "return jax.lax.stop_gradient(actions), jnp.zeros_like(log_density)", models: "density correction left out of CQL(H) (all samples)"}
+  - {file: cql, find: "return temperature * jax.nn.logsumexp((q_samples - log_density) / temperature, axis=1)", replace: "return temperature * jax.nn.logsumexp((q_samples - log_density) / temperature, axis=2)", models: "logsumexp over the batch instead of the action samples"}
+  - {file: cql, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
+  - {file: cql, find: "next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob", replace: "next_q += state.alpha.apply_fn(state.alpha.params) * next_log_prob", models: "entropy term's sign flipped in the target"}
+  - {file: cql, find: "batch.next_obs, next_action).min(0)", replace: "batch.next_obs, next_action).max(0)", models: "max over the ensemble instead of the min"}
+  - {file: cql, find: "return (alpha * log_prob - q).mean(), log_prob.mean()", replace: "return (-alpha * log_prob - q).mean(), log_prob.mean()", models: "entropy term's sign flipped in the actor loss"}
+  - {file: cql, find: "return -jnp.log(state.alpha.apply_fn(params)) * (log_prob + target_entropy)", replace: "return jnp.log(state.alpha.apply_fn(params)) * (log_prob + target_entropy)", models: "temperature loss's sign flipped"}
+  - {file: cql, find: "log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(-1)", replace: "log_prob -= 0.0", models: "tanh change of variables left out of the log-probability"}
+  - {file: cql, find: "TrainState.create(apply_fn=actor.apply, params=actor_params, tx=actor_adam)", replace: "TrainState.create(apply_fn=actor.apply, params=actor_params, tx=adam)", models: "actor trained at the critic's learning rate"}
+  # --- DT ---
+  - {file: dt, find: "jnp.tril(jnp.ones((n, n), bool))[None, None]", replace: "jnp.ones((n, n), bool)[None, None]", models: "causal mask removed (a step attends to later tokens)"}
+  - {file: dt, find: "states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 1]", replace: "states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 2]", models: "action predicted from its own action token (a label leak)"}
+  - {file: dt, find: "states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 1]", replace: "states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 0]", models: "action predicted from the return token instead of the state token"}
+  - {file: dt, find: "& jnp.repeat(valid, 3, 1)[:, None, None, :n]", replace: "& jnp.ones_like(jnp.repeat(valid, 3, 1))[:, None, None, :n]", models: "padding attended to"}
+  - {file: dt, find: "return (((pred - action) ** 2).mean(-1) * valid).sum() / valid.sum()", replace: "return ((pred - action) ** 2).mean()", models: "padded steps counted in the loss"}
+  - {file: dt, find: "return jnp.where(b[1], b[0], a[0] + b[0]), a[1] | b[1]", replace: "return a[0] + b[0], a[1] | b[1]", models: "returns-to-go summed across episode boundaries"}
+  - {file: dt, find: "end = jnp.minimum(start + context_len - 1, ends[start])", replace: "end = start + context_len - 1", models: "a window runs past its episode's end"}
+  - {file: dt, find: "rtg = np.where(done, target, ctx.rtg[:, -1] - reward * act.reward_scale)", replace: "rtg = np.where(done, target, ctx.rtg[:, -1])", models: "return-to-go not decremented by the rewards received"}
+  - {file: dt, find: "shift(ctx.valid & ~new_episode[:, None], np.ones(len(obs), bool)),", replace: "shift(ctx.valid, np.ones(len(obs), bool)),", models: "a new episode's context keeps the last episode's steps"}
+  - {file: dt, find: "x = x + nn.Dropout(self.dropout)(h, deterministic)", replace: "x = nn.Dropout(self.dropout)(h, deterministic)", models: "attention's residual connection dropped"}
+  # --- MOPO ---
+  - {file: mopo, find: "reward = sample[:, -1] - penalty  # MOPO's penalised reward r - eta * u(s, a)", replace: "reward = sample[:, -1] + penalty  # MOPO's penalised reward r - eta * u(s, a)", models: "MOPO's penalty's sign flipped (uncertainty rewarded)"}
+  - {file: mopo, find: "reward = sample[:, -1] - penalty  # MOPO's penalised reward r - eta * u(s, a)", replace: "reward = sample[:, -1]  # MOPO's penalised reward r - eta * u(s, a)", models: "MOPO's penalty left out"}
+  - {file: mopo, find: "next_obs = obs + sample[:, :-1]", replace: "next_obs = sample[:, :-1]", models: "model's predicted change read as the next state"}
+  - {file: mopo, find: "sample = mean[elite] + std[elite] * jax.random.normal(rng_noise, mean.shape[1:])", replace: "sample = mean[elite]", models: "model samples without its predicted noise (mean only)"}
+  - {file: mopo, find: "return (next_obs, timestep + 1, kept & ~done), (new, kept, alive & ~kept)", replace: "return (next_obs, timestep + 1, kept), (new, kept, alive & ~kept)", models: "a rollout goes on past a predicted terminal state"}
+  - {file: mopo, find: "new = Transitions(obs, action, reward, next_obs, done.astype(jnp.float32), action, timestep)", replace: "new = Transitions(obs, action, reward, next_obs, jnp.zeros_like(reward), action, timestep)", models: "predicted terminals stored as not done (done mask dropped from model transitions)"}
+  - {file: mopo, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
+  - {file: mopo, find: "next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob", replace: "next_q += state.alpha.apply_fn(state.alpha.params) * next_log_prob", models: "entropy term's sign flipped in the target"}
+  - {file: mopo, find: "num_real = int(args.batch_size * args.real_ratio)", replace: "num_real = args.batch_size - int(args.batch_size * args.real_ratio)", models: "real_ratio read as the model's share"}
+  - {file: mopo, find: "state.actor.step % args.rollout_interval == 0", replace: "state.actor.step % args.rollout_interval == 1", models: "first rollout only after rollout_interval updates (training starts on an empty buffer)"}
+  # --- MOReL ---
+  - {file: morel, find: "unknown = state.model.disagreement(mean[..., :-1]) > threshold", replace: "unknown = state.model.disagreement(mean[..., :-1]) < threshold", models: "MOReL's halting comparison reversed"}
+  - {file: morel, find: "reward, done = jnp.where(unknown, halt_reward, sample[:, -1]), done | unknown", replace: "reward, done = jnp.where(unknown, halt_reward, sample[:, -1]), done", models: "an unknown transition does not halt its rollout"}
+  - {file: morel, find: "halt_reward = state.model.min_reward + args.term_penalty_offset", replace: "halt_reward = state.model.min_reward - args.term_penalty_offset", models: "halting penalty's sign flipped (halting rewarded)"}
+  - {file: morel, find: "threshold = args.threshold_coef * state.model.statistic(args.threshold_stat)", replace: "threshold = args.threshold_coef", models: "threshold not scaled by the dataset's disagreement"}
+  - {file: morel, find: "unknown = state.model.disagreement(mean[..., :-1]) > threshold", replace: "unknown = state.model.disagreement(mean) > threshold", models: "disagreement includes the reward column"}
+  - {file: morel, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
+  # --- COMBO ---
+  - {file: combo, find: "penalty = args.cql_min_q_weight * (lse.mean(1) - q[:, :real].mean(1)).sum()", replace: "penalty = args.cql_min_q_weight * (lse.mean(1) + q[:, :real].mean(1)).sum()", models: "COMBO's data term pushes Q down instead of up"}
+  - {file: combo, find: "penalty = args.cql_min_q_weight * (lse.mean(1) - q[:, :real].mean(1)).sum()", replace: "penalty = args.cql_min_q_weight * (q[:, :real].mean(1) - lse.mean(1)).sum()", models: "conservative term's sign flipped"}
+  - {file: combo, find: "model = jax.tree.map(lambda x: x[real:], batch)", replace: "model = jax.tree.map(lambda x: x[:real], batch)", models: "Q pushed down at the dataset's states instead of the model's"}
+  - {file: combo, find: "uniform_density = jnp.full((n, batch_size), action_dim * jnp.log(0.5))", replace: "uniform_density = jnp.zeros((n, batch_size))", models: "density correction left out of CQL(H) (uniform samples)"}
+  - {file: combo, find: "reward = sample[:, -1]  # unpenalised: the critic is conservative instead", replace: "reward = sample[:, -1] - state.model.uncertainty(mean, std, 'max_std')  # unpenalised: the critic is conservative instead", models: "MOPO's penalty left in (COMBO is unpenalised)"}
+  - {file: combo, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
+  - {file: combo, find: "next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob", replace: "next_q += state.alpha.apply_fn(state.alpha.params) * next_log_prob", models: "entropy term's sign flipped in the target"}
+  # --- Unifloral ---
+  - {file: unifloral, find: "target = batch.reward + h[\"gamma\"] * (1 - batch.done) * next_v", replace: "target = batch.reward + h[\"gamma\"] * next_v", models: "done mask dropped from the bootstrapped target"}
+  - {file: unifloral, find: "next_v = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).min(0)", replace: "next_v = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).max(0)", models: "max over the ensemble instead of the min"}
+  - {file: unifloral, find: "next_v = state.value.apply_fn(state.value.params, batch.next_obs)", replace: "next_v = state.value.apply_fn(state.value.params, batch.obs)", models: "value target at the current observation instead of the next"}
+  - {file: unifloral, find: "if args.use_awr:", replace: "if not args.use_awr:", models: "AWR weight applied under the wrong condition"}
+  - {file: unifloral, find: "actor_params = state.actor_target if args.target_actor else state.actor.params", replace: "actor_params = state.actor.params if args.target_actor else state.actor_target", models: "target_actor switch read inverted"}
+  - {file: unifloral, find: "critic = state.critic_target if args.q_target_in_actor else state.critic.params", replace: "critic = state.critic.params if args.q_target_in_actor else state.critic_target", models: "q_target_in_actor switch read inverted"}
+  - {file: unifloral, find: "return q.min(0) if args.aggregate_q == \"min\" else q.mean(0)", replace: "return q.mean(0) if args.aggregate_q == \"min\" else q.min(0)", models: "aggregate_q's min and mean swapped"}
+  - {file: unifloral, find: "next_v -= h[\"critic_entropy_coef\"] * entropy_coef(state) * next_log_prob", replace: "next_v += h[\"critic_entropy_coef\"] * entropy_coef(state) * next_log_prob", models: "entropy term's sign flipped in the target"}
+  - {file: unifloral, find: "loss += h[\"actor_entropy_coef\"] * alpha * log_prob", replace: "loss -= h[\"actor_entropy_coef\"] * alpha * log_prob", models: "entropy term's sign flipped in the actor loss"}
+  - {file: unifloral, find: "return -jnp.log(state.alpha.apply_fn(params)) * (log_prob + target_entropy)", replace: "return jnp.log(state.alpha.apply_fn(params)) * (log_prob + target_entropy)", models: "temperature loss's sign flipped"}
+  - {file: unifloral, find: "return jnp.tanh(x), gaussian_log_prob(x, mean, log_std) - tanh_correction(x)", replace: "return jnp.tanh(x), gaussian_log_prob(x, mean, log_std)", models: "tanh change of variables left out of the log-probability"}
+  - {file: unifloral, find: "next_v -= h[\"critic_bc_coef\"] * ((next_action - batch.next_action) ** 2).sum(-1)", replace: "next_v += h[\"critic_bc_coef\"] * ((next_action - batch.next_action) ** 2).sum(-1)", models: "critic behaviour cloning term's sign flipped"}
+  - {file: unifloral, find: "loss += h[\"actor_bc_coef\"] * weight * bc_distance(args, out, action, batch.action)", replace: "loss -= h[\"actor_bc_coef\"] * weight * bc_distance(args, out, action, batch.action)", models: "actor behaviour cloning term's sign flipped"}
+  - {file: unifloral, find: "return jnp.abs(expectile - (diff < 0)) * diff**2", replace: "return jnp.abs(expectile - (diff > 0)) * diff**2", models: "expectile weight inverted"}
+  - {file: unifloral, find: "return ((q - target) ** 2).mean(1).sum() + h[\"diversity_coef\"] * ensemble_diversity(", replace: "return ((q - target) ** 2).mean(1).sum() - h[\"diversity_coef\"] * ensemble_diversity(", models: "diversity term's sign flipped"}
+  - {file: unifloral, find: "reward = sample[:, -1] - state.hyper[\"penalty_coef\"] * uncertainty  # MOPO's r - eta * u", replace: "reward = sample[:, -1] + state.hyper[\"penalty_coef\"] * uncertainty  # MOPO's r - eta * u", models: "MOPO's penalty's sign flipped"}
+  - {file: unifloral, find: "jax.lax.stop_gradient(1 / (jnp.abs(q).mean() + 1e-7))", replace: "(1 / (jnp.abs(q).mean() + 1e-7))", models: "stop-gradient removed from the Q normaliser"}
+  - {file: unifloral, find: "critic_target=polyak(state.critic.params, state.critic_target, step)", replace: "critic_target=state.critic_target", models: "target critics never updated"}
+  # --- dynamics (the world model) ---
+  - {file: dynamics, find: "nll = (((mean - y) ** 2) * jnp.exp(-logvar) + logvar).mean((1, 2))", replace: "nll = (((mean - y) ** 2) * jnp.exp(-logvar)).mean((1, 2))", models: "Gaussian NLL without its log-variance term"}
+  - {file: dynamics, find: "nll = (((mean - y) ** 2) * jnp.exp(-logvar) + logvar).mean((1, 2))", replace: "nll = (((mean - y) ** 2) * jnp.exp(logvar) + logvar).mean((1, 2))", models: "NLL multiplies by the variance instead of dividing"}
+  - {file: dynamics, find: "bounds = (params[\"params\"][\"max_logvar\"] - params[\"params\"][\"min_logvar\"]).sum(-1)", replace: "bounds = (params[\"params\"][\"min_logvar\"] - params[\"params\"][\"max_logvar\"]).sum(-1)", models: "log-variance bound penalty's sign flipped"}
+  - {file: dynamics, find: "return mean * self.out_std + self.out_mean, jnp.exp(0.5 * logvar) * self.out_std", replace: "return mean * self.out_std + self.out_mean, jnp.exp(logvar) * self.out_std", models: "variance used as the standard deviation"}
+  - {file: dynamics, find: "return mean * self.out_std + self.out_mean, jnp.exp(0.5 * logvar) * self.out_std", replace: "return mean, jnp.exp(0.5 * logvar)", models: "predictions left in normalised units"}
+  - {file: dynamics, find: "y = np.concatenate([data.next_obs - data.obs, data.reward[:, None]], 1)", replace: "y = np.concatenate([data.next_obs, data.reward[:, None]], 1)", models: "model trained on the next state, read as the change"}
+  - {file: dynamics, find: "return jnp.linalg.norm(std, axis=-1).max(0)", replace: "return jnp.linalg.norm(std, axis=-1).min(0)", models: "MOPO's max-std uncertainty takes the min over elites"}
+  - {file: dynamics, find: "return ~jnp.isfinite(next_obs).all(-1) | (jnp.abs(next_obs[..., 1]) > 0.2)", replace: "return ~jnp.isfinite(next_obs).all(-1) | (jnp.abs(next_obs[..., 1]) < 0.2)", models: "InvertedPendulum's termination reversed"}
+  - {file: dynamics, find: "healthy = (z_lo < z) & (z < z_hi) & (a_lo < angle) & (angle < a_hi)", replace: "healthy = (z_lo < z) & (z < z_hi)", models: "Hopper/Walker's angle check left out (falls not terminal)"}
+  - {file: dynamics, find: "better = (best - error) / best > args.min_improvement", replace: "better = (error - best) / best > args.min_improvement", models: "early stopping keeps the worse snapshot"}
+  - {file: dynamics, find: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[: args.num_elites]), i", replace: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(-best)[: args.num_elites]), i", models: "elites chosen by the largest holdout error"}
+  - {file: dynamics, find: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).max((0, 1))", replace: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).mean((0, 1))", models: "MOReL's disagreement: mean pairwise distance instead of the largest"}
+
+# Survivors that cannot change any output, with the reason (file, text on the line, operator).
+equivalent: []

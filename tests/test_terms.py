@@ -1,0 +1,508 @@
+"""Each method's first update against the paper's equations, written out by hand on a fixed batch.
+
+One update from a state whose target networks differ from the online ones (so a target that reads
+the wrong network shows), on transitions with `done` set in some rows (so a dropped done mask
+shows). The method's losses must equal the hand-written ones, and its gradients too: after Adam's
+first step the first moment is exactly 0.1 x the gradient, so the gradient each network was
+trained with is read back from its optimiser state. The target networks must be the Polyak average
+of the old targets and the new online networks. These are the tests that reject the mistakes in
+benchmarks/mutants.yaml (docs/testing.md).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import load_method
+from unifloral_kit.data import Transitions
+from test_unifloral import assert_same
+from unifloral_kit.methods import unifloral_args
+
+OBS, ACT = 3, 2
+GAMMA, TAU = 0.9, 0.25  # far from the defaults, so a swapped constant shows
+
+
+def transitions(n=48, seed=0) -> Transitions:
+    """Random transitions, a third of them terminal."""
+    r = np.random.default_rng(seed)
+    f = lambda *shape: jnp.asarray(r.normal(size=shape), jnp.float32)  # noqa: E731
+    action = jnp.asarray(r.uniform(-0.9, 0.9, (n, ACT)), jnp.float32)
+    done = jnp.asarray(np.arange(n) % 3 == 0, jnp.float32)
+    return Transitions(f(n, OBS), action, f(n), f(n, OBS), done, jnp.flip(action, 0), jnp.zeros(n))
+
+
+def gradient(train_state):
+    """The gradient of a TrainState's only Adam step: the first moment is 0.1 x the gradient."""
+    return jax.tree.map(lambda m: m / 0.1, train_state.opt_state[0].mu)
+
+
+def assert_tree_close(x, y, rtol=2e-4):
+    for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y), strict=True):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        np.testing.assert_allclose(a, b, rtol=0, atol=rtol * np.abs(b).max() + 1e-8)
+
+
+def polyak(online, target):
+    return jax.tree.map(lambda o, t: TAU * o + (1 - TAU) * t, online, target)
+
+
+def first_update(method, args, data, distinct=("critic_target",)):
+    """(state before, state after, metrics, batch, keys) of one jitted update; the fields in
+    `distinct` start from other initial parameters than their online networks."""
+    state = method.create_state(args, OBS, ACT, jax.random.PRNGKey(0))
+    other = method.create_state(args, OBS, ACT, jax.random.PRNGKey(1))
+    state = state._replace(**{name: getattr(other, name) for name in distinct})
+    rng = jax.random.PRNGKey(2)
+    after, metrics = jax.jit(method.make_train_step(args, data))(state, rng)
+    return state, after, metrics, rng
+
+
+def batch_of(method, data, batch_size, key):
+    return method.sample_batch(data, batch_size, key)
+
+
+def soft_target(state, batch, key, min_q=True):
+    """SAC-N's eq. 3: r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(s')."""
+    mean, log_std = state.actor.apply_fn(state.actor.params, batch.next_obs)
+    action, log_prob = tanh_gaussian(mean, log_std, jax.random.normal(key, mean.shape))
+    q = state.critic.apply_fn(state.critic_target, batch.next_obs, action)
+    alpha = state.alpha.apply_fn(state.alpha.params)
+    return batch.reward + GAMMA * (1 - batch.done) * (q.min(0) - alpha * log_prob)
+
+
+def tanh_gaussian(mean, log_std, noise):
+    """a = tanh(u), u = mean + std * noise, and log pi(a) = log N(u) - sum log(1 - tanh(u)^2)."""
+    u = mean + jnp.exp(log_std) * noise
+    log_normal = (-0.5 * noise**2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+    return jnp.tanh(u), log_normal - jnp.log(1 - jnp.tanh(u) ** 2).sum(-1)
+
+
+def squared_error(state, params, batch, target):
+    q = state.critic.apply_fn(params, batch.obs, batch.action)
+    return ((q - target[None]) ** 2).mean(1).sum()
+
+
+def check_sac_actor_and_alpha(state, after, metrics, batch, key):
+    """SAC's actor loss E[alpha log pi(a|s) - min_i Q_i(s, a)] with the updated critics, and the
+    temperature loss -log(alpha) (log pi + target entropy), target entropy -|A|."""
+    alpha = state.alpha.apply_fn(state.alpha.params)
+
+    def actor_loss(params):
+        mean, log_std = state.actor.apply_fn(params, batch.obs)
+        noise = jax.random.normal(key, mean.shape)
+        action, log_prob = tanh_gaussian(mean, log_std, noise)
+        q = after.critic.apply_fn(after.critic.params, batch.obs, action).min(0)
+        return (alpha * log_prob - q).mean(), log_prob.mean()
+
+    (loss, log_prob), grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor.params)
+    np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
+    assert_tree_close(gradient(after.actor), grads)
+    # d/d(log alpha) of -log(alpha) (log_prob - |A|) is -(log_prob - |A|)
+    np.testing.assert_allclose(
+        gradient(after.alpha)["params"]["log_alpha"], -(log_prob - ACT), rtol=1e-4
+    )
+
+
+SAC_ARGS = dict(hidden_dims=(16, 16), num_critics=3, batch_size=16, gamma=GAMMA, polyak_step=TAU)
+SAC_ARGS.update(init_entropy_coef=0.5)
+
+
+class TestSACN:
+    def test_critic_actor_alpha_and_targets_are_the_equations(self):
+        sac_n, data = load_method("sac_n"), transitions()
+        args = sac_n.Args(**SAC_ARGS)
+        state, after, metrics, rng = first_update(sac_n, args, data)
+        k_batch, k_critic, k_actor = jax.random.split(rng, 3)
+        batch = batch_of(sac_n, data, 16, k_batch)
+        target = soft_target(state, batch, k_critic)
+        loss, grads = jax.value_and_grad(squared_error, 1)(
+            state, state.critic.params, batch, target
+        )
+        np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
+        assert_tree_close(gradient(after.critic), grads)
+        assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+        check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
+
+
+def brute_force_diversity(apply_fn, params, obs, action):
+    """EDAC's eq. 4 pair by pair: sum_{i != j} cos(grad_a Q_i, grad_a Q_j) / (N - 1), batch mean."""
+    num = len(
+        jax.tree.leaves(params)[0]
+    )  # Q_i(s_b, a_b) reads a_b alone: grad of the sum per critic
+    grads = [jax.grad(lambda a, i=i: apply_fn(params, obs, a)[i].sum())(action) for i in range(num)]
+    unit = [g / (jnp.linalg.norm(g, axis=-1, keepdims=True) + 1e-6) for g in grads]
+    pairs = [(unit[i] * unit[j]).sum(-1) for i in range(num) for j in range(num) if i != j]
+    return (sum(pairs) / (num - 1)).mean()
+
+
+class TestEDAC:
+    def test_critic_loss_is_the_soft_target_plus_the_diversity_term(self):
+        edac, data = load_method("edac"), transitions()
+        args = edac.Args(**SAC_ARGS, eta=0.7)
+        state, after, metrics, rng = first_update(edac, args, data)
+        k_batch, k_critic, k_actor = jax.random.split(rng, 3)
+        batch = batch_of(edac, data, 16, k_batch)
+        target = soft_target(state, batch, k_critic)
+
+        def loss(params):
+            diversity = brute_force_diversity(
+                state.critic.apply_fn, params, batch.obs, batch.action
+            )
+            return squared_error(state, params, batch, target) + 0.7 * diversity
+
+        value, grads = jax.value_and_grad(loss)(state.critic.params)
+        np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
+        assert_tree_close(gradient(after.critic), grads)
+        assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+        check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
+
+
+class TestCQL:
+    def test_critic_loss_is_the_soft_target_plus_cql_h(self):
+        """CQL(H) (eq. 4, appendix F): alpha' (T logsumexp over the importance samples of
+        (Q(s, a_k) - log density(a_k)) / T - Q(s, a)), a_k uniform (density 0.5^|A|) or from pi at
+        s and at s' (density pi), per critic; the actor at its own learning rate."""
+        cql, data = load_method("cql"), transitions()
+        args = cql.Args(**SAC_ARGS, cql_num_samples=4, cql_min_q_weight=3.0, cql_temperature=2.0)
+        args = dataclasses.replace(args, actor_lr=1e-3)
+        state, after, metrics, rng = first_update(cql, args, data)
+        k_batch, k_critic, k_actor = jax.random.split(rng, 3)
+        k_next, k_cql = jax.random.split(k_critic)
+        batch = batch_of(cql, data, 16, k_batch)
+        target = soft_target(state, batch, k_next)
+        k_uniform, k_pi = jax.random.split(k_cql)
+        uniform = jax.random.uniform(k_uniform, (4, 16, ACT), minval=-1, maxval=1)
+        mean, log_std = state.actor.apply_fn(
+            state.actor.params, jnp.concatenate([batch.obs, batch.next_obs])
+        )
+        noise = jax.random.normal(k_pi, (4, *mean.shape))
+        pi_action, pi_logp = tanh_gaussian(mean, log_std, noise)
+        samples = jnp.concatenate([uniform, pi_action[:, :16], pi_action[:, 16:]])
+        density = jnp.concatenate(
+            [jnp.full((4, 16), ACT * np.log(0.5)), pi_logp[:, :16], pi_logp[:, 16:]]
+        )
+
+        def loss(params):
+            q_samples = state.critic.apply_fn(params, batch.obs, samples)  # (N, 12, batch)
+            lse = 2.0 * jax.nn.logsumexp((q_samples - density) / 2.0, axis=1)
+            q = state.critic.apply_fn(params, batch.obs, batch.action)
+            return squared_error(state, params, batch, target) + 3.0 * (lse - q).mean(1).sum()
+
+        value, grads = jax.value_and_grad(loss)(state.critic.params)
+        np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
+        assert_tree_close(gradient(after.critic), grads)
+        check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
+        lr = jax.tree.leaves(
+            jax.tree.map(lambda p, q: p - q, after.actor.params, state.actor.params)
+        )
+        assert max(float(jnp.abs(x).max()) for x in lr) == pytest.approx(1e-3, rel=1e-2)
+
+
+TD3_ARGS = dict(hidden_dims=(16, 16), batch_size=16, gamma=GAMMA, polyak_step=TAU)
+TD3_ARGS.update(critic_updates_per_step=1, policy_noise=0.4, noise_clip=0.3)
+
+
+def td3_target(state, batch, key, critic_bc=0.0):
+    """TD3's eqs. 14-15: r + gamma (1 - d) min_i Q'_i(s', a'), a' = clip(pi'(s') + clip(eps, -c, c), -1, 1)
+    (ReBRAC: minus beta_2 ||a' - a'_data||^2 inside)."""
+    noise = jnp.clip(0.4 * jax.random.normal(key, batch.action.shape), -0.3, 0.3)
+    action = jnp.clip(state.actor.apply_fn(state.actor_target, batch.next_obs) + noise, -1, 1)
+    q = state.critic.apply_fn(state.critic_target, batch.next_obs, action).min(0)
+    q -= critic_bc * ((action - batch.next_action) ** 2).sum(-1)
+    return batch.reward + GAMMA * (1 - batch.done) * q
+
+
+def check_td3_critic(method, args, data, critic_bc=0.0):
+    state, after, metrics, rng = first_update(method, args, data, ("actor_target", "critic_target"))
+    k_batch, k_noise = jax.random.split(rng)
+    batch = batch_of(method, data, 16, k_batch)
+    target = td3_target(state, batch, jax.random.split(k_noise, 1)[0], critic_bc)
+    loss, grads = jax.value_and_grad(squared_error, 1)(state, state.critic.params, batch, target)
+    np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
+    assert_tree_close(gradient(after.critic), grads)
+    assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+    assert_tree_close(after.actor_target, polyak(after.actor.params, state.actor_target))
+    return state, after, metrics, batch
+
+
+class TestTD3BC:
+    def test_critic_actor_and_targets_are_the_equations(self):
+        """TD3+BC's eq. 3: -lambda Q_1(s, pi(s)) + (pi(s) - a)^2, lambda = alpha / mean|Q_1| held
+        constant, both terms means over the batch (and the BC term over action dimensions)."""
+        td3_bc, data = load_method("td3_bc"), transitions()
+        args = td3_bc.Args(**TD3_ARGS, td3_alpha=1.7)
+        state, after, metrics, batch = check_td3_critic(td3_bc, args, data)
+
+        def actor_loss(params):
+            action = state.actor.apply_fn(params, batch.obs)
+            q = after.critic.apply_fn(after.critic.params, batch.obs, action)[0]
+            lmbda = jax.lax.stop_gradient(1.7 / jnp.abs(q).mean())
+            return -lmbda * q.mean() + ((action - batch.action) ** 2).mean()
+
+        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+        np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
+        assert_tree_close(gradient(after.actor), grads)
+
+
+class TestReBRAC:
+    def test_critic_actor_and_targets_are_the_equations(self):
+        """ReBRAC: the critic's target subtracts beta_2 ||a' - a'_data||^2; the actor minimises
+        beta_1 ||pi(s) - a||^2 - min_i Q_i(s, pi(s)) / mean|min_i Q_i| (held constant)."""
+        rebrac, data = load_method("rebrac"), transitions()
+        args = rebrac.Args(**TD3_ARGS, actor_bc_coef=0.3, critic_bc_coef=0.6)
+        state, after, metrics, batch = check_td3_critic(rebrac, args, data, critic_bc=0.6)
+
+        def actor_loss(params):
+            action = state.actor.apply_fn(params, batch.obs)
+            q = after.critic.apply_fn(after.critic.params, batch.obs, action).min(0)
+            lmbda = jax.lax.stop_gradient(1 / jnp.abs(q).mean())
+            return (0.3 * ((action - batch.action) ** 2).sum(-1) - lmbda * q).mean()
+
+        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+        np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
+        assert_tree_close(gradient(after.actor), grads)
+
+
+class TestIQL:
+    def test_value_critic_actor_and_targets_are_the_equations(self):
+        """IQL's eqs. 5-7: V regresses the tau-expectile of min_i Q'_i(s, a); Q regresses
+        r + gamma (1 - d) V(s'); the actor maximises min(exp(beta (Q'(s, a) - V(s))), clip) log pi(a|s)."""
+        iql, data = load_method("iql"), transitions()
+        args = iql.Args(hidden_dims=(16, 16), batch_size=16, gamma=GAMMA, polyak_step=TAU)
+        args = dataclasses.replace(args, expectile=0.8, beta=2.0, exp_adv_clip=1.5, num_updates=10)
+        state, after, metrics, rng = first_update(iql, args, data)
+        batch = batch_of(iql, data, 16, jax.random.split(rng)[0])
+        q_target = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)
+
+        def value_loss(params):
+            u = q_target - state.value.apply_fn(params, batch.obs)
+            return (jnp.where(u < 0, 0.2, 0.8) * u**2).mean()
+
+        loss, grads = jax.value_and_grad(value_loss)(state.value.params)
+        np.testing.assert_allclose(metrics["value_loss"], loss, rtol=1e-4)
+        assert_tree_close(gradient(after.value), grads)
+        v_next = state.value.apply_fn(state.value.params, batch.next_obs)
+        target = batch.reward + GAMMA * (1 - batch.done) * v_next
+        loss, grads = jax.value_and_grad(squared_error, 1)(
+            state, state.critic.params, batch, target
+        )
+        np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
+        assert_tree_close(gradient(after.critic), grads)
+        weights = jnp.minimum(
+            jnp.exp(2.0 * (q_target - state.value.apply_fn(state.value.params, batch.obs))), 1.5
+        )
+
+        def actor_loss(params):
+            mean, log_std = state.actor.apply_fn(params, batch.obs)
+            std = jnp.exp(log_std)
+            log_prob = (
+                -((batch.action - mean) ** 2) / (2 * std**2) - jnp.log(std * np.sqrt(2 * np.pi))
+            ).sum(-1)
+            return -(weights * log_prob).mean()
+
+        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+        np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
+        assert_tree_close(gradient(after.actor), grads)
+        assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+
+
+class TestBC:
+    def test_bc_loss_is_the_mean_squared_error_of_the_tanh_actor(self):
+        bc, data = load_method("bc"), transitions()
+        args = bc.Args(hidden_dims=(16, 16), batch_size=16)
+        state, after, metrics, rng = first_update(bc, args, data, ())
+        batch = batch_of(bc, data, 16, jax.random.split(rng)[0])
+
+        def loss(params):
+            return ((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()
+
+        value, grads = jax.value_and_grad(loss)(state.actor.params)
+        np.testing.assert_allclose(metrics["actor_loss"], value, rtol=1e-4)
+        assert_tree_close(gradient(after.actor), grads)
+        far = state.actor.apply_fn(state.actor.params, 1e4 * jnp.ones((4, OBS)))
+        assert np.all(np.abs(far) <= 1)  # tanh-squashed into the action range
+
+
+class TestMOPO:
+    def test_mopo_is_unifloral_sac_n_on_the_world_models_rollouts(
+        self, pendulum_model, pendulum_random
+    ):
+        """Two implementations of the same equations: MOPO's file and unifloral.py's SAC-N config with
+        model_based on (the same world model, rollouts, penalty and batch). Every part of the state
+        agrees after the first update (a rollout) and after 30 more (a second rollout at 25)."""
+        mopo, uni = load_method("mopo"), load_method("unifloral")
+        _, path = pendulum_model
+        args = mopo.Args(
+            dataset=pendulum_random, dynamics=str(path), hidden_dims=(16, 16), num_critics=3,
+            batch_size=32, rollout_batch_size=40, rollout_interval=25, rollout_length=3,
+            model_retain_epochs=2, real_ratio=0.25, penalty_coef=0.7, gamma=GAMMA, num_updates=100,
+        )  # fmt: skip
+        unified = unifloral_args("sac_n", args)
+        unified = dataclasses.replace(unified, model_based=True, dataset=pendulum_random)
+        data = jax.device_put(mopo.load_dataset(pendulum_random)[0])
+        theirs = mopo.create_state(args, 4, 1, jax.random.PRNGKey(0))
+        ours = uni.create_state(unified, 4, 1, jax.random.PRNGKey(0))
+        keys = jax.random.split(jax.random.PRNGKey(3), 31)
+        for method, a in ((mopo, args), (uni, unified)):
+            step = method.make_train_step(a, data)
+            state = theirs if method is mopo else ours
+            state = jax.jit(lambda s: jax.lax.scan(step, s, keys)[0])(state)
+            theirs, ours = (state, ours) if method is mopo else (theirs, state)
+        assert_same(theirs._replace(model={}), ours._replace(model={}), rtol=1e-4)
+
+
+def cql_samples(state, batch, key, n):
+    """CQL(H)'s importance samples by hand: n uniform actions (log density |A| log 0.5), then n
+    from pi at s and n at s' (log density log pi); (3n, batch, |A|) and (3n, batch)."""
+    size = len(batch.obs)
+    k_uniform, k_pi = jax.random.split(key)
+    uniform = jax.random.uniform(k_uniform, (n, size, ACT), minval=-1, maxval=1)
+    both = jnp.concatenate([batch.obs, batch.next_obs])
+    mean, log_std = state.actor.apply_fn(state.actor.params, both)
+    action, log_prob = tanh_gaussian(mean, log_std, jax.random.normal(k_pi, (n, *mean.shape)))
+    samples = jnp.concatenate([uniform, action[:, :size], action[:, size:]])
+    uniform_density = jnp.full((n, size), ACT * np.log(0.5))
+    return samples, jnp.concatenate([uniform_density, log_prob[:, :size], log_prob[:, size:]])
+
+
+def model_based_first_update(method, pendulum_model, pendulum_random, **overrides):
+    """As first_update, on InvertedPendulum with the fixture's world model; also the batch the
+    update read: [real; model] rows, the model rows sampled after the first rollout."""
+    global OBS, ACT
+    _, path = pendulum_model
+    args = method.Args(
+        dataset=pendulum_random, dynamics=str(path), hidden_dims=(16, 16), num_critics=3,
+        batch_size=32, rollout_batch_size=40, rollout_length=3, gamma=GAMMA, polyak_step=TAU,
+        real_ratio=0.25, init_entropy_coef=0.5, **overrides,
+    )  # fmt: skip
+    data = jax.device_put(method.load_dataset(pendulum_random)[0])
+    OBS, ACT = 4, 1
+    try:
+        state, after, metrics, rng = first_update(method, args, data)
+    finally:
+        OBS, ACT = 3, 2
+    k_batch, k_critic, k_actor, k_rollout, k_model = jax.random.split(rng, 5)
+    rolled, _ = method.rollout(args, state, data, k_rollout)
+    real = method.sample_batch(data, 8, k_batch)
+    batch = jax.tree.map(lambda *x: jnp.concatenate(x), real, rolled.buffer.sample(24, k_model))
+    return args, state, after, metrics, batch, (k_critic, k_actor)
+
+
+class TestMOReL:
+    def test_critic_is_sac_n_on_the_pessimistic_mdps_rollouts(
+        self, pendulum_model, pendulum_random
+    ):
+        morel = load_method("morel")
+        _, state, after, metrics, batch, (k_critic, _) = model_based_first_update(
+            morel, pendulum_model, pendulum_random, threshold_coef=0.5
+        )
+        assert batch.done[8:].any()  # some model rows halted: the done mask is exercised
+        target = soft_target(state, batch, k_critic)
+        loss, grads = jax.value_and_grad(squared_error, 1)(
+            state, state.critic.params, batch, target
+        )
+        np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
+        assert_tree_close(gradient(after.critic), grads)
+        assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+
+    def test_disagreement_is_of_the_state_change_alone(self, pendulum_model, pendulum_random):
+        """The halting rule reads the elites' predicted state changes, not their rewards: rollouts
+        whose reward column alone disagrees wildly are not halted."""
+        morel = load_method("morel")
+        args, state, *_ = model_based_first_update(morel, pendulum_model, pendulum_random)
+        wild = state._replace(
+            model=state.model.replace(out_std=state.model.out_std.at[-1].mul(1e6))
+        )
+        data = jax.device_put(morel.load_dataset(pendulum_random)[0])
+        a, _ = morel.rollout(args, wild, data, jax.random.PRNGKey(5))
+        b, _ = morel.rollout(args, state, data, jax.random.PRNGKey(5))
+        assert not b.buffer.data.done[0, : int(b.buffer.sizes[0])].all()
+        np.testing.assert_array_equal(a.buffer.data.done, b.buffer.data.done)
+
+
+class TestCOMBO:
+    def test_critic_is_the_soft_target_plus_combos_conservative_term(
+        self, pendulum_model, pendulum_random
+    ):
+        """COMBO's eq. 2: beta (mean over model states of T logsumexp_k (Q(s, a_k) - log density) / T
+        - mean over the dataset's rows of Q(s, a)), per critic, plus SAC-N's squared error."""
+        combo = load_method("combo")
+        args, state, after, metrics, batch, (k_critic, k_actor) = model_based_first_update(
+            combo, pendulum_model, pendulum_random, cql_num_samples=3, cql_min_q_weight=2.0
+        )
+        k_next, k_cql = jax.random.split(k_critic)
+        target = soft_target(state, batch, k_next)
+        model = jax.tree.map(lambda x: x[8:], batch)
+        global ACT
+        ACT = 1
+        try:
+            samples, density = cql_samples(state, model, k_cql, 3)
+        finally:
+            ACT = 2
+
+        def loss(params):
+            lse = jax.nn.logsumexp(state.critic.apply_fn(params, model.obs, samples) - density, 1)
+            q_data = state.critic.apply_fn(params, batch.obs[:8], batch.action[:8])
+            penalty = 2.0 * (lse.mean(1) - q_data.mean(1)).sum()
+            return squared_error(state, params, batch, target) + penalty
+
+        value, grads = jax.value_and_grad(loss)(state.critic.params)
+        np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
+        assert_tree_close(gradient(after.critic), grads)
+
+    def test_rollouts_are_unpenalised(self, pendulum_model, pendulum_random):
+        """COMBO's model rewards are MOPO's with no penalty (eta = 0), key for key."""
+        combo, mopo = load_method("combo"), load_method("mopo")
+        c_args, c_state, *_ = model_based_first_update(combo, pendulum_model, pendulum_random)
+        m_args, m_state, *_ = model_based_first_update(
+            mopo, pendulum_model, pendulum_random, penalty_coef=0.0
+        )
+        data = jax.device_put(combo.load_dataset(pendulum_random)[0])
+        ours, _ = combo.rollout(c_args, c_state, data, jax.random.PRNGKey(5))
+        theirs, _ = mopo.rollout(
+            m_args, m_state._replace(actor=c_state.actor), data, jax.random.PRNGKey(5)
+        )
+        np.testing.assert_array_equal(ours.buffer.data.reward, theirs.buffer.data.reward)
+
+
+class TestDynamics:
+    def test_gaussian_nll_is_the_formula(self):
+        """PETS' loss per member: mean over the batch and outputs of (mu - y)^2 / var + log var, plus
+        the bound penalty coef * sum(max_logvar - min_logvar)."""
+        dyn = load_method("dynamics")
+        member = dyn.Member(3, 2, 8, "swish")
+        r = np.random.default_rng(0)
+        x, y = (jnp.asarray(r.normal(size=(2, 5, d)), jnp.float32) for d in (4, 3))
+        keys = jax.random.split(jax.random.PRNGKey(0), 2)
+        params = jax.vmap(member.init, in_axes=(0, None))(keys, jnp.zeros((1, 4)))
+        total, nll = dyn.gaussian_nll(params, member, x, y, 0.3)
+        mean, logvar = jax.vmap(member.apply)(params, x)
+        hand = (((mean - y) ** 2) / jnp.exp(logvar) + logvar).mean((1, 2))
+        np.testing.assert_allclose(nll, hand, rtol=1e-5)
+        p = params["params"]
+        bounds = (p["max_logvar"] - p["min_logvar"]).sum(-1)
+        np.testing.assert_allclose(total, (hand + 0.3 * bounds).sum(), rtol=1e-5)
+        assert float(bounds.min()) > 0  # max above min, so a flipped bound term changes the total
+
+
+class TestDT:
+    def test_loss_is_the_mean_squared_error_over_valid_steps(self):
+        dt = load_method("dt")
+        args = dt.Args(embed_dim=16, num_layers=1, num_heads=1, context_len=4, batch_size=8)
+        data = transitions(40)._replace(timestep=jnp.asarray(np.arange(40) % 7, jnp.float32))
+        state = dt.create_state(args, OBS, ACT, jax.random.PRNGKey(0))
+        rng = jax.random.PRNGKey(2)
+        _, metrics = jax.jit(dt.make_train_step(args, data))(state, rng)
+        k_batch, k_dropout = jax.random.split(rng)
+        rtg = dt.returns_to_go(data.reward, data.timestep) * args.reward_scale
+        window = dt.sample_windows(data, rtg, dt.episode_ends(data.timestep), 8, 4, k_batch)
+        assert not window[4].all()  # some padding: it must not count
+        pred = state.actor.apply_fn(
+            state.actor.params, *window, deterministic=False, rngs={"dropout": k_dropout}
+        )
+        error = ((pred - window[2]) ** 2).mean(-1)
+        hand = error[window[4]].mean()
+        np.testing.assert_allclose(metrics["actor_loss"], hand, rtol=1e-5)
