@@ -13,8 +13,9 @@ outside the experiment and logging settings of its Args (the plumbing every file
   as a function of the source, so restricting it to a file's own lines and running each mutant
   against that file's tests is ours; mutmut 3 needs an importable package, rewrites every function
   into a trampoline and forks a process that has JAX loaded). One natural replacement per operator
-  (+ -> -, * -> /, < -> >, == -> !=, -x -> +x, a number +-1, True <-> False, and <-> or, added
-  `not`, a loop that never runs, a removed decorator), not all twelve replacements of each.
+  (+ -> -, * -> /, < -> >, == -> !=, -x -> +x, True <-> False, and <-> or, added
+  `not`, a loop that never runs, a removed decorator), not all twelve replacements of each; a
+  number becomes number + 1 (cosmic-ray's -1 as well would double the count for little).
 
 Each mutant runs the tests that concern its file (TESTS, fastest first, stopping at the first
 failure) in its own copy of the repository, `--workers` at a time. A mutant is killed when a test
@@ -192,8 +193,11 @@ class Options:
     timeout_s: float = 900.0  # a mutant whose tests run longer than this counts as killed (timeout)
     learning_tests: bool = True  # False: only the tests before the first learning test of TESTS
     out: str = "results/mutation"  # one JSON file per (method, kind)
+    before: str = "results/mutation-before"  # the table's column of scores before the newer tests
     table_only: bool = False  # only rebuild docs/testing.md's table from the saved results
     limit: int | None = None  # at most this many mutants per method (a quick look)
+    rerun: str | None = None  # only mutants saved in this results folder whose outcome ...
+    rerun_if: str = "^survived"  # ... matches this regex ("killed tests/test_terms": by that file)
 
 
 @dataclass
@@ -249,7 +253,7 @@ def catalogue_mutants(method: str) -> list[Mutant]:
 
 
 def tool_mutants(method: str) -> list[Mutant]:
-    """cosmic-ray's mutants of OPERATORS on the file's own lines (NumberReplacer: +1 and -1)."""
+    """cosmic-ray's mutants of OPERATORS on the file's own lines."""
     from cosmic_ray.ast import Visitor, get_ast
     from cosmic_ray.mutating import mutate_code
     from cosmic_ray.plugins import get_operator
@@ -262,15 +266,16 @@ def tool_mutants(method: str) -> list[Mutant]:
             self.operator, self.lines = operator, []
 
         def visit(self, node):
-            self.lines += [start[0] for start, _ in self.operator.mutation_positions(node)]
+            positions = self.operator.mutation_positions(node)
+            self.lines += [(start[0], k) for k, (start, _) in enumerate(positions)]
             return node
 
     for name in OPERATORS:
         operator = get_operator(name)()
         positions = Positions(operator)
         positions.walk(get_ast(source))
-        for occurrence, line in enumerate(positions.lines):
-            if line not in own:
+        for occurrence, (line, k) in enumerate(positions.lines):
+            if line not in own or k > 0:  # NumberReplacer's second offset (-1): its +1 suffices
                 continue
             mutated = mutate_code(source, operator, occurrence)
             new = mutated.splitlines()
@@ -373,10 +378,16 @@ def test_mutants(mutants: list[Mutant], opts: Options) -> None:
     shutil.rmtree(root, ignore_errors=True)
 
 
-def save(mutants: list[Mutant], path: Path) -> None:
+def save(mutants: list[Mutant], path: Path, merge: bool) -> list[dict]:
+    """Write the mutants' results; with `merge` (a rerun), they replace the same mutants' rows."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = [{k: v for k, v in asdict(m).items() if k != "source"} for m in mutants]
-    path.write_text(json.dumps(rows, indent=1))
+    key = lambda r: (r["line"], r["mutated"])  # noqa: E731
+    new = {key(r): r for r in rows}
+    old = json.loads(path.read_text()) if merge and path.exists() else []
+    merged = [new.pop(key(r), r) for r in old] + list(new.values())
+    path.write_text(json.dumps(merged, indent=1))
+    return merged
 
 
 def score_line(rows: list[dict]) -> str:
@@ -386,14 +397,18 @@ def score_line(rows: list[dict]) -> str:
     return f"{killed}/{len(rows)} killed, {equivalent} equivalent ({share:.0f}%)"
 
 
-def table(out: Path) -> str:
+def table(out: Path, before: Path) -> str:
     """Per method: catalogue and tool scores; then every catalogue entry and every survivor."""
     results = {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
-    lines = ["| file | catalogue | tool |", "|---|---|---|"]
+    earlier = {p.stem: json.loads(p.read_text()) for p in sorted(before.glob("*.json"))}
+    lines = [
+        "| file | catalogue, before tests/test_terms.py | catalogue | tool |",
+        "|---|---|---|---|",
+    ]
     for method in METHODS:
-        cells = [score_line(results[f"{method}-{k}"]) if f"{method}-{k}" in results else "not run"
-                 for k in ("catalogue", "tool")]  # fmt: skip
-        lines.append(f"| {method} | {cells[0]} | {cells[1]} |")
+        cells = [score_line(r[f"{method}-{k}"]) if f"{method}-{k}" in r else "not run"
+                 for r, k in ((earlier, "catalogue"), (results, "catalogue"), (results, "tool"))]  # fmt: skip
+        lines.append(f"| {method} | {' | '.join(cells)} |")
     lines += ["", "Catalogue (each mutant and the test that kills it):", ""]
     lines += ["| file:line | mutated line | models | killed by |", "|---|---|---|---|"]
     for method in METHODS:
@@ -420,12 +435,12 @@ def table(out: Path) -> str:
     return "\n".join(lines)
 
 
-def write_table(out: Path) -> None:
+def write_table(out: Path, before: Path) -> None:
     """Replace the table between docs/testing.md's markers with the saved results' table."""
     begin, end = "<!-- mutation table: begin -->", "<!-- mutation table: end -->"
     text = DOCS.read_text()
     head, rest = text.split(begin)
-    DOCS.write_text(f"{head}{begin}\n{table(out)}\n{end}{rest.split(end)[1]}")
+    DOCS.write_text(f"{head}{begin}\n{table(out, before)}\n{end}{rest.split(end)[1]}")
 
 
 def main(opts: Options) -> None:
@@ -436,15 +451,21 @@ def main(opts: Options) -> None:
                 raise SystemExit(f"error: unknown method {method!r}; one of {', '.join(METHODS)}")
         make = catalogue_mutants if opts.kind == "catalogue" else tool_mutants
         mutants = [m for method in opts.methods for m in make(method)[: opts.limit]]
+        if opts.rerun:  # e.g. the learning tests on what the fast tests left
+            rows = [r for p in (REPO / opts.rerun).glob(f"*-{opts.kind}.json") for r in json.loads(p.read_text())]  # fmt: skip
+            keep = {(r["method"], r["line"], r["mutated"]) for r in rows
+                    if re.search(opts.rerun_if, f"{r['outcome']} {r['killed_by']}")}  # fmt: skip
+            mutants = [m for m in mutants if (m.method, m.line, m.mutated) in keep]
         print(f"[mutation] {len(mutants)} {opts.kind} mutants of {', '.join(opts.methods)}")
         test_mutants(mutants, opts)
         for m in mutants:
             m.equivalent = equivalent_reason(m) if m.outcome == "survived" else None
         for method in opts.methods:
-            rows = [m for m in mutants if m.method == method]
-            save(rows, out / f"{method}-{opts.kind}.json")
-            print(f"[mutation] {method} {opts.kind}: {score_line([asdict(m) for m in rows])}")
-    write_table(out)
+            rows = save(
+                [m for m in mutants if m.method == method], out / f"{method}-{opts.kind}.json"
+            )
+            print(f"[mutation] {method} {opts.kind}: {score_line(rows)}")
+    write_table(out, REPO / opts.before)
     print(f"[mutation] table written to {DOCS.relative_to(REPO)}")
 
 

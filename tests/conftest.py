@@ -37,6 +37,32 @@ from unifloral_kit.datasets.build import rollout_episodes, write_dataset  # noqa
 from unifloral_kit.methods import load_method  # noqa: E402,F401
 
 
+def pytest_addoption(parser):
+    parser.addoption(
+        "--learning_seed",
+        type=int,
+        default=0,
+        help="seed of the learning tests' runs (benchmarks/thresholds.py measures seeds 0-4)",
+    )
+
+
+@pytest.fixture
+def learned(request, record_property):
+    """(seed, check) for a learning test: check(achieved, baseline, min_gain) asserts the run's mean
+    return beat `baseline` by more than `min_gain`, a margin set by measurement (benchmarks/thresholds.py:
+    70% of the smallest gain of five seeds of the correct method), and records the figures."""
+    seed = request.config.getoption("learning_seed")
+
+    def check(achieved, baseline, min_gain):
+        for name, value in (("achieved", achieved), ("baseline", baseline), ("min_gain", min_gain)):
+            record_property(name, float(value))
+        assert achieved > baseline + min_gain, (
+            f"mean return {achieved:.1f}, needed {baseline:.1f} + {min_gain}"
+        )
+
+    return seed, check
+
+
 def pytest_xdist_auto_num_workers(config):
     """`-n auto` (pyproject.toml): one test process more than cores, since tests wait on the processes they start and on
     environment steps; at most 4 (each holds JAX and its fixture datasets). on 2 cores 3 processes finish sooner than 2."""

@@ -155,12 +155,19 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
     assert (returns[0], returns[3]) == (starts[0][1] - 1, starts[1][1] - 1)
 
 
-def test_dt_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path):
+def test_dt_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path, learned):
+    seed, check = learned
     args = dt.Args(
-        dataset=pendulum_expert, num_updates=1500, results_dir=str(tmp_path), **SMALL, **FAST
+        seed=seed,
+        dataset=pendulum_expert,
+        num_updates=1500,
+        results_dir=str(tmp_path),
+        **SMALL,
+        **FAST,
     )
     rec = load_record(dt.main(args))
-    assert rec.returns.mean() >= 0.9 * episode_mean_return(pendulum_expert), rec.returns
+    expert = episode_mean_return(pendulum_expert)
+    check(rec.returns.mean(), expert, -0.1 * expert)
     # Like any method's record, it replays through the method file to the same returns.
     from unifloral_kit.replay import ReplayArgs, replay
 

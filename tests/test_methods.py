@@ -22,8 +22,10 @@ FAST = dict(
 )
 
 
-def test_bc_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path):
+def test_bc_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path, learned):
+    seed, check = learned
     args = bc.Args(
+        seed=seed,
         dataset=pendulum_expert,
         num_updates=2000,
         results_dir=str(tmp_path),
@@ -31,11 +33,14 @@ def test_bc_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path):
         **FAST,
     )
     rec = load_record(bc.main(args))
-    assert rec.returns.mean() >= 0.9 * episode_mean_return(pendulum_expert), rec.returns
+    expert = episode_mean_return(pendulum_expert)
+    check(rec.returns.mean(), expert, -0.1 * expert)
 
 
-def test_td3_bc_beats_the_dataset(pendulum_mixed, tmp_path):
+def test_td3_bc_beats_the_dataset(pendulum_mixed, tmp_path, learned):
+    seed, check = learned
     args = td3_bc.Args(
+        seed=seed,
         dataset=pendulum_mixed,
         num_updates=3000,
         results_dir=str(tmp_path),
@@ -43,10 +48,7 @@ def test_td3_bc_beats_the_dataset(pendulum_mixed, tmp_path):
         **FAST,
     )
     rec = load_record(td3_bc.main(args))
-    assert rec.returns.mean() > episode_mean_return(pendulum_mixed) + 20, (
-        rec.returns.mean(),
-        episode_mean_return(pendulum_mixed),
-    )
+    check(rec.returns.mean(), episode_mean_return(pendulum_mixed), 20)
 
 
 def test_td3_bc_critic_loss_falls(pendulum_mixed):

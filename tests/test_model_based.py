@@ -322,11 +322,17 @@ def test_morel_halts_unknown_transitions_with_the_penalty_reward(pendulum_model,
     np.testing.assert_allclose(kept.reward, float(data.reward.min()) - 50.0)
 
 
-def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random):
-    results, _ = pendulum_model
-    args = mopo.Args(dataset=pendulum_random, num_updates=3000, results_dir=str(results), **FAST)
+def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random, learned):
+    (results, _), (seed, check) = pendulum_model, learned
+    args = mopo.Args(
+        seed=seed, dataset=pendulum_random, num_updates=3000, results_dir=str(results), **FAST
+    )
     rec = load_record(mopo.main(args))
-    assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
+    check(
+        rec.returns.mean(),
+        episode_mean_return(pendulum_random),
+        episode_mean_return(pendulum_random),
+    )
     _, info = mopo.load_dataset(
         pendulum_random
     )  # the record alone (no world model) reproduces its evaluation

@@ -29,12 +29,20 @@ FAST = dict(
         ),  # a value from ReBRAC's swept range that clones fast enough for 3000 updates
     ],
 )
-def test_bc_regularised_methods_beat_the_mixed_dataset(method, overrides, pendulum_mixed, tmp_path):
+def test_bc_regularised_methods_beat_the_mixed_dataset(
+    method, overrides, pendulum_mixed, tmp_path, learned
+):
+    seed, check = learned
     args = method.Args(
-        dataset=pendulum_mixed, num_updates=3000, results_dir=str(tmp_path), **FAST, **overrides
+        seed=seed,
+        dataset=pendulum_mixed,
+        num_updates=3000,
+        results_dir=str(tmp_path),
+        **FAST,
+        **overrides,
     )
     rec = load_record(method.main(args))
-    assert rec.returns.mean() > episode_mean_return(pendulum_mixed) + 20, rec.returns
+    check(rec.returns.mean(), episode_mean_return(pendulum_mixed), 20)
 
 
 @pytest.mark.parametrize(
@@ -50,15 +58,24 @@ def test_bc_regularised_methods_beat_the_mixed_dataset(method, overrides, pendul
         ),
     ],
 )
-def test_ensemble_methods_beat_the_random_dataset(method, overrides, pendulum_random, tmp_path):
+def test_ensemble_methods_beat_the_random_dataset(
+    method, overrides, pendulum_random, tmp_path, learned
+):
     """The random fixture: uniform actions topple the pole in ~6 steps (mean return ~6), so a value-based
     policy that learns to push the cart under the pole beats it in 2000 updates. Reaching the expert-heavy
     mixed fixture's mean needs far longer for these methods (no BC term), so that is not the bar here."""
+    seed, check = learned
     args = method.Args(
-        dataset=pendulum_random, num_updates=2000, results_dir=str(tmp_path), **FAST, **overrides
+        seed=seed,
+        dataset=pendulum_random,
+        num_updates=2000,
+        results_dir=str(tmp_path),
+        **FAST,
+        **overrides,
     )
     rec = load_record(method.main(args))
-    assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
+    random_mean = episode_mean_return(pendulum_random)
+    check(rec.returns.mean(), random_mean, random_mean)
 
 
 def test_expectile_loss_matches_hand_values():

@@ -506,3 +506,19 @@ class TestDT:
         error = ((pred - window[2]) ** 2).mean(-1)
         hand = error[window[4]].mean()
         np.testing.assert_allclose(metrics["actor_loss"], hand, rtol=1e-5)
+
+    def test_a_block_with_its_output_projections_zeroed_is_the_identity(self):
+        """GPT-2's residual stream: x + attention(LN(x)), then + MLP(LN(.)); with the attention's
+        output projection and the MLP's last layer zeroed, a block returns its input exactly."""
+        dt = load_method("dt")
+        block = dt.Block(embed_dim=16, num_heads=2, dropout=0.0)
+        x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 6, 16)), jnp.float32)
+        mask = jnp.tril(jnp.ones((6, 6), bool))[None, None]
+        params = block.init(jax.random.PRNGKey(0), x, mask, True)
+        p = jax.tree.map(lambda a: a, params)["params"]
+        p["MultiHeadDotProductAttention_0"]["out"] = jax.tree.map(
+            jnp.zeros_like, p["MultiHeadDotProductAttention_0"]["out"]
+        )
+        p["Dense_1"] = jax.tree.map(jnp.zeros_like, p["Dense_1"])
+        np.testing.assert_array_equal(block.apply({"params": p}, x, mask, True), x)
+        assert not np.allclose(block.apply(params, x, mask, True), x)  # not vacuous

@@ -191,10 +191,12 @@ def test_contradictory_switches_fail_before_compiling_one_line_each(overrides, m
         assert re.search(message, line), (line, message)
 
 
-def test_td3_awr_beats_the_random_dataset(pendulum_random, tmp_path):
+def test_td3_awr_beats_the_random_dataset(pendulum_random, tmp_path, learned):
     """The config's fixed settings, values from its swept ranges, small networks and batches: 2000 updates."""
+    seed, check = learned
     args = config_args(
         "td3_awr",
+        seed=seed,
         dataset=pendulum_random,
         num_updates=2000,
         results_dir=str(tmp_path),
@@ -205,10 +207,13 @@ def test_td3_awr_beats_the_random_dataset(pendulum_random, tmp_path):
         value_expectile=0.7,
     )
     rec = load_record(uni.main(args))
-    assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
+    random_mean = episode_mean_return(pendulum_random)
+    check(rec.returns.mean(), random_mean, random_mean)
 
 
-def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(pendulum_random, tmp_path):
+def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(
+    pendulum_random, tmp_path, learned
+):
     """The mobrac config through the sweep runner: it finds the world model already in the results directory (a small
     one, trained here first), passes it to the run, and the policy beats the random dataset."""
     results = tmp_path / "results"
@@ -233,6 +238,7 @@ def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(pendulum_
         "actor_bc_coef": 0.1,
         "critic_bc_coef": 0.01,
         "penalty_coef": 1.0,
+        "seed": learned[0],
     }
     out = sweep(
         SweepArgs(
@@ -247,7 +253,8 @@ def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(pendulum_
     assert out["done"] == 1
     (rec,) = list(iter_records(results))
     assert rec.meta["args"]["dynamics"] == str(model) and rec.meta["args"]["model_based"] is True
-    assert rec.returns.mean() > 2 * episode_mean_return(pendulum_random), rec.returns
+    random_mean = episode_mean_return(pendulum_random)
+    learned[1](rec.returns.mean(), random_mean, random_mean)
 
 
 IMPLIED = {
