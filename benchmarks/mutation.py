@@ -64,6 +64,7 @@ OPERATORS += ["core/ZeroIterationForLoop", "core/RemoveDecorator", "core/Replace
 # tests were written) is left out.
 FREE, MB, TERMS = "tests/test_model_free.py", "tests/test_model_based.py", "tests/test_terms.py"
 METHODS_T, UNI, DT = "tests/test_methods.py", "tests/test_unifloral.py", "tests/test_dt.py"
+DEFAULTS = "tests/test_defaults.py::test_every_method_setting_defaults_to_the_papers"
 
 
 def standalone(m: str) -> list[str]:
@@ -76,11 +77,13 @@ def standalone(m: str) -> list[str]:
 
 TESTS = {
     "bc": [
+        f"{DEFAULTS}[bc]",
         f"{TERMS}::TestBC",
         *standalone("bc"),
         f"{METHODS_T}::test_bc_reaches_90_percent_of_the_expert",
     ],
     "td3_bc": [
+        f"{DEFAULTS}[td3_bc]",
         f"{TERMS}::TestTD3BC",
         f"{FREE}::test_defaults_follow_the_released_code",
         f"{FREE}::test_one_update_is_two_critic_steps_then_one_actor_step[td3_bc]",
@@ -89,6 +92,7 @@ TESTS = {
         f"{METHODS_T}::test_td3_bc_beats_the_dataset",
     ],
     "iql": [
+        f"{DEFAULTS}[iql]",
         f"{TERMS}::TestIQL",
         f"{FREE}::test_expectile_loss_matches_hand_values",
         f"{FREE}::test_awr_weights_and_their_clip",
@@ -97,6 +101,7 @@ TESTS = {
         f"{FREE}::test_bc_regularised_methods_beat_the_mixed_dataset[method_iql-overrides0]",
     ],
     "rebrac": [
+        f"{DEFAULTS}[rebrac]",
         f"{TERMS}::TestReBRAC",
         f"{FREE}::test_defaults_follow_the_released_code",
         f"{FREE}::test_rebrac_critic_bc_term_inside_the_target",
@@ -107,6 +112,7 @@ TESTS = {
         f"{FREE}::test_bc_regularised_methods_beat_the_mixed_dataset[method_rebrac-overrides1]",
     ],
     "sac_n": [
+        f"{DEFAULTS}[sac_n]",
         f"{TERMS}::TestSACN",
         f"{FREE}::test_defaults_follow_the_released_code",
         f"{FREE}::test_sac_entropy_coefficient_moves_toward_the_target",
@@ -116,6 +122,7 @@ TESTS = {
         f"{FREE}::test_ensemble_methods_beat_the_random_dataset[method_sac_n-overrides0]",
     ],
     "edac": [
+        f"{DEFAULTS}[edac]",
         f"{TERMS}::TestEDAC",
         f"{FREE}::test_edac_diversity_equals_brute_force_pairwise_computation",
         f"{FREE}::test_defaults_follow_the_released_code",
@@ -125,6 +132,7 @@ TESTS = {
         f"{FREE}::test_ensemble_methods_beat_the_random_dataset[method_edac-overrides1]",
     ],
     "cql": [
+        f"{DEFAULTS}[cql]",
         f"{TERMS}::TestCQL",
         f"{FREE}::test_cql_conservative_term_equals_numpy_and_passes_gradients",
         f"{FREE}::test_defaults_follow_the_released_code",
@@ -133,6 +141,7 @@ TESTS = {
         f"{FREE}::test_ensemble_methods_beat_the_random_dataset[method_cql-overrides2]",
     ],
     "dt": [
+        f"{DEFAULTS}[dt]",
         f"{DT}::test_a_later_token_never_changes_an_earlier_prediction",
         f"{DT}::test_padding_is_never_attended_to",
         f"{DT}::test_returns_to_go_and_windows_stay_inside_their_episode",
@@ -142,6 +151,7 @@ TESTS = {
         f"{DT}::test_dt_reaches_90_percent_of_the_expert",
     ],
     "mopo": [
+        f"{DEFAULTS}[mopo]",
         f"{MB}::test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty",
         f"{MB}::test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for",
         f"{MB}::test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions_are_dropped",
@@ -150,6 +160,7 @@ TESTS = {
         f"{MB}::test_mopo_beats_the_random_dataset",
     ],
     "morel": [
+        f"{DEFAULTS}[morel]",
         f"{MB}::test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise",
         f"{MB}::test_morel_halts_exactly_the_transitions_above_its_threshold",
         f"{MB}::test_morel_halts_unknown_transitions_with_the_penalty_reward",
@@ -157,11 +168,13 @@ TESTS = {
         f"{MB}::test_morel_and_combo_run_end_to_end[morel]",
     ],
     "combo": [
+        f"{DEFAULTS}[combo]",
         f"{MB}::test_combo_pushes_q_down_at_model_states_relative_to_real_ones",
         f"{TERMS}::TestCOMBO",
         f"{MB}::test_morel_and_combo_run_end_to_end[combo]",
     ],
     "unifloral": [
+        f"{DEFAULTS}[unifloral]",
         f"{UNI}::test_the_actor_loss_and_its_gradient_are_the_formula",
         f"{UNI}::test_stochastic_evaluation_actions_are_the_standalone_files",
         f"{UNI}::test_the_critics_cosine_schedule_spans_all_its_steps",
@@ -171,6 +184,7 @@ TESTS = {
         f"{UNI}::test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset",
     ],
     "dynamics": [
+        f"{DEFAULTS}[dynamics]",
         f"{TERMS}::TestDynamics",
         f"{MB}::test_termination_rule_agrees_with_the_environment",
         f"{MB}::test_dynamics_learns_a_linear_system",
@@ -328,6 +342,7 @@ def run_tests(work: Path, tests: list[str], timeout_s: float) -> tuple[str, str]
         "no:cacheprovider",
     ]
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONDONTWRITEBYTECODE": "1"}
+    env["JAX_COMPILATION_CACHE_DIR"] = str(work / ".jax-cache")  # what a mutant leaves unchanged
     try:
         out = subprocess.run(cmd + tests, cwd=work, capture_output=True, text=True, timeout=timeout_s, env=env)  # fmt: skip
     except subprocess.TimeoutExpired:
@@ -392,7 +407,7 @@ def save(mutants: list[Mutant], path: Path, merge: bool) -> list[dict]:
 
 def score_line(rows: list[dict]) -> str:
     killed = sum(r["outcome"] in ("killed", "timeout") for r in rows)
-    equivalent = sum(r["outcome"] == "survived" and r.get("equivalent") for r in rows)
+    equivalent = sum(r["outcome"] == "survived" and bool(r.get("equivalent")) for r in rows)
     share = 100 * (killed + equivalent) / max(len(rows), 1)
     return f"{killed}/{len(rows)} killed, {equivalent} equivalent ({share:.0f}%)"
 

@@ -63,15 +63,16 @@ def main(opts: Options) -> None:
     for seed in opts.seeds:
         for test, figures in run_seed(seed, opts.tests).items():
             per_test[test][seed] = figures
-    print(f"\n| test | gain per seed ({', '.join(map(str, opts.seeds))}) | smallest | "
+    print(f"\n| test | gain per seed ({', '.join(map(str, opts.seeds))}; - : no figure) | smallest | "
           f"{opts.share:.0%} of it | margin used |")  # fmt: skip
     print("|---|---|---|---|---|")
     for test, seeds in sorted(per_test.items()):
-        gains = [f["achieved"] - f["baseline"] for f in seeds.values() if "achieved" in f]
+        seeds = {s: f for s, f in seeds.items() if "achieved" in f}  # a run that errored has none
+        gains = [f["achieved"] - f["baseline"] for f in seeds.values()]
         if not gains:
             print(f"| {test} | no figures recorded | | | |")
             continue
-        used = statistics.median(f["min_gain"] for f in seeds.values() if "min_gain" in f)
+        used = statistics.median(f["min_gain"] for f in seeds.values())
         cells = ", ".join(
             f"{g:.1f}" + ("!" if f["failed"] else "") for g, f in zip(gains, seeds.values())
         )

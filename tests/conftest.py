@@ -21,9 +21,8 @@ os.environ["MINARI_DATASETS_PATH"] = _ROOT  # before anything touches minari
 os.environ.setdefault("WANDB_SILENT", "true")
 # The tests compile the same small programs many times, here and in the method processes they start: a session-wide
 # on-disk cache of compiled programs (the same executable on a hit, so the same numbers) saves most of that time.
-os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(
-    prefix="unifloral-jax-cache-"
-)  # one per test process
+# One per test process, unless the caller names one (benchmarks/mutation.py: one per worker, across its mutants).
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="unifloral-jax-cache-"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 os.environ.setdefault(

@@ -33,7 +33,7 @@ def test_bc_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path, learned)
         **FAST,
     )
     rec = load_record(bc.main(args))
-    expert = episode_mean_return(pendulum_expert)
+    expert = episode_mean_return(pendulum_expert)  # five seeds all reach it exactly (200)
     check(rec.returns.mean(), expert, -0.1 * expert)
 
 
@@ -48,7 +48,8 @@ def test_td3_bc_beats_the_dataset(pendulum_mixed, tmp_path, learned):
         **FAST,
     )
     rec = load_record(td3_bc.main(args))
-    check(rec.returns.mean(), episode_mean_return(pendulum_mixed), 20)
+    # Five seeds all reach the expert's 200 (a gain of 106): the margin is 70% of that.
+    check(rec.returns.mean(), episode_mean_return(pendulum_mixed), 74)
 
 
 def test_td3_bc_critic_loss_falls(pendulum_mixed):

@@ -207,8 +207,8 @@ def test_td3_awr_beats_the_random_dataset(pendulum_random, tmp_path, learned):
         value_expectile=0.7,
     )
     rec = load_record(uni.main(args))
-    random_mean = episode_mean_return(pendulum_random)
-    check(rec.returns.mean(), random_mean, random_mean)
+    # Gains over the random dataset, seeds 0-4: 44, 53, 108, 24, 41; the margin is 70% of 24.
+    check(rec.returns.mean(), episode_mean_return(pendulum_random), 17)
 
 
 def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(
@@ -238,7 +238,6 @@ def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(
         "actor_bc_coef": 0.1,
         "critic_bc_coef": 0.01,
         "penalty_coef": 1.0,
-        "seed": learned[0],
     }
     out = sweep(
         SweepArgs(
@@ -246,6 +245,7 @@ def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(
             dataset=pendulum_random,
             runs=1,
             workers=1,
+            sweep_seed=learned[0],  # draws the run's seed
             results_dir=str(results),
             set=tuple(f"{k}={list(v) if isinstance(v, tuple) else v}" for k, v in small.items()),
         )
@@ -253,8 +253,8 @@ def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(
     assert out["done"] == 1
     (rec,) = list(iter_records(results))
     assert rec.meta["args"]["dynamics"] == str(model) and rec.meta["args"]["model_based"] is True
-    random_mean = episode_mean_return(pendulum_random)
-    learned[1](rec.returns.mean(), random_mean, random_mean)
+    # Gains over the random dataset, seeds 0-4: 49, 45, 20, 26, 29; the margin is 70% of 20.
+    learned[1](rec.returns.mean(), episode_mean_return(pendulum_random), 14)
 
 
 IMPLIED = {
