@@ -143,5 +143,9 @@ catalogue:
   - {file: dynamics, find: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[: args.num_elites]), i", replace: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(-best)[: args.num_elites]), i", models: "elites chosen by the largest holdout error"}
   - {file: dynamics, find: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).max((0, 1))", replace: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).mean((0, 1))", models: "MOReL's disagreement: mean pairwise distance instead of the largest"}
 
-# Survivors that cannot change any output, with the reason (file, text on the line, operator).
-equivalent: []
+# Survivors that cannot change any output, with the reason: file ("*": any), text on the line,
+# and optionally the operator (a substring of its name).
+equivalent:
+  - {file: "*", line: "jnp.zeros((1, obs_dim))", operator: NumberReplacer, reason: "the batch size of the dummy input flax initialises with: parameters depend on shapes after the batch axis only"}
+  - {file: "*", line: "jnp.abs(q).mean() + 1e-7", operator: Add_Sub, reason: "changes lambda by a relative 2e-7 / mean|Q| (under 1e-6 once mean|Q| > 0.2): no float32 tolerance can see it; the term only guards a division by zero"}
+  - {file: "*", line: ".squeeze(-1)", operator: USub_UAdd, reason: "the output is (batch, 1): squeezing axis 1 is squeezing axis -1"}

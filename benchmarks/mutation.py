@@ -304,7 +304,7 @@ def tool_mutants(method: str) -> list[Mutant]:
 def equivalent_reason(mutant: Mutant) -> str | None:
     """The reason mutants.yaml gives for a survivor that cannot change any output."""
     for entry in yaml.safe_load(CATALOGUE.read_text()).get("equivalent", []):
-        if entry["file"] == mutant.method and entry["line"] in mutant.original:
+        if entry["file"] in (mutant.method, "*") and entry["line"] in mutant.original:
             if entry.get("operator", mutant.models) in mutant.models:
                 return entry["reason"]
     return None
@@ -380,7 +380,7 @@ def test_mutants(mutants: list[Mutant], opts: Options) -> None:
                     rate = done[0] / (time.time() - start)
                     eta = (len(mutants) - done[0]) / rate / 60
                     print(f"[mutation] {done[0]}/{len(mutants)} {mutant.method}:{mutant.line} "
-                          f"{mutant.outcome} ({mutant.seconds:.0f} s) | ETA {eta:.0f} min", flush=True)  # fmt: skip
+                          f"{mutant.outcome} {mutant.killed_by} ({mutant.seconds:.0f} s) | ETA {eta:.0f} min", flush=True)  # fmt: skip
 
     with ThreadPoolExecutor(opts.workers) as pool:
         list(pool.map(one, baselines))  # an unmutated file must pass its tests
@@ -476,9 +476,8 @@ def main(opts: Options) -> None:
         for m in mutants:
             m.equivalent = equivalent_reason(m) if m.outcome == "survived" else None
         for method in opts.methods:
-            rows = save(
-                [m for m in mutants if m.method == method], out / f"{method}-{opts.kind}.json"
-            )
+            path = out / f"{method}-{opts.kind}.json"
+            rows = save([m for m in mutants if m.method == method], path, merge=bool(opts.rerun))
             print(f"[mutation] {method} {opts.kind}: {score_line(rows)}")
     write_table(out, REPO / opts.before)
     print(f"[mutation] table written to {DOCS.relative_to(REPO)}")
