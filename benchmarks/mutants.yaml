@@ -143,9 +143,12 @@ catalogue:
   - {file: dynamics, find: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[: args.num_elites]), i", replace: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(-best)[: args.num_elites]), i", models: "elites chosen by the largest holdout error"}
   - {file: dynamics, find: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).max((0, 1))", replace: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).mean((0, 1))", models: "MOReL's disagreement: mean pairwise distance instead of the largest"}
 
-# Survivors that cannot change any output, with the reason: file ("*": any), text on the line,
-# and optionally the operator (a substring of its name).
+# Survivors that cannot change any output, with the reason: file ("*": any), text on the original
+# line, and optionally the operator (a substring of its name) and text on the mutated line.
 equivalent:
   - {file: "*", line: "jnp.zeros((1, obs_dim))", operator: NumberReplacer, reason: "the batch size of the dummy input flax initialises with: parameters depend on shapes after the batch axis only"}
   - {file: "*", line: "jnp.abs(q).mean() + 1e-7", operator: Add_Sub, reason: "changes lambda by a relative 2e-7 / mean|Q| (under 1e-6 once mean|Q| > 0.2): no float32 tolerance can see it; the term only guards a division by zero"}
   - {file: "*", line: ".squeeze(-1)", operator: USub_UAdd, reason: "the output is (batch, 1): squeezing axis 1 is squeezing axis -1"}
+  - {file: "*", line: "jnp.concatenate([obs, action], -1)", operator: USub_UAdd, reason: "the critic's inputs are (batch, features): axis 1 is axis -1"}
+  - {file: td3_bc, line: "q = Ensemble(args.hidden_dims, num=1).apply(first_critic, batch.obs, action)[0]", operator: NumberReplacer, reason: "JAX clamps an out-of-range index: q[1] of a one-critic ensemble is q[0]"}
+  - {file: iql, line: "log_prob = (-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the terms are (batch, |A|): summing axis 1 is summing axis -1"}

@@ -3,7 +3,7 @@
     pip install -e ".[mutation]"
     python benchmarks/mutation.py --kind catalogue                # every file's known mistakes
     python benchmarks/mutation.py --kind tool --methods td3_bc iql --workers 2
-    python benchmarks/mutation.py --table_only                    # rewrite the table from saved results
+    python benchmarks/mutation.py --table_only True                    # rewrite the table from saved results
 
 Two kinds of mutant, both of a method file's own code only: its lines outside the shared blocks and
 outside the experiment and logging settings of its Args (the plumbing every file repeats).
@@ -35,6 +35,7 @@ import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -306,7 +307,8 @@ def equivalent_reason(mutant: Mutant) -> str | None:
     for entry in yaml.safe_load(CATALOGUE.read_text()).get("equivalent", []):
         if entry["file"] in (mutant.method, "*") and entry["line"] in mutant.original:
             if entry.get("operator", mutant.models) in mutant.models:
-                return entry["reason"]
+                if entry.get("mutated", mutant.mutated) in mutant.mutated:
+                    return entry["reason"]
     return None
 
 
@@ -412,12 +414,21 @@ def score_line(rows: list[dict]) -> str:
     return f"{killed}/{len(rows)} killed, {equivalent} equivalent ({share:.0f}%)"
 
 
+def reasons(rows: list[dict]) -> list[dict]:
+    """Each survivor's reason from mutants.yaml as it stands (a reason added after a run counts)."""
+    fields = {f.name for f in dataclasses.fields(Mutant)}
+    for r in rows:
+        survivor = Mutant(**{k: v for k, v in r.items() if k in fields})
+        r["equivalent"] = equivalent_reason(survivor) if r["outcome"] == "survived" else None
+    return rows
+
+
 def table(out: Path, before: Path) -> str:
     """Per method: catalogue and tool scores; then every catalogue entry and every survivor."""
-    results = {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
-    earlier = {p.stem: json.loads(p.read_text()) for p in sorted(before.glob("*.json"))}
+    results = {p.stem: reasons(json.loads(p.read_text())) for p in sorted(out.glob("*.json"))}
+    earlier = {p.stem: reasons(json.loads(p.read_text())) for p in sorted(before.glob("*.json"))}
     lines = [
-        "| file | catalogue, before tests/test_terms.py | catalogue | tool |",
+        "| file | catalogue, before | catalogue | tool |",
         "|---|---|---|---|",
     ]
     for method in METHODS:

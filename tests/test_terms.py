@@ -308,6 +308,14 @@ class TestIQL:
         assert_tree_close(gradient(after.actor), grads)
         assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
 
+    def test_the_log_std_is_clipped_to_the_released_range(self):
+        iql = load_method("iql")
+        args = iql.Args(hidden_dims=(8,))
+        params = iql.create_state(args, OBS, ACT, jax.random.PRNGKey(0)).actor.params
+        params["params"]["log_std"] = jnp.array([-30.0, 5.0])
+        _, log_std = iql.Actor(ACT, (8,)).apply(params, jnp.zeros((1, OBS)))
+        np.testing.assert_array_equal(log_std, [-20.0, 2.0])
+
 
 class TestBC:
     def test_bc_loss_is_the_mean_squared_error_of_the_tanh_actor(self):
