@@ -50,7 +50,7 @@ def polyak(online, target):
 
 
 def first_update(method, args, data, distinct=("critic_target",)):
-    """(state before, state after, metrics, batch, keys) of one jitted update; the fields in
+    """(state before, state after, metrics, key) of one jitted update; the fields in
     `distinct` start from other initial parameters than their online networks."""
     state = method.create_state(args, OBS, ACT, jax.random.PRNGKey(0))
     other = method.create_state(args, OBS, ACT, jax.random.PRNGKey(1))
@@ -58,10 +58,6 @@ def first_update(method, args, data, distinct=("critic_target",)):
     rng = jax.random.PRNGKey(2)
     after, metrics = jax.jit(method.make_train_step(args, data))(state, rng)
     return state, after, metrics, rng
-
-
-def batch_of(method, data, batch_size, key):
-    return method.sample_batch(data, batch_size, key)
 
 
 def soft_target(state, batch, key, min_q=True):
@@ -83,6 +79,14 @@ def tanh_gaussian(mean, log_std, noise):
 def squared_error(state, params, batch, target):
     q = state.critic.apply_fn(params, batch.obs, batch.action)
     return ((q - target[None]) ** 2).mean(1).sum()
+
+
+def check_squared_error_critic(state, after, metrics, batch, target):
+    """The critic loss sum_i mean (Q_i(s, a) - target)^2, its gradient, and the Polyak targets."""
+    loss, grads = jax.value_and_grad(squared_error, 1)(state, state.critic.params, batch, target)
+    np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
+    assert_tree_close(gradient(after.critic), grads)
+    assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
 
 
 def check_sac_actor_and_alpha(state, after, metrics, batch, key):
@@ -116,14 +120,9 @@ class TestSACN:
         args = sac_n.Args(**SAC_ARGS)
         state, after, metrics, rng = first_update(sac_n, args, data)
         k_batch, k_critic, k_actor = jax.random.split(rng, 3)
-        batch = batch_of(sac_n, data, 16, k_batch)
+        batch = sac_n.sample_batch(data, 16, k_batch)
         target = soft_target(state, batch, k_critic)
-        loss, grads = jax.value_and_grad(squared_error, 1)(
-            state, state.critic.params, batch, target
-        )
-        np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
-        assert_tree_close(gradient(after.critic), grads)
-        assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+        check_squared_error_critic(state, after, metrics, batch, target)
         check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
 
 
@@ -144,7 +143,7 @@ class TestEDAC:
         args = edac.Args(**SAC_ARGS, eta=0.7)
         state, after, metrics, rng = first_update(edac, args, data)
         k_batch, k_critic, k_actor = jax.random.split(rng, 3)
-        batch = batch_of(edac, data, 16, k_batch)
+        batch = edac.sample_batch(data, 16, k_batch)
         target = soft_target(state, batch, k_critic)
 
         def loss(params):
@@ -171,7 +170,7 @@ class TestCQL:
         state, after, metrics, rng = first_update(cql, args, data)
         k_batch, k_critic, k_actor = jax.random.split(rng, 3)
         k_next, k_cql = jax.random.split(k_critic)
-        batch = batch_of(cql, data, 16, k_batch)
+        batch = cql.sample_batch(data, 16, k_batch)
         target = soft_target(state, batch, k_next)
         k_uniform, k_pi = jax.random.split(k_cql)
         uniform = jax.random.uniform(k_uniform, (4, 16, ACT), minval=-1, maxval=1)
@@ -218,7 +217,7 @@ def td3_target(state, batch, key, critic_bc=0.0):
 def check_td3_critic(method, args, data, critic_bc=0.0):
     state, after, metrics, rng = first_update(method, args, data, ("actor_target", "critic_target"))
     k_batch, k_noise = jax.random.split(rng)
-    batch = batch_of(method, data, 16, k_batch)
+    batch = method.sample_batch(data, 16, k_batch)
     target = td3_target(state, batch, jax.random.split(k_noise, 1)[0], critic_bc)
     loss, grads = jax.value_and_grad(squared_error, 1)(state, state.critic.params, batch, target)
     np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
@@ -274,7 +273,7 @@ class TestIQL:
         args = iql.Args(hidden_dims=(16, 16), batch_size=16, gamma=GAMMA, polyak_step=TAU)
         args = dataclasses.replace(args, expectile=0.8, beta=2.0, exp_adv_clip=1.5, num_updates=10)
         state, after, metrics, rng = first_update(iql, args, data)
-        batch = batch_of(iql, data, 16, jax.random.split(rng)[0])
+        batch = iql.sample_batch(data, 16, jax.random.split(rng)[0])
         q_target = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)
 
         def value_loss(params):
@@ -322,7 +321,7 @@ class TestBC:
         bc, data = load_method("bc"), transitions()
         args = bc.Args(hidden_dims=(16, 16), batch_size=16)
         state, after, metrics, rng = first_update(bc, args, data, ())
-        batch = batch_of(bc, data, 16, jax.random.split(rng)[0])
+        batch = bc.sample_batch(data, 16, jax.random.split(rng)[0])
 
         def loss(params):
             return ((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()
@@ -409,12 +408,7 @@ class TestMOReL:
         )
         assert batch.done[8:].any()  # some model rows halted: the done mask is exercised
         target = soft_target(state, batch, k_critic)
-        loss, grads = jax.value_and_grad(squared_error, 1)(
-            state, state.critic.params, batch, target
-        )
-        np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
-        assert_tree_close(gradient(after.critic), grads)
-        assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+        check_squared_error_critic(state, after, metrics, batch, target)
 
     def test_disagreement_is_of_the_state_change_alone(self, pendulum_model, pendulum_random):
         """The halting rule reads the elites' predicted state changes, not their rewards: rollouts
