@@ -40,7 +40,7 @@ class Args:
     wandb_entity: str | None = None  # wandb entity (user or team)
     wandb_mode: Literal["online", "offline", "disabled"] = "online"  # offline, disabled: no network
     # --- Optimisation ---
-    lr: float = 1e-4  # Adam learning rate
+    lr: float = 3e-4  # Adam learning rate
     actor_lr: float = 1e-4  # Adam learning rate of the actor (lr: critic and entropy coefficient)
     batch_size: int = 256  # transitions per update
     gamma: float = 0.99  # discount factor
@@ -57,7 +57,8 @@ class Args:
     rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
     model_retain_epochs: int = 5  # rollout batches the model buffer keeps (FIFO)
     real_ratio: float = 0.5  # fraction of each batch from the dataset; the rest from the model
-    cql_min_q_weight: float = 1.0  # beta in eq. 2: weight of the conservative penalty
+    cql_min_q_weight: float = 0.5  # beta in eq. 2: weight of the conservative penalty
+    cql_push_down: bool = True  # False: the released stop-gradient (Q only raised on real (s, a))
     cql_temperature: float = 1.0  # temperature of the logsumexp
     cql_num_samples: int = 10  # random and policy actions per model state in the logsumexp
 
@@ -249,7 +250,10 @@ def make_train_step(args, data):
             # COMBO eq. 2: Q down at model states (CQL(H)'s logsumexp), up at the dataset's (s, a)
             q_samples = state.critic.apply_fn(params, model.obs, samples)  # (N, 3n, model batch)
             lse = conservative_penalty(q_samples, log_density, args.cql_temperature)
-            penalty = args.cql_min_q_weight * (lse.mean(1) - q[:, :real].mean(1)).sum()
+            if not args.cql_push_down:  # the released file: no gradient through the logsumexp
+                lse = jax.lax.stop_gradient(lse)
+            # Means over critics and batch, as the released file: each critic's weight is beta / N.
+            penalty = args.cql_min_q_weight * (lse.mean(1) - q[:, :real].mean(1)).mean()
             return ((q - target) ** 2).mean(1).sum() + penalty
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)

@@ -195,16 +195,15 @@ def make_train_step(args, data):
         next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob
         target = batch.reward + args.gamma * (1 - batch.done) * next_q
         samples, log_density = cql_actions(state, batch, rng_cql, args.cql_num_samples)
-        actions = jnp.concatenate(
-            [batch.action[None], samples]
-        )  # the data action, then the samples
+        # The data action, then the samples: one critic call scores them all.
+        actions = jnp.concatenate([batch.action[None], samples])
 
         def critic_loss(params):
-            q = state.critic.apply_fn(params, batch.obs, actions)  # (N, 1 + 3n, batch): one call
+            q = state.critic.apply_fn(params, batch.obs, actions)  # (N, 1 + 3n, batch)
             lse = conservative_penalty(q[:, 1:], log_density, args.cql_temperature)
-            penalty = (
-                args.cql_min_q_weight * (lse - q[:, 0]).mean(1).sum()
-            )  # gradients through both
+            # A mean over critics and batch beside a TD error summed over critics, as the released
+            # file: each critic's penalty weight is alpha' / N (1 at the table's 10 and N = 10).
+            penalty = args.cql_min_q_weight * (lse - q[:, 0]).mean()
             q = q[:, 0]
             return ((q - target) ** 2).mean(1).sum() + penalty
 

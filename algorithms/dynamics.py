@@ -4,6 +4,7 @@ Unifloral's model-based configs load the checkpoint it writes (results/dynamics/
 and keep their model rollouts in its RolloutBuffer.
 """
 
+import functools
 import hashlib
 import json
 import os
@@ -43,6 +44,10 @@ class Args:
     num_layers: int = 4  # hidden layers per member
     layer_size: int = 200  # hidden width
     activation: Literal["swish", "relu"] = "swish"  # swish: MBPO/MOPO's; relu: released Unifloral's
+    logvar_bounds: Literal["shared", "member"] = (
+        "shared"  # one learned pair (released, PETS), or each's
+    )
+    disagreement_reward: bool = False  # MOReL's disagreement with the reward column too (released)
     # --- Optimisation ---
     lr: float = 1e-3  # AdamW learning rate
     weight_decay: float = 2.5e-5  # AdamW weight decay
@@ -52,6 +57,7 @@ class Args:
     num_epochs: int = 400  # upper bound; training stops once the holdout error stops improving
     patience: int = 5  # stop after this many epochs in which no member improved by min_improvement
     min_improvement: float = 0.01  # relative improvement that counts (MBPO: 1%)
+    holdout_units: Literal["raw", "standardised"] = "raw"  # holdout error for elites and stopping
 
 
 class Member(nn.Module):
@@ -89,6 +95,7 @@ class WorldModel:
     min_reward: jax.Array  # the dataset's smallest reward
     member: Member = struct.field(pytree_node=False)
     termination: str = struct.field(pytree_node=False)  # JSON of the rule (see termination_rule)
+    disagreement_reward: bool = struct.field(pytree_node=False, default=False)
 
     def predict(self, obs, action):
         """Every elite's Gaussian for the same inputs, in data units: mean and std, (elites, batch, obs_dim + 1),
@@ -113,11 +120,11 @@ class WorldModel:
             return jnp.linalg.norm(std, axis=-1).max(0)
         return jnp.linalg.norm(mean[..., :-1].std(0), axis=-1)
 
-    @staticmethod
-    def disagreement(delta_means):
-        """MOReL's discrepancy: the largest distance between two elites' predicted state changes for the same input,
-        (elites, batch, obs_dim) -> (batch,)."""
-        return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).max((0, 1))
+    def disagreement(self, means):
+        """MOReL's discrepancy: the largest distance between two elites' predicted state changes for the same input
+        (and rewards, with disagreement_reward: the released file's), (elites, batch, obs_dim + 1) -> (batch,)."""
+        delta = means if self.disagreement_reward else means[..., :-1]
+        return jnp.linalg.norm(delta[:, None] - delta[None, :], axis=-1).max((0, 1))
 
 
 class RolloutBuffer(NamedTuple):
@@ -212,13 +219,26 @@ def terminated(rule: dict, next_obs):
 
 
 # ---------------------------------------------------------------- training
-def gaussian_nll(params, member: Member, x, y, bound_coef: float):
-    """Per-member Gaussian negative log-likelihood on normalised targets (mean over batch and dimensions), plus the
-    log-variance bound penalty; x, y: (members, batch, dim). Returns the summed loss and the per-member terms."""
+def tie_bounds(params):
+    """Every member reads the members' mean log-variance bounds: one shared pair (the copies start
+    equal and get equal gradients, so they stay equal)."""
+    p = dict(params["params"])
+    for name in ("max_logvar", "min_logvar"):
+        p[name] = jnp.broadcast_to(p[name].mean(0), p[name].shape)
+    return {**params, "params": p}
+
+
+def gaussian_nll(params, member: Member, x, y, bound_coef: float, shared: bool = False):
+    """Per-member Gaussian negative log-likelihood on normalised targets (mean over batch and
+    dimensions), plus the log-variance bound penalty; x, y: (members, batch, dim). Returns the
+    summed loss and the per-member terms. Shared bounds: each copy's gradient is 1 / members of the
+    released file's gradient for its one pair (the summed likelihoods' plus the penalty's)."""
+    params = tie_bounds(params) if shared else params
     mean, logvar = jax.vmap(member.apply)(params, x)
     nll = (((mean - y) ** 2) * jnp.exp(-logvar) + logvar).mean((1, 2))
     bounds = (params["params"]["max_logvar"] - params["params"]["min_logvar"]).sum(-1)
-    return (nll + bound_coef * bounds).sum(), nll
+    penalty = bound_coef * (bounds.mean() if shared else bounds.sum())
+    return nll.sum() + penalty, nll
 
 
 def make_epoch(args, member: Member, num_train: int):
@@ -237,9 +257,10 @@ def make_epoch(args, member: Member, num_train: int):
         )  # (batches, members, batch)
 
         def step(state, idx):
-            (_, nll), grads = jax.value_and_grad(gaussian_nll, has_aux=True)(
-                state.params, member, train_x[idx], train_y[idx], args.logvar_bound_coef
-            )
+            shared = args.logvar_bounds == "shared"
+            loss = jax.value_and_grad(gaussian_nll, has_aux=True)
+            x, y = train_x[idx], train_y[idx]
+            (_, nll), grads = loss(state.params, member, x, y, args.logvar_bound_coef, shared)
             return state.apply_gradients(grads=grads), nll
 
         state, nll = jax.lax.scan(step, state, batches)
@@ -248,9 +269,12 @@ def make_epoch(args, member: Member, num_train: int):
     return epoch
 
 
-def make_holdout_error(member: Member, x, y, chunk: int = 8192):
-    """Each member's mean squared error of its predicted mean on the holdout split (normalised units): a function of
-    the parameters, with the split padded to whole chunks and passed to the compiled program as arguments."""
+def make_holdout_error(member: Member, x, y, chunk: int = 8192, scale=None):
+    """Each member's mean squared error of its predicted mean on the holdout split, in normalised
+    units, or in the targets' own units with `scale` (their std: the released file's and MBPO's): a
+    function of the parameters, with the split padded to whole chunks and passed to the compiled
+    program as arguments."""
+    weight = jnp.ones(y.shape[1]) if scale is None else jnp.asarray(scale) ** 2
     pad = -len(x) % chunk
     xs, ys = (jnp.pad(a, ((0, pad), (0, 0))).reshape(-1, chunk, a.shape[1]) for a in (x, y))
     mask = (jnp.arange(len(x) + pad) < len(x)).reshape(-1, chunk)
@@ -260,7 +284,7 @@ def make_holdout_error(member: Member, x, y, chunk: int = 8192):
         def chunk_error(args):
             xc, yc, mc = args
             mean, _ = jax.vmap(member.apply, in_axes=(0, None))(params, xc)
-            return (((mean - yc) ** 2).mean(-1) * mc).sum(-1)
+            return ((((mean - yc) ** 2) * weight).mean(-1) * mc).sum(-1)
 
         return jax.lax.map(chunk_error, (xs, ys, mask)).sum(0) / mask.sum()
 
@@ -272,7 +296,7 @@ def dataset_statistics(model: WorldModel, data, chunk: int = 8192):
 
     @jax.jit
     def chunk_disagreement(model, obs, action):
-        return model.disagreement(model.predict(obs, action)[0][..., :-1])
+        return model.disagreement(model.predict(obs, action)[0])
 
     starts = range(0, len(data.obs), chunk)
     found = [
@@ -283,11 +307,16 @@ def dataset_statistics(model: WorldModel, data, chunk: int = 8192):
     return float(found.mean()), float(found.max()), float(data.reward.min())
 
 
-def keep_better(better, new, old):
-    """Each member's parameters from `new` where it improved, else from `old`."""
-    return jax.tree.map(
+def keep_better(better, new, old, shared: bool = False):
+    """Each member's parameters from `new` where it improved, else from `old`; shared log-variance
+    bounds, one pair for every member, always from `new`."""
+    kept = jax.tree.map(
         lambda n, o: jnp.where(better.reshape(-1, *[1] * (n.ndim - 1)), n, o), new, old
     )
+    if shared:
+        bounds = {k: new["params"][k] for k in ("max_logvar", "min_logvar")}
+        kept = {**kept, "params": {**kept["params"], **bounds}}
+    return kept
 
 
 def train(args, data):
@@ -312,13 +341,15 @@ def train(args, data):
         jnp.asarray(nx[tr]),
         jnp.asarray(ny[tr]),
     )
-    holdout_error = make_holdout_error(member, jnp.asarray(nx[hold]), jnp.asarray(ny[hold]))
+    scale = norm["out_std"] if args.holdout_units == "raw" else None
+    holdout_error = make_holdout_error(member, nx[hold], ny[hold], scale=scale)
     best_params, best = params, np.asarray(holdout_error(params))
     print(
         f"[dynamics] {len(tr)} training and {len(hold)} holdout transitions, {args.num_members} "
         f"members of {args.num_layers}x{args.layer_size} ({args.activation}); initial holdout error "
         f"{best.mean():.4f}"
     )
+    keep = jax.jit(functools.partial(keep_better, shared=args.logvar_bounds == "shared"))
     start, since_improved = time.time(), 0
     for i in range(1, args.num_epochs + 1):
         rng = jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i)
@@ -326,7 +357,7 @@ def train(args, data):
         error = np.asarray(holdout_error(state.params))
         better = (best - error) / best > args.min_improvement
         best_params, best = (
-            jax.jit(keep_better)(better, state.params, best_params),
+            keep(better, state.params, best_params),
             np.where(better, error, best),
         )
         since_improved = 0 if better.any() else since_improved + 1
@@ -554,6 +585,7 @@ def load_world_model(
         *(jnp.asarray(x, jnp.float32) for x in stats),
         member,
         json.dumps(header["termination"]),
+        bool(header.get("disagreement_reward", False)),  # absent: written before the choice
     )
     if "max_disagreement" not in header:  # written before the maximum was recorded: measure it now
         print("[dynamics] the checkpoint predates the recorded maximum disagreement; measuring it")
@@ -620,7 +652,8 @@ def main(args) -> Path:
     member = Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation)
     zeros = (jnp.zeros(()),) * 3  # the statistics, measured with this model next
     norm_arrays = (jnp.asarray(norm[k]) for k in norm)
-    model = WorldModel(jax.tree.map(lambda p: p[elites], params), *norm_arrays, *zeros, member, "")
+    elite_params = jax.tree.map(lambda p: p[elites], params)
+    model = WorldModel(elite_params, *norm_arrays, *zeros, member, "", args.disagreement_reward)
     mean_disagreement, max_disagreement, min_reward = dataset_statistics(model, data)
     header = {
         "format": FORMAT_VERSION,
@@ -629,10 +662,10 @@ def main(args) -> Path:
         "action_dim": data.action.shape[1],
         "termination": rule,
         "num_members": args.num_members,
-        "members": list(range(args.num_members)),
         "elites": elites.tolist(),
         "holdout_errors": errors.tolist(),
         "member": [args.num_layers, args.layer_size, args.activation],
+        "disagreement_reward": args.disagreement_reward,
         "mean_disagreement": mean_disagreement,
         "max_disagreement": max_disagreement,
         "min_reward": min_reward,

@@ -56,7 +56,7 @@ class Args:
     rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
     model_retain_epochs: int = 5  # rollout batches the model buffer keeps (FIFO)
     real_ratio: float = 0.05  # fraction of each batch from the dataset; the rest from the model
-    penalty_coef: float = 1.0  # eta: reward penalty per unit of model uncertainty
+    penalty_coef: float = 0.5  # eta: reward penalty per unit of model uncertainty
     penalty_type: Literal["max_std", "ensemble_std"] = "max_std"  # u(s, a): largest elite std
 
 

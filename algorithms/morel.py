@@ -186,7 +186,7 @@ def rollout(args, state: State, data, rng) -> State:
         next_obs = obs + sample[:, :-1]
         done = state.model.terminated(next_obs)
         threshold = args.threshold_coef * state.model.statistic(args.threshold_stat)
-        unknown = state.model.disagreement(mean[..., :-1]) > threshold  # MOReL's halting rule
+        unknown = state.model.disagreement(mean) > threshold  # MOReL's halting rule
         halt_reward = state.model.min_reward + args.term_penalty_offset
         reward, done = jnp.where(unknown, halt_reward, sample[:, -1]), done | unknown
         kept = alive & jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)

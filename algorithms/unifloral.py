@@ -95,7 +95,7 @@ class Args:
     rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
     model_retain_epochs: int = 5  # rollout batches the model buffer keeps (FIFO)
     real_ratio: float = 0.05  # fraction of each batch from the dataset; the rest from the model
-    penalty_coef: float = 1.0  # eta: reward penalty per unit of model uncertainty
+    penalty_coef: float = 0.5  # eta: reward penalty per unit of model uncertainty
     penalty_type: Literal["max_std", "ensemble_std"] = "max_std"  # u(s, a): largest elite std
 
 
@@ -381,7 +381,7 @@ def policy_q(args, params, obs, action):
     return q.min(0) if args.aggregate_q == "min" else q.mean(0)
 
 
-def rollout(args, state: State, data, rng) -> State:
+def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
     from a random elite, written over the buffer's oldest slot. A rollout stores the step into a
     predicted terminal state and nothing after; a step whose next state or reward is not finite is
@@ -404,12 +404,16 @@ def rollout(args, state: State, data, rng) -> State:
         next_obs = jnp.where(kept[:, None], next_obs, obs)  # an ended rollout stays where it ended
         return (next_obs, timestep + 1, kept & ~done), (new, kept, alive & ~kept)
 
-    rng_start, rng_steps = jax.random.split(rng)
+    rng_start, rng_steps, rng_last = jax.random.split(rng, 3)
     start = jax.random.randint(rng_start, (args.rollout_batch_size,), 0, len(data.obs))
     carry = data.obs[start], data.timestep[start], jnp.ones(args.rollout_batch_size, bool)
     steps = jax.random.split(rng_steps, args.rollout_length)
-    _, (new, stored, dropped) = jax.lax.scan(model_step, carry, steps)
-    new = new._replace(next_action=jnp.concatenate([new.action[1:], new.action[-1:]]))
+    (last_obs, _, _), (new, stored, dropped) = jax.lax.scan(model_step, carry, steps)
+    # a' of a stored step is the policy's action at its next_obs (the critic's BC term reads it):
+    # the next step's action, and for the last step one more policy call.
+    out = state.actor.apply_fn(state.actor.params, last_obs)
+    last_action = jnp.clip(sample_action(args, out, rng_last)[0], -1, 1)
+    new = new._replace(next_action=jnp.concatenate([new.action[1:], last_action[None]]))
     slot = state.actor.step // args.rollout_interval % args.model_retain_epochs
     return state._replace(buffer=state.buffer.write(slot, new, stored)), dropped.sum()
 

@@ -117,7 +117,7 @@ PAPER = {
         rollout_length=5,
         model_retain_epochs=5,
         real_ratio=0.05,
-        penalty_coef=1.0,
+        penalty_coef=0.5,
         penalty_type="max_std",
     ),
     "morel": dict(
@@ -142,7 +142,7 @@ PAPER = {
     ),
     "combo": dict(
         num_updates=3000000,
-        lr=0.0001,
+        lr=0.0003,
         actor_lr=0.0001,
         batch_size=256,
         gamma=0.99,
@@ -157,7 +157,8 @@ PAPER = {
         rollout_length=5,
         model_retain_epochs=5,
         real_ratio=0.5,
-        cql_min_q_weight=1.0,
+        cql_min_q_weight=0.5,
+        cql_push_down=True,
         cql_temperature=1.0,
         cql_num_samples=10,
     ),
@@ -209,7 +210,7 @@ PAPER = {
         rollout_length=5,
         model_retain_epochs=5,
         real_ratio=0.05,
-        penalty_coef=1.0,
+        penalty_coef=0.5,
         penalty_type="max_std",
     ),
     "dynamics": dict(

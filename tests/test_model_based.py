@@ -61,7 +61,10 @@ def test_dynamics_learns_a_linear_system():
     1.0) falls below 1%, and the elites predict the true change and reward in data units."""
     data = linear_system()
     args = dyn.Args(
-        num_epochs=80, patience=80, **{**SMALL_MODEL, "num_layers": 2, "batch_size": 128}
+        num_epochs=80,
+        patience=80,
+        holdout_units="standardised",
+        **{**SMALL_MODEL, "num_layers": 2, "batch_size": 128},
     )
     params, norm, errors, elites, _ = dyn.train(args, data)
     assert errors[elites].max() < 0.01, errors
@@ -293,12 +296,12 @@ def test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise
     _, data, state = model_state(morel, pendulum_model, pendulum_random)
     model = state.model
     obs, action = data.obs[:100], data.action[:100]
-    assert (np.asarray(model.disagreement(model.predict(obs, action)[0][..., :-1])) > 0).all()
+    assert (np.asarray(model.disagreement(model.predict(obs, action)[0])) > 0).all()
     clones = model.replace(
         params=jax.tree.map(lambda p: jnp.broadcast_to(p[:1], p.shape), model.params)
     )
     np.testing.assert_array_equal(
-        np.asarray(clones.disagreement(clones.predict(obs, action)[0][..., :-1])), 0.0
+        np.asarray(clones.disagreement(clones.predict(obs, action)[0])), 0.0
     )
     by_hand = max(
         np.linalg.norm(m1 - m2)
@@ -306,8 +309,15 @@ def test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise
         for m2 in np.asarray(model.predict(obs[:1], action[:1])[0][:, 0, :-1])
     )
     np.testing.assert_allclose(
-        model.disagreement(model.predict(obs[:1], action[:1])[0][..., :-1])[0], by_hand, rtol=1e-5
+        model.disagreement(model.predict(obs[:1], action[:1])[0])[0], by_hand, rtol=1e-5
     )
+    # --disagreement_reward True (the released file's): the reward column counts too
+    means = np.asarray(model.predict(obs[:1], action[:1])[0][:, 0])
+    with_reward = max(np.linalg.norm(m1 - m2) for m1 in means for m2 in means)
+    released = model.replace(disagreement_reward=True)
+    got = released.disagreement(released.predict(obs[:1], action[:1])[0])[0]
+    np.testing.assert_allclose(got, with_reward, rtol=1e-5)
+    assert with_reward > by_hand
 
 
 def test_morel_halts_unknown_transitions_with_the_penalty_reward(pendulum_model, pendulum_random):
@@ -631,8 +641,16 @@ def test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_hol
         member,
         jnp.asarray((x[hold] - norm["in_mean"]) / norm["in_std"]),
         jnp.asarray((y[hold] - norm["out_mean"]) / norm["out_std"]),
+        scale=norm["out_std"],  # the default units: the targets' own
     )
     np.testing.assert_allclose(np.asarray(error(params)), best, rtol=1e-4)
+    # in the targets' units: the standardised error weighted by each target's variance
+    standardised = dyn.make_holdout_error(
+        member,
+        jnp.asarray((x[hold] - norm["in_mean"]) / norm["in_std"]),
+        jnp.asarray((y[hold] - norm["out_mean"]) / norm["out_std"]),
+    )
+    assert not np.allclose(np.asarray(standardised(params)), best, rtol=1e-2)
 
 
 @pytest.mark.parametrize("penalty_type", ["max_std", "ensemble_std"])
@@ -695,7 +713,7 @@ def test_morel_halts_exactly_the_transitions_above_its_threshold(
         state.model.mean_disagreement if stat == "mean" else state.model.max_disagreement
     )
     disagreement = np.asarray(
-        state.model.disagreement(state.model.predict(kept.obs, kept.action)[0][..., :-1])
+        state.model.disagreement(state.model.predict(kept.obs, kept.action)[0])
     )
     clear = (
         np.abs(disagreement - threshold) > 1e-4 * threshold

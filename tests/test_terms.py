@@ -161,9 +161,11 @@ class TestEDAC:
 
 class TestCQL:
     def test_critic_loss_is_the_soft_target_plus_cql_h(self):
-        """CQL(H) (eq. 4, appendix F): alpha' (T logsumexp over the importance samples of
-        (Q(s, a_k) - log density(a_k)) / T - Q(s, a)), a_k uniform (density 0.5^|A|) or from pi at
-        s and at s' (density pi), per critic; the actor at its own learning rate."""
+        """CQL(H) (eq. 4, appendix F): alpha' / N (T logsumexp over the importance samples of
+        (Q(s, a_k) - log density(a_k)) / T - Q(s, a)) for each of the N critics, a_k uniform
+        (density 0.5^|A|) or from pi at s and at s' (density pi), beside the TD error summed over
+        critics: the released file's mean over critics, so the table's alpha' = 10 with N = 10 is a
+        weight of 1 per critic. The actor at its own learning rate."""
         cql, data = load_method("cql"), transitions()
         args = cql.Args(**SAC_ARGS, cql_num_samples=4, cql_min_q_weight=3.0, cql_temperature=2.0)
         args = dataclasses.replace(args, actor_lr=1e-3)
@@ -188,7 +190,10 @@ class TestCQL:
             q_samples = state.critic.apply_fn(params, batch.obs, samples)  # (N, 12, batch)
             lse = 2.0 * jax.nn.logsumexp((q_samples - density) / 2.0, axis=1)
             q = state.critic.apply_fn(params, batch.obs, batch.action)
-            return squared_error(state, params, batch, target) + 3.0 * (lse - q).mean(1).sum()
+            per_critic = 3.0 / args.num_critics  # alpha' / N
+            return (
+                squared_error(state, params, batch, target) + per_critic * (lse - q).mean(1).sum()
+            )
 
         value, grads = jax.value_and_grad(loss)(state.critic.params)
         np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
@@ -429,8 +434,9 @@ class TestCOMBO:
     def test_critic_is_the_soft_target_plus_combos_conservative_term(
         self, pendulum_model, pendulum_random
     ):
-        """COMBO's eq. 2: beta (mean over model states of T logsumexp_k (Q(s, a_k) - log density) / T
-        - mean over the dataset's rows of Q(s, a)), per critic, plus SAC-N's squared error."""
+        """COMBO's eq. 2: beta / N (mean over model states of T logsumexp_k (Q(s, a_k) - log
+        density) / T - mean over the dataset's rows of Q(s, a)) for each of the N critics (the
+        released file's mean over critics), plus SAC-N's squared error summed over critics."""
         combo = load_method("combo")
         args, state, after, metrics, batch, (k_critic, k_actor) = model_based_first_update(
             combo, pendulum_model, pendulum_random, cql_num_samples=3, cql_min_q_weight=2.0
@@ -448,12 +454,32 @@ class TestCOMBO:
         def loss(params):
             lse = jax.nn.logsumexp(state.critic.apply_fn(params, model.obs, samples) - density, 1)
             q_data = state.critic.apply_fn(params, batch.obs[:8], batch.action[:8])
-            penalty = 2.0 * (lse.mean(1) - q_data.mean(1)).sum()
+            penalty = 2.0 / args.num_critics * (lse.mean(1) - q_data.mean(1)).sum()
             return squared_error(state, params, batch, target) + penalty
 
         value, grads = jax.value_and_grad(loss)(state.critic.params)
         np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
         assert_tree_close(gradient(after.critic), grads)
+
+    def test_without_push_down_the_penalty_only_raises_q_on_real_rows(
+        self, pendulum_model, pendulum_random
+    ):
+        """--cql_push_down False, the released file's stop-gradient on the logsumexp: the critic's
+        gradient is SAC-N's squared error minus beta / N times the gradient of the dataset rows'
+        mean Q, for each critic (the released file's gradient exactly)."""
+        combo = load_method("combo")
+        args, state, after, metrics, batch, (k_critic, _) = model_based_first_update(
+            combo, pendulum_model, pendulum_random, cql_min_q_weight=2.0, cql_push_down=False
+        )
+        k_next, _ = jax.random.split(k_critic)
+        target = soft_target(state, batch, k_next)
+
+        def gradient_of(params):
+            q_data = state.critic.apply_fn(params, batch.obs[:8], batch.action[:8])
+            raise_real = -2.0 / args.num_critics * q_data.mean(1).sum()
+            return squared_error(state, params, batch, target) + raise_real
+
+        assert_tree_close(gradient(after.critic), jax.grad(gradient_of)(state.critic.params))
 
     def test_rollouts_are_unpenalised(self, pendulum_model, pendulum_random):
         """COMBO's model rewards are MOPO's with no penalty (eta = 0), key for key."""
@@ -488,6 +514,33 @@ class TestDynamics:
         bounds = (p["max_logvar"] - p["min_logvar"]).sum(-1)
         np.testing.assert_allclose(total, (hand + 0.3 * bounds).sum(), rtol=1e-5)
         assert float(bounds.min()) > 0  # max above min, so a flipped bound term changes the total
+
+    def test_shared_bounds_are_one_pair_with_the_released_gradient(self):
+        """--logvar_bounds shared (the default, the released file's and PETS'): every member reads
+        one (max, min) pair, and each member's copy of it is trained with 1 / members of the
+        gradient of the released loss, sum over members of the likelihood terms plus coef *
+        sum(max - min) of the one pair (Adam: the same step)."""
+        dyn = load_method("dynamics")
+        member = dyn.Member(3, 2, 8, "swish")
+        r = np.random.default_rng(1)
+        x, y = (jnp.asarray(r.normal(size=(2, 5, d)), jnp.float32) for d in (4, 3))
+        keys = jax.random.split(jax.random.PRNGKey(0), 2)
+        params = jax.vmap(member.init, in_axes=(0, None))(keys, jnp.zeros((1, 4)))
+        p = params["params"]
+        p["max_logvar"] = p["max_logvar"] + jnp.asarray([0.0, 0.4, -0.3])  # both copies
+        grads = jax.grad(lambda q: dyn.gaussian_nll(q, member, x, y, 0.3, shared=True)[0])(params)
+
+        def released(pair):
+            high, low = (jnp.broadcast_to(b, (2, 3)) for b in pair)
+            q = {"params": {**p, "max_logvar": high, "min_logvar": low}}
+            mean, logvar = jax.vmap(member.apply)(q, x)
+            nll = (((mean - y) ** 2) / jnp.exp(logvar) + logvar).mean((1, 2)).sum()
+            return nll + 0.3 * (pair[0] - pair[1]).sum()
+
+        want = jax.grad(released)((p["max_logvar"][0], p["min_logvar"][0]))
+        for name, g in zip(("max_logvar", "min_logvar"), want):
+            for copy in grads["params"][name]:
+                np.testing.assert_allclose(2 * copy, g, rtol=1e-4, atol=1e-6)
 
 
 class TestDT:

@@ -13,6 +13,7 @@ from flax.traverse_util import flatten_dict
 
 from conftest import REPO, episode_mean_return, load_method
 from unifloral_kit.methods import (
+    STANDALONE,
     UNIFLORAL_NAMES,
     unifloral_args,
     unifloral_config_args as config_args,
@@ -123,7 +124,7 @@ MODEL_SETTINGS = {
 }
 
 
-@pytest.mark.parametrize("name", PRIOR + NEW + ("rebrac_paper",))
+@pytest.mark.parametrize("name", PRIOR + NEW)
 def test_every_config_sets_every_switch_and_passes_the_sweep_runners_checks(name):
     program, Args, fixed, swept = load_config(
         str(REPO / "configs" / "unifloral" / f"{name}.yaml"), None, ()
@@ -288,7 +289,8 @@ def standalone_values(name: str) -> dict:
 def test_every_fixed_value_of_a_prior_config_is_the_standalone_files(name):
     """Network sizes, deterministic evaluation, learning rates, batch: every setting the standalone file and the
     unified config share has the same value in both (the equivalence test above sets the sizes itself, so it cannot)."""
-    theirs, ours = standalone_values(name), config(name)
+    theirs = standalone_values(name)
+    ours = {**config(name), **{k: {"value": v} for k, v in STANDALONE.get(name, {}).items()}}
     shared = [k for k in theirs if k in ours and "value" in ours[k]]
     assert {
         "actor_hidden_dims",
@@ -454,13 +456,42 @@ def test_the_critics_cosine_schedule_spans_all_its_steps(pendulum_random):
 
 
 def test_the_new_methods_differ_from_the_papers_rebrac_only_in_what_they_add():
-    """rebrac_paper (the paper's ReBRAC, actor LayerNorm on) is the like-for-like baseline: TD3-AWR adds the AWR
-    switches, MoBRAC the world model, and nothing else differs (rebrac.yaml, without the LayerNorm, is the file's)."""
-    base = config("rebrac_paper")
-    assert base["actor_ln"] == {"value": True} and config("rebrac")["actor_ln"] == {"value": False}
+    """rebrac.yaml (the paper's ReBRAC, actor LayerNorm on) is the like-for-like baseline: TD3-AWR adds the AWR
+    switches, MoBRAC the world model, and nothing else differs."""
+    base = config("rebrac")
+    assert base["actor_ln"] == {"value": True}
     for name, added in (
         ("td3_awr", {"use_awr", "awr_temperature", "value_expectile"}),
         ("mobrac", {"model_based"} | MODEL_SETTINGS),
     ):
         other = config(name)
         assert {k for k in base.keys() | other.keys() if base.get(k) != other.get(k)} <= added, name
+
+
+@pytest.mark.parametrize("rollout_length", [1, 3])
+def test_model_rollouts_store_the_policys_action_at_the_next_state(
+    rollout_length, pendulum_model, pendulum_random
+):
+    """MoBRAC's critic BC term reads a' of each model row: the policy's action at that row's
+    next_obs (the released rollout's policy(next_obs)), never the row's own action, also at a
+    rollout's last step (every row, at rollout_length 1)."""
+    _, path = pendulum_model
+    args = config_args(
+        "mobrac",
+        dataset=pendulum_random,
+        dynamics=str(path),
+        actor_bc_coef=0.1,
+        critic_bc_coef=0.01,
+        rollout_length=rollout_length,
+        rollout_batch_size=64,
+        penalty_coef=0.5,
+        **RUN,
+    )
+    data = jax.device_put(uni.load_dataset(pendulum_random)[0])
+    state = uni.create_state(args, 4, 1, jax.random.PRNGKey(0))
+    state, _ = uni.rollout(args, state, data, jax.random.PRNGKey(1))
+    size = int(state.buffer.sizes[0])
+    rows = jax.tree.map(lambda x: x[0, :size], state.buffer.data)
+    policy = np.clip(state.actor.apply_fn(state.actor.params, rows.next_obs), -1, 1)
+    assert size > 0 and not np.allclose(rows.next_action, rows.action, atol=1e-3)
+    np.testing.assert_allclose(rows.next_action, policy, rtol=1e-5, atol=1e-6)

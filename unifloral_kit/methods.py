@@ -37,6 +37,16 @@ UNIFLORAL_NAMES = {
 }  # standalone name -> unifloral switch
 
 
+# What turns a configs/unifloral/ config (the paper's table and the released unified file's fixed choices) into the
+# standalone file of the same name (the released standalone file's defaults), where the two disagree.
+STANDALONE = {
+    "bc": {"init": "default", "bc_mean_over_actions": True},
+    "td3_bc": {"init": "default", "bc_mean_over_actions": True},
+    "iql": {"init": "default"},
+    "rebrac": {"actor_ln": False},
+}
+
+
 def unifloral_config_args(name: str, **values):
     """unifloral.py's Args from configs/unifloral/<name>.yaml's fixed settings plus `values` (for the swept ones)."""
     import yaml
@@ -51,12 +61,12 @@ def unifloral_config_args(name: str, **values):
 
 
 def unifloral_args(name: str, standalone):
-    """The config `name` carrying a standalone run's method settings (its Args from `lr` on), in unifloral's names:
-    the unified run that reproduces that standalone run."""
+    """The config `name` carrying a standalone run's method settings (its Args from `lr` on), in unifloral's names,
+    with the STANDALONE switches: the unified run that reproduces that standalone run."""
     import dataclasses
 
     fields = [f.name for f in dataclasses.fields(standalone)]
-    values = {"num_updates": standalone.num_updates}
+    values = {"num_updates": standalone.num_updates, **STANDALONE.get(name, {})}
     for field in fields[fields.index("lr") :]:
         v = getattr(standalone, field)
         if field == "hidden_dims":

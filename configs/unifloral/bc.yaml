@@ -1,4 +1,5 @@
-# bc: BC as a unifloral config: the deterministic actor's squared error only, no critic (algorithms/bc.py).
+# bc: BC as the released unified config: the deterministic actor's squared error only, no critic. algorithms/bc.py
+# is it with init default and bc_mean_over_actions true (tests/test_unifloral.py, STANDALONE).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
 # method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/bc.yaml
 #   --dataset <id> --runs P --workers W
@@ -19,7 +20,7 @@ parameters:
   gamma: {value: 0.99}
   polyak_step: {value: 0.005}
   normalize_obs: {value: true}
-  init: {value: "default"}
+  init: {value: "released"}
   actor_hidden_dims: {value: [256, 256]}
   actor_ln: {value: false}
   deterministic: {value: true}
@@ -36,7 +37,7 @@ parameters:
   normalize_q: {value: false}
   q_target_in_actor: {value: false}
   actor_bc_coef: {value: 1.0}
-  bc_mean_over_actions: {value: true}
+  bc_mean_over_actions: {value: false}
   use_awr: {value: false}
   awr_temperature: {value: 1.0}
   awr_exp_adv_clip: {value: 100.0}
@@ -47,7 +48,7 @@ parameters:
   critic_bc_coef: {value: 0.0}
   diversity_coef: {value: 0.0}
   value_target: {value: false}
-  value_expectile: {value: 0.7}
+  value_expectile: {value: 0.8}
   entropy_loss: {value: false}
   init_entropy_coef: {value: 1.0}
   actor_entropy_coef: {value: 0.0}

@@ -49,7 +49,7 @@ parameters:
   diversity_coef:
     values: [0.0, 1.0, 5.0, 10.0, 100.0, 200.0, 500.0, 1000.0]
   value_target: {value: false}
-  value_expectile: {value: 0.7}
+  value_expectile: {value: 0.8}
   entropy_loss: {value: true}
   init_entropy_coef: {value: 1.0}
   actor_entropy_coef: {value: 1.0}

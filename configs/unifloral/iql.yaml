@@ -1,4 +1,5 @@
-# iql: IQL as a unifloral config (algorithms/iql.py): AWR actor, expectile value network, V(s') critic target.
+# iql: IQL as the paper's table sets it: AWR actor, expectile value network, and (IQL's eq. 6, not the table's False)
+# the V(s') critic target. algorithms/iql.py is this config with init default (tests/test_unifloral.py, STANDALONE).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
 # method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/iql.yaml
 #   --dataset <id> --runs P --workers W
@@ -19,7 +20,7 @@ parameters:
   gamma: {value: 0.99}
   polyak_step: {value: 0.005}
   normalize_obs: {value: true}
-  init: {value: "default"}
+  init: {value: "released"}
   actor_hidden_dims: {value: [256, 256]}
   actor_ln: {value: false}
   deterministic: {value: false}

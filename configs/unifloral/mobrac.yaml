@@ -49,7 +49,7 @@ parameters:
     values: [0.0, 0.0001, 0.0005, 0.001, 0.005, 0.01, 0.1]
   diversity_coef: {value: 0.0}
   value_target: {value: false}
-  value_expectile: {value: 0.7}
+  value_expectile: {value: 0.8}
   entropy_loss: {value: false}
   init_entropy_coef: {value: 1.0}
   actor_entropy_coef: {value: 0.0}

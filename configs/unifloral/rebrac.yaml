@@ -1,5 +1,5 @@
-# rebrac: ReBRAC as a unifloral config (algorithms/rebrac.py; no actor LayerNorm, as that file, the released one and CORL's;
-# the paper's table has one: rebrac_paper.yaml, the like-for-like baseline for td3_awr and mobrac).
+# rebrac: ReBRAC as the paper's table sets it (actor LayerNorm on, like td3_awr and mobrac). algorithms/rebrac.py, the
+# released file and CORL's have no actor LayerNorm: this config with actor_ln false (tests/test_unifloral.py, STANDALONE).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
 # method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/rebrac.yaml
 #   --dataset <id> --runs P --workers W
@@ -22,7 +22,7 @@ parameters:
   normalize_obs: {value: false}
   init: {value: "released"}
   actor_hidden_dims: {value: [256, 256, 256]}
-  actor_ln: {value: false}
+  actor_ln: {value: true}
   deterministic: {value: true}
   deterministic_eval: {value: false}
   tanh_mean: {value: true}
@@ -50,7 +50,7 @@ parameters:
     values: [0.0, 0.0001, 0.0005, 0.001, 0.005, 0.01, 0.1]
   diversity_coef: {value: 0.0}
   value_target: {value: false}
-  value_expectile: {value: 0.7}
+  value_expectile: {value: 0.8}
   entropy_loss: {value: false}
   init_entropy_coef: {value: 1.0}
   actor_entropy_coef: {value: 0.0}

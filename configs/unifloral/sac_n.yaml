@@ -48,7 +48,7 @@ parameters:
   critic_bc_coef: {value: 0.0}
   diversity_coef: {value: 0.0}
   value_target: {value: false}
-  value_expectile: {value: 0.7}
+  value_expectile: {value: 0.8}
   entropy_loss: {value: true}
   init_entropy_coef: {value: 1.0}
   actor_entropy_coef: {value: 1.0}

@@ -1,4 +1,6 @@
-# td3_bc: TD3-BC as a unifloral config (algorithms/td3_bc.py); actor_q_coef is TD3-BC's alpha.
+# td3_bc: TD3-BC as the paper's table sets it; actor_q_coef is TD3-BC's alpha. The table's coefficients scale a BC term
+# summed over action dimensions (the released unified file); algorithms/td3_bc.py is this config with init default and
+# bc_mean_over_actions true (tests/test_unifloral.py, STANDALONE).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
 # method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/td3_bc.yaml
 #   --dataset <id> --runs P --workers W
@@ -19,7 +21,7 @@ parameters:
   gamma: {value: 0.99}
   polyak_step: {value: 0.005}
   normalize_obs: {value: true}
-  init: {value: "default"}
+  init: {value: "released"}
   actor_hidden_dims: {value: [256, 256]}
   actor_ln: {value: false}
   deterministic: {value: true}
@@ -37,7 +39,7 @@ parameters:
   normalize_q: {value: true}
   q_target_in_actor: {value: false}
   actor_bc_coef: {value: 1.0}
-  bc_mean_over_actions: {value: true}
+  bc_mean_over_actions: {value: false}
   use_awr: {value: false}
   awr_temperature: {value: 1.0}
   awr_exp_adv_clip: {value: 100.0}
@@ -48,7 +50,7 @@ parameters:
   critic_bc_coef: {value: 0.0}
   diversity_coef: {value: 0.0}
   value_target: {value: false}
-  value_expectile: {value: 0.7}
+  value_expectile: {value: 0.8}
   entropy_loss: {value: false}
   init_entropy_coef: {value: 1.0}
   actor_entropy_coef: {value: 0.0}
