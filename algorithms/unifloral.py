@@ -82,6 +82,7 @@ class Args:
     diversity_coef: float = 0.0  # alpha_div: EDAC's ensemble-diversity term (0: off)
     value_target: bool = False  # v = V(s') (IQL's eq. 6); False: min_n of the target critics at a'
     value_expectile: float = 0.7  # tau: the value network regresses this expectile of min_n q_n
+    value_critic: Literal["target", "online"] = "target"  # q in V's loss and AWR (online: released)
     # --- Entropy ---
     entropy_loss: bool = False  # SAC's learned entropy coefficient alpha (target entropy -|A|)
     init_entropy_coef: float = 1.0  # initial alpha
@@ -465,8 +466,10 @@ def make_train_step(args, data):
         return state._replace(critic=state.critic.apply_gradients(grads=grads)), loss
 
     def update_value(state: State, batch: Transitions):
-        # IQL's eq. 5 on the target critics; AWR weights with the advantage q - V(s) (eq. 7).
-        q = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)
+        # IQL's eq. 5 on the target critics (or the online ones, as the released unified file);
+        # AWR weights with the advantage q - V(s) (eq. 7).
+        critic = state.critic_target if args.value_critic == "target" else state.critic.params
+        q = state.critic.apply_fn(critic, batch.obs, batch.action).min(0)
 
         def value_loss(params):
             advantage = q - state.value.apply_fn(params, batch.obs)

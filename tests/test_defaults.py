@@ -199,6 +199,7 @@ PAPER = {
         diversity_coef=0.0,
         value_target=False,
         value_expectile=0.7,
+        value_critic="target",
         entropy_loss=False,
         init_entropy_coef=1.0,
         actor_entropy_coef=0.0,

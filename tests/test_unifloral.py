@@ -317,9 +317,9 @@ def actor_objective(args, state, batch, actor_params):
     bc = error.mean(-1) if args.bc_mean_over_actions else error.sum(-1)
     weight = 1.0
     if args.use_awr:
-        advantage = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(
-            0
-        ) - state.value.apply_fn(state.value.params, batch.obs)
+        critic = state.critic_target if args.value_critic == "target" else state.critic.params
+        q_data = state.critic.apply_fn(critic, batch.obs, batch.action).min(0)
+        advantage = q_data - state.value.apply_fn(state.value.params, batch.obs)
         weight = jax.numpy.minimum(
             jax.numpy.exp(args.awr_temperature * advantage), args.awr_exp_adv_clip
         )
@@ -338,6 +338,7 @@ def actor_objective(args, state, batch, actor_params):
     [
         ("td3_awr", {}),
         ("td3_awr", dict(q_target_in_actor=True, aggregate_q="mean")),
+        ("td3_awr", dict(value_critic="online")),  # the released unified file's advantage
         ("td3_bc", dict(actor_q_coef=2.5, q_target_in_actor=True)),
     ],
 )

@@ -50,6 +50,7 @@ parameters:
     values: [0.0, 1.0, 5.0, 10.0, 100.0, 200.0, 500.0, 1000.0]
   value_target: {value: false}
   value_expectile: {value: 0.8}
+  value_critic: {value: "target"}
   entropy_loss: {value: true}
   init_entropy_coef: {value: 1.0}
   actor_entropy_coef: {value: 1.0}

@@ -52,6 +52,7 @@ parameters:
   value_target: {value: false}
   value_expectile:
     values: [0.5, 0.7, 0.9]
+  value_critic: {value: "target"}
   entropy_loss: {value: false}
   init_entropy_coef: {value: 1.0}
   actor_entropy_coef: {value: 0.0}

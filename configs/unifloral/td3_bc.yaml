@@ -51,6 +51,7 @@ parameters:
   diversity_coef: {value: 0.0}
   value_target: {value: false}
   value_expectile: {value: 0.8}
+  value_critic: {value: "target"}
   entropy_loss: {value: false}
   init_entropy_coef: {value: 1.0}
   actor_entropy_coef: {value: 0.0}
