@@ -15,5 +15,7 @@ parameters:
   weight_decay: {value: 2.5e-05}
   batch_size: {value: 256}
   logvar_bound_coef: {value: 0.01}
+  logvar_bounds: {value: shared}  # one pair for the ensemble, as the released code
   holdout_ratio: {value: 0.2}
+  holdout_units: {value: raw}  # elites and early stopping by the targets' own units, as the released code
   num_epochs: {value: 400}

@@ -220,6 +220,8 @@ PAPER = {
         num_layers=4,
         layer_size=200,
         activation="swish",
+        logvar_bounds="shared",
+        disagreement_reward=False,
         lr=0.001,
         weight_decay=2.5e-05,
         batch_size=256,
@@ -228,6 +230,7 @@ PAPER = {
         num_epochs=400,
         patience=5,
         min_improvement=0.01,
+        holdout_units="raw",
     ),
 }  # each file's method settings (Args from the optimisation section on) and its update budget
 
