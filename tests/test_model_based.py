@@ -338,8 +338,8 @@ def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random, learned)
         seed=seed, dataset=pendulum_random, num_updates=3000, results_dir=str(results), **FAST
     )
     rec = load_record(mopo.main(args))
-    # Gains over the random dataset, seeds 0-4: 18, 25, 11, 23, 21; the margin is 70% of 11.
-    check(rec.returns.mean(), episode_mean_return(pendulum_random), 7)
+    # Gains over the random dataset, seeds 0-4: 23, 21, 14, 27, 21; the margin is 70% of 14.
+    check(rec.returns.mean(), episode_mean_return(pendulum_random), 9)
     _, info = mopo.load_dataset(
         pendulum_random
     )  # the record alone (no world model) reproduces its evaluation

@@ -21,8 +21,9 @@ FAST = dict(
 
 # Margins over the dataset's mean return (benchmarks/thresholds.py, docs/testing.md): 70% of the
 # smallest gain of five seeds. Gains per seed 0-4: IQL 40, 106, 70, 77, 27; ReBRAC 106 (the
-# expert's 200) every seed; SAC-N 52, 58, 49, 60, 67; EDAC 31, 48, 4, 5, 32; CQL 33, 52, 28, 61, 23.
-MIN_GAIN = {iql: 18, rebrac: 74, sac_n: 34, edac: 3, cql: 16}
+# expert's 200) every seed; SAC-N 52, 61, 48, 60, 72; EDAC 16, 23, 14, 7, 13; CQL (its penalty a
+# mean over critics, the released weight per critic) 41, 39, 37, 97, 29.
+MIN_GAIN = {iql: 18, rebrac: 74, sac_n: 34, edac: 3, cql: 20}
 
 
 @pytest.mark.parametrize(
