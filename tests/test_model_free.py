@@ -71,8 +71,8 @@ def test_ensemble_methods_beat_the_random_dataset(
     """The random fixture: uniform actions topple the pole in ~6 steps (mean return ~6), so a value-based
     policy that learns to push the cart under the pole beats it in 2000 updates. Reaching the expert-heavy
     mixed fixture's mean needs far longer for these methods (no BC term), so that is not the bar here.
-    EDAC does not clear it reliably in this budget: two of five seeds gain only 4-5 (its diversity
-    term slows early learning on 3000 random transitions), so its margin is low and
+    EDAC does not clear it reliably in this budget: seeds have gained as little as 4-7 (its
+    diversity term slows early learning on 3000 random transitions), so its margin is low and
     tests/test_terms.py's hand-written update carries the weight."""
     seed, check = learned
     args = method.Args(
