@@ -285,23 +285,25 @@ def make_act(args, action_dim: int):
 
 # === shared: evaluation ===
 def evaluate(act, policy: dict, info, num_episodes: int, num_workers: int, seed: int):
-    """Exactly `num_episodes` episodes, each worker running a fixed quota (no short-episode bias).
-    The seed fixes the resets and the keys that act(params, obs, key) samples with."""
+    """Exactly `num_episodes` episodes in fixed per-worker quotas (no short-episode bias). The seed
+    fixes the resets and the keys that act(params, obs, key) samples with."""
     n = min(num_workers, num_episodes)
     quota = num_episodes // n + (np.arange(n) < num_episodes % n)
     envs = info.make_envs(n)
     obs, _ = envs.reset(seed=[seed + i for i in range(n)])
     rng, returns, running, t = jax.random.PRNGKey(seed), [[] for _ in range(n)], np.zeros(n), 0
-    while any(len(r) < q for r, q in zip(returns, quota)):
+    owed = np.arange(n)  # the workers that still owe episodes: the only ones stepped
+    while len(owed):
         if t % 1024 == 0:  # keys for 1024 steps in one call, not one dispatch a step
             keys = np.asarray(jax.random.split(jax.random.fold_in(rng, t), 1024))
         obs = (obs - policy["obs_mean"]) / policy["obs_std"]
-        obs, reward, terminated, truncated, _ = envs.step(act(policy["actor"], obs, keys[t % 1024]))
+        action = act(policy["actor"], obs, keys[t % 1024])  # every worker's: the same keys
+        obs, reward, terminated, truncated, _ = envs.step(action, owed)
         t, running = t + 1, running + reward
         for i in np.flatnonzero(terminated | truncated):
-            if len(returns[i]) < quota[i]:
-                returns[i].append(running[i])
+            returns[i].append(running[i])
             running[i] = 0.0
+        owed = np.flatnonzero([len(r) < q for r, q in zip(returns, quota)])
     envs.close()
     return np.concatenate([np.asarray(r, np.float64) for r in returns])
 
@@ -322,6 +324,11 @@ def normalise(data, normalize_obs: bool):
     return jax.device_put(data), mean, std
 
 
+def evaluation_seed(seed: int, chunk: int = 0) -> int:
+    """The seed of the evaluation after `chunk` chunks (0: the final one) of the run seeded `seed`."""
+    return seed * 100_003 + chunk
+
+
 def first_nonfinite(metrics, state_finite) -> int | None:
     """The chunk's first update whose metrics are not finite (its last if only the state is not)."""
     finite = np.all([np.isfinite(v).reshape(len(v), -1).all(1) for v in metrics.values()], 0)
@@ -340,8 +347,12 @@ def history_entry(updates: int, returns, info, metrics) -> dict:
 
 def main(args):
     """Train, evaluating every eval_interval updates; write the final policy's record (returned)."""
-    if min(args.num_updates, args.eval_interval) <= 0 or args.num_updates % args.eval_interval:
-        raise SystemExit("error: --num_updates must be a positive multiple of --eval_interval")
+    counts = (args.eval_interval, args.eval_episodes, args.eval_workers, args.eval_final_episodes)
+    if min(args.num_updates, *counts) <= 0 or args.num_updates % args.eval_interval:
+        raise SystemExit(
+            "error: --num_updates must be a positive multiple of --eval_interval, and "
+            "--eval_episodes, --eval_workers and --eval_final_episodes positive"
+        )
     data, info = load_dataset(args.dataset)
     data, obs_mean, obs_std = normalise(data, args.normalize_obs)
     print(f"[{ALGORITHM}] {info.dataset_id}: {len(data.obs)} transitions, env {info.env_spec.id}")
@@ -359,23 +370,22 @@ def main(args):
     if args.wandb:
         import wandb
 
-        kwargs = dict(group=args.group, mode=args.wandb_mode, config=asdict(args))
-        wandb.init(
-            project=args.wandb_project, entity=args.wandb_entity, job_type=ALGORITHM, **kwargs
-        )
+        kwargs = dict(project=args.wandb_project, entity=args.wandb_entity, job_type=ALGORITHM)
+        wandb.init(group=args.group, mode=args.wandb_mode, config=asdict(args), **kwargs)
     history, diverged, start, trained = [], None, time.time(), 0.0
     policy = {"actor": state.actor.params, "obs_mean": obs_mean, "obs_std": obs_std}
     for chunk in range(1, args.num_updates // args.eval_interval + 1):
         t0, rng = time.time(), jax.random.fold_in(rng_train, chunk)
-        new_state, metrics, finite = jax.block_until_ready(train_chunk(state, data, rng))
+        state, metrics, finite = jax.block_until_ready(train_chunk(state, data, rng))
         trained += time.time() - t0
         bad = first_nonfinite(metrics, finite)
-        if bad is not None:  # the record keeps the last finite parameters and says where it broke
+        if bad is not None:  # the record keeps the last finite policy and says where it broke
             diverged = (chunk - 1) * args.eval_interval + bad + 1
             print(f"[{ALGORITHM}] diverged at update {diverged}; keeping the last finite state")
             break
-        state, updates, seed = new_state, chunk * args.eval_interval, args.seed * 100_003 + chunk
+        updates = chunk * args.eval_interval
         policy["actor"] = state.actor.params
+        seed = evaluation_seed(args.seed, chunk)
         returns = evaluate(act, policy, info, args.eval_episodes, args.eval_workers, seed)
         history.append(history_entry(updates, returns, info, metrics))
         score = history[-1].get("eval/score", float("nan"))
@@ -384,7 +394,7 @@ def main(args):
         print(f"[{ALGORITHM}] {progress} | score {score:.1f} | return {returns.mean():.1f}")
         if args.wandb:
             wandb.log(history[-1], step=updates)
-    seed = args.seed * 100_003
+    seed = evaluation_seed(args.seed)
     returns = evaluate(act, policy, info, args.eval_final_episodes, args.eval_workers, seed)
     elapsed = time.time() - start
     path = write_record(__file__, args, info, returns, policy, history, diverged, elapsed)

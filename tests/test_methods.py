@@ -124,7 +124,7 @@ def test_record_round_trip_reproduces_the_evaluation(pendulum_expert, tmp_path):
     np.testing.assert_allclose(rec.scores, 100 * (rec.returns - 5.0) / 195.0)
     _, info = bc.load_dataset(pendulum_expert)
     p = rec.params
-    again = bc.evaluate(bc.make_act(args, 1), p, info, 9, 4, 5 * 100_003)
+    again = bc.evaluate(bc.make_act(args, 1), p, info, 9, 4, bc.evaluation_seed(5))
     np.testing.assert_array_equal(again, rec.returns)
     # A second run never overwrites the first, and no temporary file is left behind.
     second = bc.main(args)

@@ -344,7 +344,12 @@ def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random, learned)
         pendulum_random
     )  # the record alone (no world model) reproduces its evaluation
     again = mopo.evaluate(
-        mopo.make_act(args, 1), rec.params, info, 10, args.eval_workers, args.seed * 100_003
+        mopo.make_act(args, 1),
+        rec.params,
+        info,
+        10,
+        args.eval_workers,
+        mopo.evaluation_seed(args.seed),
     )
     np.testing.assert_array_equal(again, rec.returns)
 

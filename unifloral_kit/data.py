@@ -19,7 +19,6 @@ line naming the dataset, why, and the way on.
 
 import contextlib
 import difflib
-import functools
 import io
 import socket
 import subprocess
@@ -30,6 +29,8 @@ from typing import NamedTuple
 import gymnasium as gym
 import minari
 import numpy as np
+
+from unifloral_kit.eval_envs import EvalEnvs
 
 # gymnasium-robotics prints a notice about Adroit's rewards on import: shown for Adroit datasets only.
 with contextlib.redirect_stderr(io.StringIO()) as ROBOTICS_NOTICE:
@@ -76,27 +77,6 @@ def flatten_obs(obs) -> np.ndarray:
     return np.asarray(obs, np.float32).reshape(len(obs), -1)
 
 
-class EvalEnvs:
-    """n environments stepped together: flat float32 observations in, actions in [-1, 1] out
-    (non-finite actions become 0, then clipped and rescaled to the action space's bounds)."""
-
-    def __init__(self, envs, low, high):
-        self.envs, self.low, self.high = envs, low, high
-
-    def reset(self, seed):
-        obs, infos = self.envs.reset(seed=seed)
-        return flatten_obs(obs), infos
-
-    def step(self, action):
-        action = np.clip(np.nan_to_num(np.asarray(action)), -1, 1)
-        env_action = self.low + (action + 1) * (self.high - self.low) / 2
-        obs, reward, terminated, truncated, infos = self.envs.step(env_action)
-        return flatten_obs(obs), reward, terminated, truncated, infos
-
-    def close(self):
-        self.envs.close()
-
-
 class DatasetInfo(NamedTuple):
     dataset_id: str  # Minari id ("a+b" when several are concatenated)
     env_spec: gym.envs.registration.EnvSpec  # evaluation environment, recovered from the dataset
@@ -109,15 +89,9 @@ class DatasetInfo(NamedTuple):
     vector_backend: str = "sync"
 
     def make_envs(self, n: int) -> EvalEnvs:
-        """n evaluation environments; async ones start from a fork server, so that no worker inherits
-        JAX's threads."""
-        fns = [functools.partial(gym.make, self.env_spec)] * n
-        mode = gym.vector.AutoresetMode.SAME_STEP
-        if self.vector_backend == "async":
-            envs = gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode, context="forkserver")
-        else:
-            envs = gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
-        return EvalEnvs(envs, self.action_low, self.action_high)
+        """n evaluation environments (unifloral_kit/eval_envs.py): stepped in this process, or
+        spread over one subprocess per core with vector_backend "async"."""
+        return EvalEnvs(self.env_spec, n, self.action_low, self.action_high, self.vector_backend)
 
     def score(self, returns) -> np.ndarray | None:
         """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores."""

@@ -40,11 +40,6 @@ class ReplayArgs:
 RUNNER_FLAGS = ("eval_backend", "checkpoint_interval_s", "resume", "resume_id", "num_policies")
 
 
-def final_evaluation_seed(args) -> int:
-    """The seed every method's training loop uses for the final evaluation."""
-    return args.seed * 100_003
-
-
 def pick_gl_backend() -> str:
     """MUJOCO_GL for offscreen rendering: the user's choice, a display's default, else EGL if it works, else OSMesa."""
     if os.environ.get("MUJOCO_GL") or os.environ.get("DISPLAY"):
@@ -184,7 +179,7 @@ def replay(args: ReplayArgs) -> dict:
         or (args.workers is not None and args.workers <= 0)
     ):
         raise SystemExit("error: --episodes, --video_episodes and --workers must be positive")
-    seed = final_evaluation_seed(run_args) if args.seed is None else args.seed
+    seed = method.evaluation_seed(run_args.seed) if args.seed is None else args.seed
     act = method.make_act(run_args, len(info.action_low))
     returns = method.evaluate(
         act, rec.params, info, episodes, args.workers or run_args.eval_workers, seed
@@ -199,7 +194,9 @@ def replay(args: ReplayArgs) -> dict:
             else " (unnormalised)"
         )
     )
-    same_run = episodes == rec.meta["num_episodes"] and seed == final_evaluation_seed(run_args)
+    same_run = episodes == rec.meta["num_episodes"] and seed == method.evaluation_seed(
+        run_args.seed
+    )
     if same_run and (args.workers or run_args.eval_workers) == run_args.eval_workers:
         match = np.array_equal(returns, rec.returns)
         print(f"[replay] saved returns reproduced exactly: {match}")

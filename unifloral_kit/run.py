@@ -398,7 +398,7 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
             updates = chunk * args.eval_interval
             for i in [i for i, d in enumerate(diverged) if d is None]:
                 policies[i]["actor"] = pack.policy(state, i).actor.params
-                seed = runs[i].seed * 100_003 + chunk
+                seed = module.evaluation_seed(runs[i].seed, chunk)
                 returns = module.evaluate(
                     acts[i], policies[i], eval_info, args.eval_episodes, args.eval_workers, seed
                 )
@@ -443,7 +443,7 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
             final_info,
             args.eval_final_episodes,
             args.eval_workers,
-            a.seed * 100_003,
+            module.evaluation_seed(a.seed),
         )
         wall_time = elapsed + time.time() - start
         path = write_record(

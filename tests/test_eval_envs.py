@@ -1,0 +1,132 @@
+"""The evaluation environments: the environment a user builds with gym.make, stepped only where a
+worker still owes episodes, with the returns the vector-environment evaluation gave."""
+
+import dataclasses
+import functools
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import load_method
+from unifloral_kit.data import flatten_obs, load_dataset
+from unifloral_kit.eval_envs import EvalEnvs
+
+bc = load_method("bc")
+
+
+@pytest.mark.parametrize("backend", ["sync", "async"])
+@pytest.mark.parametrize(
+    "env_id, kwargs", [("Hopper-v5", {}), ("InvertedPendulum-v5", {"max_episode_steps": 30})]
+)
+def test_a_fixed_action_sequence_gives_gym_makes_trajectory(env_id, kwargs, backend):
+    """Observations, rewards, terminations and truncations step for step, across resets: the
+    autoreset (unseeded, as gymnasium's) and the time limit are the environment's own. Twice: the
+    second evaluation reuses the first one's subprocess."""
+    for _ in range(2):
+        check_trajectory(env_id, kwargs, backend)
+
+
+def check_trajectory(env_id, kwargs, backend):
+    spec = gym.make(env_id, **kwargs).spec
+    theirs = gym.make(env_id, **kwargs)
+    low, high = theirs.action_space.low, theirs.action_space.high
+    ours = EvalEnvs(spec, 1, low, high, backend)
+    actions = np.random.default_rng(0).uniform(-1, 1, (400, len(low))).astype(np.float32)
+    obs, _ = ours.reset(seed=[7])
+    expected, _ = theirs.reset(seed=7)
+    np.testing.assert_array_equal(obs[0], np.asarray(expected, np.float32))
+    ends = 0
+    for action in actions:
+        obs, reward, terminated, truncated, _ = ours.step(action[None])
+        o, r, te, tr, _ = theirs.step(low + (action + 1) * (high - low) / 2)
+        if te or tr:
+            o, _ = theirs.reset()
+            ends += 1
+        np.testing.assert_array_equal(obs[0], np.asarray(o, np.float32))
+        assert (reward[0], terminated[0], truncated[0]) == (r, te, tr)
+    ours.close()
+    assert ends >= 3  # several episodes, through resets (and the pendulum's time limit)
+
+
+def vector_evaluate(act, policy, info, num_episodes, num_workers, seed):
+    """The evaluation as it ran on gymnasium's vector environment, every worker stepped until the
+    last one finished: (returns, the steps of the counted episodes, the steps taken)."""
+    n = min(num_workers, num_episodes)
+    quota = num_episodes // n + (np.arange(n) < num_episodes % n)
+    fns = [functools.partial(gym.make, info.env_spec)] * n
+    envs = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    obs = flatten_obs(envs.reset(seed=[seed + i for i in range(n)])[0])
+    rng, returns, running, t = jax.random.PRNGKey(seed), [[] for _ in range(n)], np.zeros(n), 0
+    lengths, length = [], np.zeros(n, int)
+    while any(len(r) < q for r, q in zip(returns, quota)):
+        if t % 1024 == 0:
+            keys = np.asarray(jax.random.split(jax.random.fold_in(rng, t), 1024))
+        obs = (obs - policy["obs_mean"]) / policy["obs_std"]
+        action = np.clip(
+            np.nan_to_num(np.asarray(act(policy["actor"], obs, keys[t % 1024]))), -1, 1
+        )
+        low, high = info.action_low, info.action_high
+        obs, reward, terminated, truncated, _ = envs.step(low + (action + 1) * (high - low) / 2)
+        obs = flatten_obs(obs)
+        t, running, length = t + 1, running + reward, length + 1
+        for i in np.flatnonzero(terminated | truncated):
+            if len(returns[i]) < quota[i]:
+                returns[i].append(running[i])
+                lengths.append(length[i])
+            running[i], length[i] = 0.0, 0
+    envs.close()
+    return np.concatenate([np.asarray(r, np.float64) for r in returns]), sum(lengths), t * n
+
+
+class Counting:
+    """A DatasetInfo whose environments are kept, to read their step count."""
+
+    def __init__(self, info):
+        self.info, self.made = info, []
+
+    def __getattr__(self, name):
+        return getattr(self.info, name)
+
+    def make_envs(self, n):
+        self.made.append(self.info.make_envs(n))
+        return self.made[-1]
+
+
+def linear_policy(stochastic: bool):
+    gains = jnp.asarray([[0.3], [2.0], [0.2], [0.2]])
+
+    def act(params, obs, key):
+        action = jnp.tanh(obs @ params)
+        if stochastic:
+            action += 0.3 * jax.random.normal(key, action.shape)
+        return action
+
+    return jax.jit(act), {"actor": gains, "obs_mean": np.zeros(4), "obs_std": np.ones(4)}
+
+
+@pytest.mark.parametrize("stochastic", [False, True])
+def test_returns_are_the_vector_evaluations_and_no_step_is_thrown_away(stochastic, pendulum_random):
+    """Same seed, same quotas: the returns are bit for bit those of the evaluation that stepped
+    every worker until the slowest finished (a stochastic policy's too: every worker's action is
+    still computed from the same keys), and only the counted episodes' steps are taken."""
+    _, info = load_dataset(pendulum_random)
+    act, policy = linear_policy(stochastic)
+    theirs, counted, taken = vector_evaluate(act, policy, info, 23, 5, 11)
+    counting = Counting(info)
+    ours = bc.evaluate(act, policy, counting, 23, 5, 11)
+    np.testing.assert_array_equal(ours, theirs)
+    assert counting.made[0].steps == counted < taken
+
+
+def test_bad_evaluation_counts_are_refused_before_training(pendulum_random, tmp_path):
+    for field in ("eval_episodes", "eval_workers", "eval_final_episodes"):
+        args = bc.Args(
+            dataset=pendulum_random, num_updates=10, eval_interval=10, results_dir=str(tmp_path)
+        )
+        with pytest.raises(SystemExit, match="positive") as e:
+            bc.main(dataclasses.replace(args, **{field: 0}))
+        assert "\n" not in str(e.value)
+    assert not list(tmp_path.iterdir())  # nothing trained, nothing written

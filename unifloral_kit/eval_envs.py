@@ -1,0 +1,170 @@
+"""The evaluation environments behind `info.make_envs(n)`: n copies of the dataset's environment,
+stepped only where a worker still owes episodes.
+
+Each copy is what `gym.make(env_spec)` builds, without the two wrappers that only check their
+caller (the environment checker and order enforcement); its time limit stays, so resets,
+terminations and truncations are the environment's own (tests/test_eval_envs.py steps both with
+the same actions). An environment whose episode ends is reset at once, without a seed, as
+gymnasium's same-step autoreset does, so a worker's episodes are those of a vector environment
+seeded the same way. The copies are stepped one after another in this process ("sync"), or in
+groups in one subprocess per core ("async", the runner's `--eval_backend`), so that a many-core
+machine steps them in parallel; the subprocesses outlive an evaluation and serve the next one of
+the same environment and size (every evaluation resets every copy with its own seeds), so that
+frequent short evaluations do not pay for starting them.
+"""
+
+import atexit
+import dataclasses
+import multiprocessing
+import os
+import pickle
+
+import gymnasium as gym
+import numpy as np
+
+
+def make_env(env_spec):
+    """The dataset's environment, its time limit kept, without the checker wrappers."""
+    return gym.make(dataclasses.replace(env_spec, disable_env_checker=True, order_enforce=False))
+
+
+def flat(obs) -> np.ndarray:
+    """One observation as a float32 vector; dicts: keys in sorted order at every level (as
+    data.flatten_obs)."""
+    if isinstance(obs, dict):
+        return np.concatenate([flat(obs[k]) for k in sorted(obs)])
+    return np.asarray(obs, np.float32).reshape(-1)
+
+
+class Group:
+    """Environments stepped one after another in this process."""
+
+    def __init__(self, env_spec, n: int):
+        self.envs = [make_env(env_spec) for _ in range(n)]
+
+    def reset(self, seeds):
+        return [flat(env.reset(seed=int(s))[0]) for env, s in zip(self.envs, seeds)]
+
+    def step(self, indices, actions):
+        """(obs, reward, terminated, truncated) of each environment in `indices`; one that ends is
+        reset, its next episode's first observation in place of the last one."""
+        out = []
+        for i, action in zip(indices, actions):
+            obs, reward, terminated, truncated, _ = self.envs[i].step(action)
+            if terminated or truncated:
+                obs, _ = self.envs[i].reset()
+            out.append((flat(obs), float(reward), bool(terminated), bool(truncated)))
+        return out
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+def serve(conn, env_spec, n: int):
+    """A subprocess's loop: a Group of n environments, driven over the pipe."""
+    group = Group(env_spec, n)
+    while True:
+        command, *payload = conn.recv()
+        if command == "close":
+            group.close()
+            conn.close()
+            return
+        conn.send(getattr(group, command)(*payload))
+
+
+IDLE: dict = {}  # (pickled env spec, size) -> subprocess groups free for the next evaluation
+
+
+class Remote:
+    """A Group in a subprocess (started from a fork server, so it inherits no JAX threads)."""
+
+    @classmethod
+    def take(cls, env_spec, n: int):
+        """An idle subprocess group of this environment and size, or a new one."""
+        key = (pickle.dumps(env_spec), n)
+        idle = IDLE.get(key, [])
+        group = idle.pop() if idle else cls(env_spec, n)
+        group.key = key
+        return group
+
+    def __init__(self, env_spec, n: int):
+        context = multiprocessing.get_context("forkserver")
+        self.conn, child = context.Pipe()
+        self.process = context.Process(target=serve, args=(child, env_spec, n), daemon=True)
+        self.process.start()
+        child.close()
+
+    def send(self, command, *payload):
+        self.conn.send((command, *payload))
+
+    def recv(self):
+        return self.conn.recv()
+
+    def close(self):
+        """Back to the idle groups (the process keeps running)."""
+        IDLE.setdefault(self.key, []).append(self)
+
+    def stop(self):
+        self.conn.send(("close",))
+        self.process.join(timeout=10)
+
+
+@atexit.register
+def stop_idle():
+    for groups in IDLE.values():
+        for group in groups:
+            group.stop()
+    IDLE.clear()
+
+
+class EvalEnvs:
+    """n environments: flat float32 observations, actions in [-1, 1] (non-finite ones become 0,
+    then clipped and rescaled to the action space's bounds). `step(action, active)` steps only the
+    workers in `active`; the others keep their last observation and report reward 0."""
+
+    def __init__(self, env_spec, n: int, low, high, backend: str = "sync"):
+        self.low, self.high = low, high
+        processes = min(n, os.cpu_count() or 1) if backend == "async" else 1
+        bounds = np.linspace(0, n, processes + 1).astype(int)
+        self.slices = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+        if backend == "async":
+            self.groups = [Remote.take(env_spec, len(s)) for s in self.slices]
+        else:
+            self.groups = [Group(env_spec, n)]
+        self.obs = None
+        self.steps = 0  # environment steps taken, every worker's
+
+    def call(self, command, per_group):
+        """Runs `command` on every group with its arguments, the remote ones in parallel."""
+        if isinstance(self.groups[0], Group):
+            return [getattr(self.groups[0], command)(*per_group[0])]
+        for group, payload in zip(self.groups, per_group):
+            group.send(command, *payload)
+        return [group.recv() for group in self.groups]
+
+    def reset(self, seed):
+        seeds = np.asarray(seed)
+        found = self.call("reset", [(seeds[s.start : s.stop],) for s in self.slices])
+        self.obs = np.stack([o for group in found for o in group])
+        return self.obs.copy(), {}
+
+    def step(self, action, active=None):
+        n = len(self.obs)
+        active = np.arange(n) if active is None else np.asarray(active)
+        action = np.clip(np.nan_to_num(np.asarray(action)), -1, 1)
+        env_action = self.low + (action + 1) * (self.high - self.low) / 2
+        payload = []
+        for s in self.slices:
+            mine = active[(active >= s.start) & (active < s.stop)]
+            payload.append((mine - s.start, env_action[mine]))
+        self.steps += len(active)
+        reward, terminated, truncated = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
+        for (local, _), s, results in zip(payload, self.slices, self.call("step", payload)):
+            for i, (obs, r, term, trunc) in zip(local + s.start, results):
+                self.obs[i], reward[i], terminated[i], truncated[i] = obs, r, term, trunc
+        return self.obs.copy(), reward, terminated, truncated, {}
+
+    def close(self):
+        for group in self.groups:
+            group.close()
