@@ -168,6 +168,17 @@ def episode_ends(timestep):
     return jax.lax.cummin(jnp.where(last, jnp.arange(len(timestep)), len(timestep)), reverse=True)
 
 
+class Context(NamedTuple):
+    """K steps per row, oldest first: a training window, or an evaluation worker's last K steps;
+    `valid` is False for steps from before the row's episode."""
+
+    rtg: np.ndarray  # (rows, K), scaled
+    obs: np.ndarray  # (rows, K, obs_dim), normalised
+    action: np.ndarray  # (rows, K, |A|) in [-1, 1]; in evaluation the newest is filled once taken
+    timestep: np.ndarray  # (rows, K)
+    valid: np.ndarray  # (rows, K)
+
+
 def sample_windows(data: Transitions, rtg, ends, batch_size: int, context_len: int, rng):
     """Sub-trajectories of up to K steps from a uniformly drawn transition on, cut at its episode's end (the DT code's
     and CORL's sampling: every step of an episode but its first K-1 is in K windows' losses), aligned to end at the
@@ -183,13 +194,8 @@ def sample_windows(data: Transitions, rtg, ends, batch_size: int, context_len: i
             valid.reshape(*valid.shape, *[1] * (x.ndim - 1)), x[jnp.where(valid, idx, 0)], 0
         )
 
-    return (
-        take(rtg),
-        take(data.obs),
-        take(data.action),
-        take(data.timestep).astype(jnp.int32),
-        valid,
-    )
+    timestep = take(data.timestep).astype(jnp.int32)
+    return Context(take(rtg), take(data.obs), take(data.action), timestep, valid)
 
 
 def make_train_step(args, data):
@@ -199,12 +205,12 @@ def make_train_step(args, data):
     def train_step(state: State, rng):
         rng_batch, rng_dropout = jax.random.split(rng)
         window = sample_windows(data, rtg, ends, args.batch_size, args.context_len, rng_batch)
-        action, valid = window[2], window[4]
 
         def action_loss(params):  # mean squared error over the valid steps
             dropout = {"dropout": rng_dropout}
             pred = state.actor.apply_fn(params, *window, deterministic=False, rngs=dropout)
-            return (((pred - action) ** 2).mean(-1) * valid).sum() / valid.sum()
+            error = ((pred - window.action) ** 2).mean(-1)
+            return (error * window.valid).sum() / window.valid.sum()
 
         loss, grads = jax.value_and_grad(action_loss)(state.actor.params)
         return State(state.actor.apply_gradients(grads=grads)), {"actor_loss": loss}
@@ -227,16 +233,6 @@ def make_act(args, action_dim: int) -> ContextPolicy:
     predict = jax.jit(lambda params, *context: model.apply(params, *context, newest_only=True))
     targets = (args.target_return, args.target_multiple)
     return ContextPolicy(predict, args.context_len, args.reward_scale, *targets)
-
-
-class Context(NamedTuple):
-    """Each evaluation worker's last K steps, oldest first; `valid` is False for steps from before its episode."""
-
-    rtg: np.ndarray  # (workers, K), scaled
-    obs: np.ndarray  # (workers, K, obs_dim), normalised
-    action: np.ndarray  # (workers, K, |A|) in [-1, 1]; the newest step's is filled once taken
-    timestep: np.ndarray  # (workers, K)
-    valid: np.ndarray  # (workers, K)
 
 
 def push_step(ctx: Context, obs, rtg, new_episode) -> Context:

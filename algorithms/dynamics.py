@@ -167,8 +167,8 @@ RULES = {
     "Walker2d-v5": "walker2d",
     "Ant-v5": "ant",
     "HalfCheetah-v5": "never",
+    "InvertedPendulum-v5": "inverted_pendulum",
 }
-RULES["InvertedPendulum-v5"] = "inverted_pendulum"
 RULE_FIELDS = {  # each rule's parameters
     "never": (),
     "inverted_pendulum": (),
@@ -252,9 +252,8 @@ def make_epoch(args, member: Member, num_train: int):
         order = jax.vmap(lambda k: jax.random.permutation(k, len(train_x))[:size])(
             jax.random.split(rng, args.num_members)
         )
-        batches = order.reshape(args.num_members, num_batches, -1).swapaxes(
-            0, 1
-        )  # (batches, members, batch)
+        # (batches, members, batch)
+        batches = order.reshape(args.num_members, num_batches, -1).swapaxes(0, 1)
 
         def step(state, idx):
             shared = args.logvar_bounds == "shared"
@@ -481,9 +480,10 @@ def read_header(path: Path, check_payload: bool = True) -> tuple[dict, bytes]:
             f"error: dynamics checkpoint {path} cannot be read ({e.strerror})"
         ) from None
     try:
-        assert magic == MAGIC
-        header = json.loads(first)
-    except (AssertionError, ValueError):
+        header = json.loads(first) if magic == MAGIC else None
+    except ValueError:
+        header = None
+    if header is None:
         raise SystemExit(
             f"error: {path} is not a unifloral dynamics checkpoint (train one with python algorithms/dynamics.py)"
         ) from None
@@ -542,7 +542,8 @@ def read_payload(path: Path, blob: bytes, template, shapes: list):
         same = [p.shape for p in jax.tree.leaves(params)] == [
             p.shape for p in jax.tree.leaves(template)
         ]
-        assert same and [x.shape for x in norm] == shapes
+        if not same or [x.shape for x in norm] != shapes:
+            raise ValueError("arrays of other shapes than the header's")
     except Exception as e:  # msgpack garbage, missing arrays, or arrays of other shapes
         raise SystemExit(
             f"error: dynamics checkpoint {path} has a payload that does not match its header "

@@ -59,9 +59,8 @@ class Actor(nn.Module):
         x = obs
         for h in self.hidden_dims:
             x = nn.relu(nn.Dense(h)(x))
-        log_std = self.param(
-            "log_std", nn.initializers.zeros, (self.action_dim,)
-        )  # state-independent
+        # state-independent
+        log_std = self.param("log_std", nn.initializers.zeros, (self.action_dim,))
         return jnp.tanh(nn.Dense(self.action_dim)(x)), jnp.clip(log_std, -20.0, 2.0)
 
 
@@ -187,10 +186,10 @@ def make_train_step(args, data):
         state, value_loss, advantage = update_value(state, batch)
         state, critic_loss = update_critic(state, batch, target)
         state, actor_loss = update_actor(state, batch, advantage)
-        critic = optax.incremental_update(
+        critic_target = optax.incremental_update(
             state.critic.params, state.critic_target, args.polyak_step
         )
-        state = state._replace(critic_target=critic)
+        state = state._replace(critic_target=critic_target)
         return state, {
             "critic_loss": critic_loss,
             "actor_loss": actor_loss,

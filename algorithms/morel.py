@@ -170,7 +170,7 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     )
 
 
-def rollout(args, state: State, data, rng) -> State:
+def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
     from a random elite, written over the buffer's oldest slot. A rollout stores the step into a
     predicted terminal state and nothing after; a step whose next state or reward is not finite is

@@ -138,9 +138,8 @@ def make_train_step(args, data):
         next_action = state.actor.apply_fn(state.actor_target, batch.next_obs)
         next_action = jnp.clip(next_action + noise, -1, 1)
         next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).min(0)
-        next_q -= args.critic_bc_coef * ((next_action - batch.next_action) ** 2).sum(
-            -1
-        )  # critic BC
+        # ReBRAC's critic penalty: beta_2 ||a' - a'_data||^2 inside the target
+        next_q -= args.critic_bc_coef * ((next_action - batch.next_action) ** 2).sum(-1)
         target = batch.reward + args.gamma * (1 - batch.done) * next_q
 
         def critic_loss(params):
@@ -162,10 +161,12 @@ def make_train_step(args, data):
         loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
         actor = state.actor.apply_gradients(grads=grads)
         actor_target = optax.incremental_update(actor.params, state.actor_target, args.polyak_step)
-        critic = optax.incremental_update(
+        critic_target = optax.incremental_update(
             state.critic.params, state.critic_target, args.polyak_step
         )
-        return state._replace(actor=actor, actor_target=actor_target, critic_target=critic), loss
+        return state._replace(
+            actor=actor, actor_target=actor_target, critic_target=critic_target
+        ), loss
 
     def train_step(state: State, rng):
         # One update (the paper's count): critic_updates_per_step critic steps on one batch, then

@@ -136,9 +136,8 @@ def make_train_step(args, data):
         return state._replace(critic=state.critic.apply_gradients(grads=grads)), loss
 
     def update_actor(state: State, batch: Transitions):
-        first_critic = jax.tree.map(
-            lambda p: p[:1], state.critic.params
-        )  # the actor reads critic 0
+        # TD3-BC's actor maximises Q_1 alone (its eq. 3), so only critic 0 is evaluated
+        first_critic = jax.tree.map(lambda p: p[:1], state.critic.params)
 
         def actor_loss(params):
             action = state.actor.apply_fn(params, batch.obs)
@@ -149,10 +148,12 @@ def make_train_step(args, data):
         loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
         actor = state.actor.apply_gradients(grads=grads)
         actor_target = optax.incremental_update(actor.params, state.actor_target, args.polyak_step)
-        critic = optax.incremental_update(
+        critic_target = optax.incremental_update(
             state.critic.params, state.critic_target, args.polyak_step
         )
-        return state._replace(actor=actor, actor_target=actor_target, critic_target=critic), loss
+        return state._replace(
+            actor=actor, actor_target=actor_target, critic_target=critic_target
+        ), loss
 
     def train_step(state: State, rng):
         # One update (the paper's count): critic_updates_per_step critic steps on one batch, then

@@ -323,7 +323,15 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     hyper = {k: jnp.asarray(getattr(args, k), jnp.float32) for k in HYPERPARAMETERS}
     target = actor_params if args.target_actor else {}
     state = State(
-        train_state(actor, actor_params, args.actor_lr), target, {}, {}, {}, {}, hyper, {}, {}
+        actor=train_state(actor, actor_params, args.actor_lr),
+        actor_target=target,
+        critic={},
+        critic_target={},
+        value={},
+        alpha={},
+        hyper=hyper,
+        model={},
+        buffer={},
     )
     if uses_critic(args):
         critic = Ensemble(args.critic_hidden_dims, args.critic_ln, args.init, args.num_critics)
@@ -458,9 +466,8 @@ def make_train_step(args, data):
                 q = state.critic.apply_fn(params, batch.obs, batch.action)
                 return ((q - target) ** 2).mean(1).sum()
             q, grads = action_gradients(state.critic.apply_fn, params, batch.obs, batch.action)
-            return ((q - target) ** 2).mean(1).sum() + h["diversity_coef"] * ensemble_diversity(
-                grads
-            )
+            diversity = h["diversity_coef"] * ensemble_diversity(grads)
+            return ((q - target) ** 2).mean(1).sum() + diversity
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)
         return state._replace(critic=state.critic.apply_gradients(grads=grads)), loss
@@ -495,11 +502,9 @@ def make_train_step(args, data):
             if args.actor_q_coef != 0:
                 critic = state.critic_target if args.q_target_in_actor else state.critic.params
                 q = policy_q(args, critic, batch.obs, action)
-                lmbda = (
-                    jax.lax.stop_gradient(1 / (jnp.abs(q).mean() + 1e-7))
-                    if args.normalize_q
-                    else 1.0
-                )
+                lmbda = 1.0
+                if args.normalize_q:  # TD3-BC's lambda, without alpha: beta_q scales the term
+                    lmbda = jax.lax.stop_gradient(1 / (jnp.abs(q).mean() + 1e-7))
                 loss -= h["actor_q_coef"] * lmbda * q
             if args.entropy_loss:
                 loss += h["actor_entropy_coef"] * alpha * log_prob
@@ -515,9 +520,6 @@ def make_train_step(args, data):
 
         grads = jax.grad(alpha_loss)(state.alpha.params)
         return state._replace(alpha=state.alpha.apply_gradients(grads=grads))
-
-    def polyak(online, target, step):
-        return optax.incremental_update(online, target, step)
 
     def train_step(state: State, rng):
         # One update: the critic steps, the value step, one actor step, alpha, then the targets.
@@ -551,13 +553,11 @@ def make_train_step(args, data):
             metrics.update(entropy=-log_prob, alpha=state.alpha.apply_fn(state.alpha.params))
         step = state.hyper["polyak_step"]
         if args.target_actor:
-            state = state._replace(
-                actor_target=polyak(state.actor.params, state.actor_target, step)
-            )
+            actor_target = optax.incremental_update(state.actor.params, state.actor_target, step)
+            state = state._replace(actor_target=actor_target)
         if uses_critic(args):
-            state = state._replace(
-                critic_target=polyak(state.critic.params, state.critic_target, step)
-            )
+            critic_target = optax.incremental_update(state.critic.params, state.critic_target, step)
+            state = state._replace(critic_target=critic_target)
         return state, metrics
 
     return train_step

@@ -144,9 +144,8 @@ def main(opts: Options) -> None:
         print(f"| {name} | {use:,.0f} | {total} | {use / raw:.0%} |")
     length = useful / opts.episodes
     eval_steps = (400 * 10 + 1000) * length
-    best = max(
-        statistics.median(v[0] for v in rows[f"evaluate (sync), {n} workers"]) for n in opts.workers
-    )
+    best = statistics.median(v[0] for v in rows[f"evaluate (sync), {opts.workers[0]} workers"])
+
     old = statistics.median(v[0] for v in rows[f"vector evaluation, {opts.workers[0]} workers"])
     train_s = 1_000_000 / opts.updates_per_s
     for name, rate in (("vector evaluation", old), ("evaluate", best)):

@@ -85,9 +85,8 @@ def run(bench: Bench, method_argv: list[str]):
         "obs_mean": np.zeros(obs_dim, np.float32),
         "obs_std": np.ones(obs_dim, np.float32),
     }
-    m.evaluate(
-        act, policy, info, bench.eval_workers, bench.eval_workers, 0
-    )  # compile for this worker count
+    # compile for this worker count
+    m.evaluate(act, policy, info, bench.eval_workers, bench.eval_workers, 0)
     env_rates, steps, originals = (
         {},
         [0],

@@ -17,8 +17,10 @@ import jax
 import numpy as np
 import tyro
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from unifloral_kit.methods import load_method, unifloral_args  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import unifloral_args  # noqa: E402
+
+from unifloral_kit.methods import load_method  # noqa: E402
 
 
 @dataclass

@@ -19,9 +19,8 @@ def test_iqm_and_optimality_gap_equal_hand_computed_values_and_intervals_are_rli
     matrix = np.array([[10.0, 50.0], [20.0, 60.0], [30.0, 70.0], [40.0, 80.0]])
     first = aggregate.interval_estimates({"m": matrix}, reps=300, confidence=0.95, seed=3)["m"]
     assert first["IQM"][0] == 45.0 and first["mean"][0] == 45.0 and first["median"][0] == 45.0
-    assert first["optimality gap"][0] == np.mean(
-        100 - matrix
-    )  # every score is below the expert's 100
+    # every score is below the expert's 100
+    assert first["optimality gap"][0] == np.mean(100 - matrix)
     assert (
         first == aggregate.interval_estimates({"m": matrix}, reps=300, confidence=0.95, seed=3)["m"]
     )
@@ -29,9 +28,8 @@ def test_iqm_and_optimality_gap_equal_hand_computed_values_and_intervals_are_rli
     _, theirs = rly.get_interval_estimates(
         {"m": matrix}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=300
     )
-    assert first["IQM"][1:] == tuple(
-        theirs["m"][:, 0]
-    )  # rliable's stratified bootstrap, same seed: same interval
+    # rliable's stratified bootstrap, same seed: same interval
+    assert first["IQM"][1:] == tuple(theirs["m"][:, 0])
     assert first["IQM"][1] < 45.0 < first["IQM"][2]
 
 

@@ -29,9 +29,8 @@ def test_round_trip_done_and_next_obs(pendulum_mixed):
     episodes = _built[pendulum_mixed]
     assert len(data.obs) == sum(len(e["rewards"]) for e in episodes)
     lengths = [len(e["rewards"]) for e in episodes]
-    np.testing.assert_array_equal(
-        data.timestep, np.concatenate([np.arange(n) for n in lengths])
-    )  # 0 at each reset
+    # 0 at each reset
+    np.testing.assert_array_equal(data.timestep, np.concatenate([np.arange(n) for n in lengths]))
     np.testing.assert_allclose(info.episode_returns, [e["rewards"].sum() for e in episodes])
     ends = np.cumsum(lengths)
     starts = np.concatenate([[0], ends[:-1]])
@@ -114,11 +113,11 @@ def test_normalised_score_matches_hand_computation(pendulum_expert, pendulum_unn
     _, info = kit.load_dataset(pendulum_expert)
     assert (info.ref_min_score, info.ref_max_score) == (5.0, 200.0)
     np.testing.assert_allclose(
-        kit.normalised_score(np.array([5.0, 200.0, 102.5, 0.0]), info),
+        info.score(np.array([5.0, 200.0, 102.5, 0.0])),
         [0.0, 100.0, 50.0, -100 * 5 / 195],
     )
     _, info = kit.load_dataset(pendulum_unnormalised)
-    assert info.ref_min_score is None and kit.normalised_score(np.array([1.0]), info) is None
+    assert info.ref_min_score is None and info.score(np.array([1.0])) is None
 
 
 def test_nan_in_dataset_fails_loudly(minari_root):

@@ -119,9 +119,8 @@ def parse_python(argv: list[str], monkeypatch) -> object:
             argv[1:],
             lambda: runpy.run_path(str(REPO / argv[0]), run_name="__main__"),
         )
-    split = (
-        args.index("--") if "--" in args else len(args)
-    )  # benchmarks: the flags after -- go to the method
+    # benchmarks: the flags after -- go to the method
+    split = args.index("--") if "--" in args else len(args)
     monkeypatch.setattr(tyro, "cli", parse_only(tyro.cli))
     monkeypatch.setattr(sys, "argv", [target, *args[:split]])
     if argv[0] != "-m":  # as python does for a script: its folder first on the path
@@ -132,9 +131,8 @@ def parse_python(argv: list[str], monkeypatch) -> object:
         contextlib.redirect_stdout(io.StringIO()),
         warnings.catch_warnings(),
     ):
-        warnings.simplefilter(
-            "ignore", RuntimeWarning
-        )  # runpy: the module is already imported by the tests
+        # runpy: the module is already imported by the tests
+        warnings.simplefilter("ignore", RuntimeWarning)
         try:
             run()
         except Parsed as p:

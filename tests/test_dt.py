@@ -40,12 +40,10 @@ def test_a_later_token_never_changes_an_earlier_prediction():
             changed = list(inputs)
             changed[field] = changed[field].at[:, t].add(1.0)
             out = np.asarray(model.apply(params, *changed))
-            first_seen = (
-                t if field < 2 else t + 1
-            )  # a_t follows s_t, so it reaches step t + 1 first
-            np.testing.assert_allclose(
-                out[:, :first_seen], base[:, :first_seen], atol=1e-6
-            )  # a_t never predicts a_t
+            # a_t follows s_t, so it reaches step t + 1 first
+            first_seen = t if field < 2 else t + 1
+            # a_t never predicts a_t
+            np.testing.assert_allclose(out[:, :first_seen], base[:, :first_seen], atol=1e-6)
             if first_seen < args.context_len:
                 assert not np.allclose(out[:, first_seen], base[:, first_seen]), (t, field)
 
@@ -92,9 +90,8 @@ def test_returns_to_go_and_windows_stay_inside_their_episode():
         for b in range(len(obs)):
             episode = obs[b, -1, 0]
             length = 3 if episode == 1 else 2
-            assert valid[b].sum() == min(
-                k, length - start_t[b]
-            )  # from the start step on, cut at the episode's end
+            # from the start step on, cut at the episode's end
+            assert valid[b].sum() == min(k, length - start_t[b])
             assert (obs[b, valid[b], 0] == episode).all()  # never a step of another episode
             np.testing.assert_array_equal(
                 timestep[b, valid[b]], np.arange(start_t[b], start_t[b] + valid[b].sum())
@@ -137,9 +134,8 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
     assert len(returns) == 6
     last_t = np.array([t[:, -1] for _, t, _, _ in seen])  # (calls, workers)
     starts = [np.flatnonzero(last_t[:, i] == 0) for i in range(2)]
-    assert all(len(s) >= 3 for s in starts) and not np.array_equal(
-        starts[0], starts[1]
-    )  # separate episode clocks
+    # separate episode clocks
+    assert all(len(s) >= 3 for s in starts) and not np.array_equal(starts[0], starts[1])
     for c, (rtg, timestep, valid, action) in enumerate(seen):
         for i in range(2):
             t = timestep[i, -1]
@@ -147,9 +143,8 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
                 assert t == (0 if c in starts[i] else last_t[c - 1, i] + 1)
             assert valid[i].sum() == min(t + 1, 4)
             np.testing.assert_array_equal(timestep[i, valid[i]], np.arange(t + 1)[-4:])
-            np.testing.assert_allclose(
-                rtg[i, -1], 0.5 - 0.01 * t, atol=1e-6
-            )  # reward 1 a step, scaled by 0.01
+            # reward 1 a step, scaled by 0.01
+            np.testing.assert_allclose(rtg[i, -1], 0.5 - 0.01 * t, atol=1e-6)
             assert (action[i, -1] == 0).all()  # the newest step's action is not taken yet
     # Reward 1 a step, 0 on the step that topples the pole: each worker's first return is its first episode's length - 1.
     assert (returns[0], returns[3]) == (starts[0][1] - 1, starts[1][1] - 1)
@@ -211,9 +206,8 @@ def test_the_evaluation_forward_pass_equals_the_full_context(pendulum_expert):
         random_context(args.context_len, obs_dim=4, action_dim=1),
     )
     params = model.init(jax.random.PRNGKey(0), *inputs)
-    params = jax.tree.map(
-        lambda x: x * 5, params
-    )  # larger weights than at initialisation: differences would show
+    # larger weights than at initialisation: differences would show
+    params = jax.tree.map(lambda x: x * 5, params)
     full = jax.jit(lambda p, *c: model.apply(p, *c)[:, -1])
     fast, seen = dt.make_act(args, 1), []
 

@@ -130,3 +130,21 @@ def test_bad_evaluation_counts_are_refused_before_training(pendulum_random, tmp_
             bc.main(dataclasses.replace(args, **{field: 0}))
         assert "\n" not in str(e.value)
     assert not list(tmp_path.iterdir())  # nothing trained, nothing written
+
+
+@pytest.mark.parametrize("method", ["bc", "dt"])
+def test_only_the_counted_episodes_steps_are_taken(method, pendulum_random):
+    """InvertedPendulum-v5 pays 1 a step but 0 on the step that topples the pole, so an episode's
+    length is its return, plus 1 unless it reached the 200-step limit: the steps taken are exactly
+    the counted episodes', for the shared evaluation and DT's (13 episodes on 5 workers: quotas 3,
+    3, 3, 2, 2, so some workers finish early)."""
+    module = load_method(method)
+    args = module.Args(dataset=pendulum_random, target_return=200.0) if method == "dt" else None
+    args = args or module.Args(dataset=pendulum_random, hidden_dims=(16, 16))
+    _, info = load_dataset(pendulum_random)
+    state = module.create_state(args, 4, 1, jax.random.PRNGKey(0))
+    policy = {"actor": state.actor.params, "obs_mean": np.zeros(4), "obs_std": np.ones(4)}
+    counting = Counting(info)
+    returns = module.evaluate(module.make_act(args, 1), policy, counting, 13, 5, 3)
+    lengths = returns + (returns < 200)
+    assert len(returns) == 13 and counting.made[0].steps == lengths.sum()

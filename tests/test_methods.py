@@ -11,15 +11,14 @@ import numpy as np
 import pytest
 
 from conftest import RELEASED_DIFF, REPO, diff_size, episode_mean_return, load_method
+from helpers import EVAL
 from unifloral_kit import data as kit_data
 from unifloral_kit import run as runner
 from unifloral_kit.records import load_record
 from unifloral_kit.shared_blocks import extract_blocks, method_files
 
 bc, td3_bc = load_method("bc"), load_method("td3_bc")
-FAST = dict(
-    eval_interval=1000, eval_episodes=3, eval_workers=5, eval_final_episodes=10, batch_size=64
-)
+FAST = dict(**EVAL, batch_size=64)
 
 
 def test_bc_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path, learned):
@@ -129,9 +128,8 @@ def test_record_round_trip_reproduces_the_evaluation(pendulum_expert, tmp_path):
     # A second run never overwrites the first, and no temporary file is left behind.
     second = bc.main(args)
     assert len(list(tmp_path.glob("*.npz"))) == 2 and second != rec.path
-    np.testing.assert_array_equal(
-        load_record(second).returns, rec.returns
-    )  # same seed, same training and scores
+    # same seed, same training and scores
+    np.testing.assert_array_equal(load_record(second).returns, rec.returns)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 

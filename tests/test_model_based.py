@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
+import helpers
 from conftest import REPO, episode_mean_return, load_method
 from unifloral_kit.data import Transitions
 from unifloral_kit.records import iter_records, load_record
@@ -23,12 +24,7 @@ from unifloral_kit.sweep import SweepArgs, sweep
 dyn, mopo, morel, combo = (load_method(m) for m in ("dynamics", "mopo", "morel", "combo"))
 SMALL_MODEL = dict(num_layers=3, layer_size=64, batch_size=64)
 FAST = dict(
-    eval_interval=1000,
-    eval_episodes=3,
-    eval_workers=5,
-    eval_final_episodes=10,
-    batch_size=64,
-    hidden_dims=(64, 64),
+    **helpers.FAST,
     num_critics=5,
     rollout_batch_size=500,
     rollout_interval=250,
@@ -115,9 +111,8 @@ def test_checkpoint_round_trip_and_refusals(
         and len(header["holdout_errors"]) == 7
         and header["mean_disagreement"] > 0
     )
-    model = dyn.load_world_model(
-        None, str(results), pendulum_random, 4, 1
-    )  # the default: newest for the dataset
+    # the default: newest for the dataset
+    model = dyn.load_world_model(None, str(results), pendulum_random, 4, 1)
     assert jax.tree.leaves(model.params)[0].shape[0] == 5
     data, _ = dyn.load_dataset(pendulum_random)
     mean, _ = model.predict(data.obs[:50], data.action[:50])
@@ -230,9 +225,8 @@ def test_environment_without_a_rule_is_refused():
 
 def model_state(module, pendulum_model, pendulum_random, **overrides):
     results, path = pendulum_model
-    real = (
-        {"real_ratio": 0.05} if module is morel else {}
-    )  # MOReL's 0.01 of a 64-row batch would be no real row
+    # MOReL's 0.01 of a 64-row batch would be no real row
+    real = {"real_ratio": 0.05} if module is morel else {}
     args = module.Args(dataset=pendulum_random, dynamics=str(path), **{**FAST, **real, **overrides})
     data, _ = module.load_dataset(pendulum_random)
     return args, jax.device_put(data), module.create_state(args, 4, 1, jax.random.PRNGKey(0))
@@ -265,14 +259,12 @@ def test_model_buffer_is_a_fifo_of_the_newest_rollout_batches(pendulum_model, pe
         np.testing.assert_array_equal(stored(state, k % 3).obs, batches[k].obs)
     rows = lambda t: np.concatenate([t.obs, t.action, t.next_obs], 1)  # noqa: E731 (a transition's identity)
     kept = np.concatenate([rows(b) for b in batches[2:]])
-    assert not any(
-        (kept == row).all(1).any() for row in rows(batches[0])
-    )  # the oldest batch is gone
+    # the oldest batch is gone
+    assert not any((kept == row).all(1).any() for row in rows(batches[0]))
     sample = rows(jax.tree.map(np.asarray, state.buffer.sample(2000, jax.random.PRNGKey(9))))
     assert all((kept == row).all(1).any() for row in sample)  # draws only stored transitions
-    assert len({tuple(r) for r in sample}) == len(
-        {tuple(r) for r in kept}
-    )  # ... and every one of them
+    # ... and every one of them
+    assert len({tuple(r) for r in sample}) == len({tuple(r) for r in kept})
 
 
 def test_no_stored_transition_follows_a_predicted_terminal(pendulum_model, pendulum_random):
@@ -340,9 +332,8 @@ def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random, learned)
     rec = load_record(mopo.main(args))
     # Gains over the random dataset, seeds 0-4: 23, 21, 14, 27, 21; the margin is 70% of 14.
     check(rec.returns.mean(), episode_mean_return(pendulum_random), 9)
-    _, info = mopo.load_dataset(
-        pendulum_random
-    )  # the record alone (no world model) reproduces its evaluation
+    # the record alone (no world model) reproduces its evaluation
+    _, info = mopo.load_dataset(pendulum_random)
     again = mopo.evaluate(
         mopo.make_act(args, 1),
         rec.params,
@@ -559,9 +550,8 @@ def test_a_model_based_sweep_trains_one_world_model_first_and_shares_it(
     )
     assert sweep(sweep_args)["done"] == 1
     assert "no world model for" in capsys.readouterr().out
-    assert (
-        sweep(dataclasses.replace(sweep_args, runs=2))["done"] == 1
-    )  # the second run: the same model, no retraining
+    # the second run: the same model, no retraining
+    assert sweep(dataclasses.replace(sweep_args, runs=2))["done"] == 1
     out = capsys.readouterr().out
     assert "world model for" in out and "training one first" not in out
     models = list((results / "dynamics").glob("*.dynamics"))
@@ -634,9 +624,8 @@ def test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_hol
     )
     params, norm, best, elites, epochs = dyn.train(args, data)
     assert epochs < args.num_epochs  # it stopped
-    np.testing.assert_array_equal(
-        elites, np.sort(np.argsort(best)[:2])
-    )  # the lowest holdout errors
+    # the lowest holdout errors
+    np.testing.assert_array_equal(elites, np.sort(np.argsort(best)[:2]))
     # The returned parameters are each member's best snapshot: their holdout error is the best one recorded.
     x = np.concatenate([data.obs, data.action], 1)
     y = np.concatenate([data.next_obs - data.obs, data.reward[:, None]], 1)
@@ -720,9 +709,8 @@ def test_morel_halts_exactly_the_transitions_above_its_threshold(
     disagreement = np.asarray(
         state.model.disagreement(state.model.predict(kept.obs, kept.action)[0])
     )
-    clear = (
-        np.abs(disagreement - threshold) > 1e-4 * threshold
-    )  # leave out float ties at the threshold
+    # leave out float ties at the threshold
+    clear = np.abs(disagreement - threshold) > 1e-4 * threshold
     unknown = disagreement > threshold
     assert 0 < unknown[clear].sum() < clear.sum(), (threshold, disagreement)
     halted = kept.reward == np.float32(float(data.reward.min()) - 50.0)
@@ -745,9 +733,8 @@ def test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions
     assert 0 < count < 200 * 50 and int(dropped) == 0
     assert all((np.asarray(x[0, count:]) == 0).all() for x in jax.tree.leaves(after.buffer.data))
     assert np.abs(np.asarray(after.buffer.data.next_obs[0, :count])).max() < 100
-    broken = state._replace(
-        model=state.model.replace(out_std=state.model.out_std * 1e38)
-    )  # std * noise overflows
+    # std * noise overflows
+    broken = state._replace(model=state.model.replace(out_std=state.model.out_std * 1e38))
     after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(
         broken, jax.random.PRNGKey(6)
     )

@@ -6,17 +6,10 @@ import numpy as np
 import pytest
 
 from conftest import episode_mean_return, load_method
+from helpers import FAST, brute_force_diversity
 from unifloral_kit.records import load_record
 
 iql, rebrac, sac_n, edac, cql = (load_method(m) for m in ("iql", "rebrac", "sac_n", "edac", "cql"))
-FAST = dict(
-    eval_interval=1000,
-    eval_episodes=3,
-    eval_workers=5,
-    eval_final_episodes=10,
-    batch_size=64,
-    hidden_dims=(64, 64),
-)
 
 
 # Margins over the dataset's mean return (benchmarks/thresholds.py, docs/testing.md): 70% of the
@@ -91,9 +84,8 @@ def test_expectile_loss_matches_hand_values():
     np.testing.assert_allclose(
         iql.expectile_loss(jnp.array([-2.0, 1.0, 0.0]), 0.7), [0.3 * 4, 0.7 * 1, 0.0]
     )
-    np.testing.assert_allclose(
-        iql.expectile_loss(jnp.array([-2.0, 1.0]), 0.5), [2.0, 0.5]
-    )  # tau 0.5: half MSE
+    # tau 0.5: half MSE
+    np.testing.assert_allclose(iql.expectile_loss(jnp.array([-2.0, 1.0]), 0.5), [2.0, 0.5])
 
 
 def test_awr_weights_and_their_clip():
@@ -144,20 +136,6 @@ def test_rebrac_critic_bc_term_inside_the_target(critic_bc_coef):
     np.testing.assert_allclose(metrics["critic_loss"], ((q - target) ** 2).sum(), rtol=1e-5)
 
 
-def brute_force_diversity(module, params, obs, action, num):
-    """Per critic, per sample: its own jax.grad; then the pairwise sum in plain numpy."""
-    members = params["params"]["VmapCritic_0"]
-    critic = module.Critic((16, 16))
-    grads = np.zeros((num, *action.shape))
-    for i in range(num):
-        p = {"params": jax.tree.map(lambda x: x[i], members)}
-        for b in range(len(obs)):
-            grads[i, b] = jax.grad(lambda a: critic.apply(p, obs[b : b + 1], a[None])[0])(action[b])
-    g = grads / (np.linalg.norm(grads, axis=-1, keepdims=True) + 1e-6)
-    total = sum((g[i] * g[j]).sum(-1) for i in range(num) for j in range(num) if i != j)
-    return grads, (total / (num - 1)).mean()
-
-
 def test_edac_diversity_equals_brute_force_pairwise_computation():
     num, r = 4, np.random.default_rng(0)
     obs, action = (
@@ -167,10 +145,9 @@ def test_edac_diversity_equals_brute_force_pairwise_computation():
     ensemble = edac.Ensemble((16, 16), num)
     params = ensemble.init(jax.random.PRNGKey(0), obs, action)
     q, grads = edac.action_gradients(ensemble.apply, params, obs, action)
-    expected_grads, expected = brute_force_diversity(edac, params, obs, action, num)
-    np.testing.assert_allclose(
-        q, ensemble.apply(params, obs, action), rtol=1e-6
-    )  # the Bellman forward comes with them
+    expected, expected_grads = brute_force_diversity(ensemble.apply, params, obs, action)
+    # the Bellman forward comes with them
+    np.testing.assert_allclose(q, ensemble.apply(params, obs, action), rtol=1e-6)
     np.testing.assert_allclose(grads, expected_grads, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(edac.ensemble_diversity(grads), expected, rtol=1e-4)
 
@@ -201,9 +178,8 @@ def test_cql_conservative_term_equals_numpy_and_passes_gradients():
     np.testing.assert_allclose(log_density[10:], pi_lp[:, 3:], rtol=1e-5)
     # Every sample is scored at Q(s, .); the logsumexp done by hand in numpy.
     obs = jnp.broadcast_to(batch.obs, (15, 3, 3))
-    q = np.asarray(
-        state.critic.apply_fn(state.critic.params, obs, actions), np.float64
-    )  # (N, 15, batch)
+    # (N, 15, batch)
+    q = np.asarray(state.critic.apply_fn(state.critic.params, obs, actions), np.float64)
     scores = q - np.asarray(log_density, np.float64)
     m = scores.max(1, keepdims=True)
     expected = 0.7 * (np.log(np.exp((scores - m) / 0.7).sum(1)) + m[:, 0] / 0.7)
@@ -232,9 +208,8 @@ def test_sac_entropy_coefficient_moves_toward_the_target(log_std_bias, direction
     args = sac_n.Args(hidden_dims=(16, 16), num_critics=3, batch_size=8)
     state = sac_n.create_state(args, 3, 2, jax.random.PRNGKey(0))
     params = jax.tree.map(lambda x: x, state.actor.params)
-    head = params["params"][
-        f"Dense_{len(args.hidden_dims)}"
-    ]  # the log-std head comes first after the trunk
+    # the log-std head comes first after the trunk
+    head = params["params"][f"Dense_{len(args.hidden_dims)}"]
     head["kernel"], head["bias"] = (
         jnp.zeros_like(head["kernel"]),
         jnp.full_like(head["bias"], log_std_bias),
@@ -321,9 +296,8 @@ def test_sac_family_evaluates_a_sample_unless_deterministic(method):
         act(state.actor.params, obs, jax.random.PRNGKey(2)),
     )
     assert not np.allclose(a, b) and np.abs(a).max() <= 1
-    np.testing.assert_array_equal(
-        a, act(state.actor.params, obs, jax.random.PRNGKey(1))
-    )  # the key decides
+    # the key decides
+    np.testing.assert_array_equal(a, act(state.actor.params, obs, jax.random.PRNGKey(1)))
     mean_act = method.make_act(
         method.Args(hidden_dims=(16,), num_critics=2, deterministic_eval=True), 2
     )

@@ -102,9 +102,8 @@ def test_curve_matches_the_released_protocol_within_its_interval():
     curve (20,000 repeats) must lie inside it at every pull count from 1 to 200. Rescaling the rewards to [0, 1] by the
     group's range (the previous protocol here) moves it outside."""
     pairs = [exact_released_curve(61.3, (20.1, 90.2)), exact_released_curve(40.7, (20.1, 90.2))]
-    pairs.append(
-        (np.r_[51.0, np.full(199, 61.3)], np.r_[10.3, np.zeros(199)])
-    )  # A and B: exact by hand
+    # A and B: exact by hand
+    pairs.append((np.r_[51.0, np.full(199, 61.3)], np.r_[10.3, np.zeros(199)]))
     mean = np.mean([m for m, _ in pairs], axis=0)
     sigma = np.sqrt(np.mean([s**2 + m**2 for m, s in pairs], axis=0) - mean**2)
     curve, _, _ = curves_for(
@@ -206,7 +205,7 @@ def test_sweep_rejects_bad_configs_before_running(sweep_config, tmp_path):
     path, cfg = sweep_config
     for change, message in [
         ({"learning_rate": {"value": 1e-3}}, "unknown parameter"),
-        ({"batch_size": {"value": "big"}}, "batch_size='big' is not accepted"),
+        ({"batch_size": {"value": "big"}}, "batch_size='big' is not of type int, so"),
         ({"seed": {"value": 0}}, "'seed' must be a swept value"),
     ]:
         bad = {**cfg, "parameters": {**cfg["parameters"], **change}}
@@ -381,9 +380,8 @@ def test_summary_figure_and_table_for_two_methods_on_two_datasets(tmp_path):
     assert set(rows) == {"bc", "td3_bc"} and all(
         len(r) == 9 and all("[" in c for c in r) for r in rows.values()
     )
-    assert all(
-        c.startswith("**") for c in rows["td3_bc"][:3] + rows["bc"][3:6]
-    )  # the better method, bold
+    # the better method, bold
+    assert all(c.startswith("**") for c in rows["td3_bc"][:3] + rows["bc"][3:6])
     assert not any(c.startswith("**") for c in rows["bc"][:3] + rows["td3_bc"][3:6])
 
 

@@ -54,9 +54,8 @@ def test_replay_writes_a_video_with_one_frame_per_step(bc_record, tmp_path):
     )
     lengths = out["video_episode_lengths"]
     frames = iio.imread(video)
-    assert (
-        frames.shape == (sum(n + 1 for n in lengths), 48, 64, 3) and len(lengths) == 2
-    )  # a reset frame, then a step each
+    # a reset frame, then a step each
+    assert frames.shape == (sum(n + 1 for n in lengths), 48, 64, 3) and len(lengths) == 2
     # Worker 0's episodes: InvertedPendulum pays 1 a step and 0 on the step that topples the pole.
     np.testing.assert_array_equal(out["returns"][:2], [n - 1 if n < 200 else 200 for n in lengths])
     assert frames.std() > 0  # something was drawn

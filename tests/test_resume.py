@@ -295,9 +295,8 @@ def test_sweep_rerun_after_killing_the_runner_loses_and_duplicates_nothing(sweep
     runner.wait()
     time.sleep(3)
     before = {r.meta["run_id"] for r in iter_records(results)}
-    assert (
-        len(before) == 1 and len(checkpoints(results)) == 1
-    )  # the run in flight stopped and saved its state
+    # the run in flight stopped and saved its state
+    assert len(before) == 1 and len(checkpoints(results)) == 1
     summary = sweep(
         SweepArgs(
             config=str(path), runs=3, workers=1, results_dir=str(results), set=("num_updates=3000",)

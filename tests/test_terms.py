@@ -19,7 +19,7 @@ import pytest
 from conftest import load_method
 from unifloral_kit.data import Transitions
 from test_unifloral import assert_same
-from unifloral_kit.methods import unifloral_args
+from helpers import brute_force_diversity, unifloral_args
 
 OBS, ACT = 3, 2
 GAMMA, TAU = 0.9, 0.25  # far from the defaults, so a swapped constant shows
@@ -126,17 +126,6 @@ class TestSACN:
         check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
 
 
-def brute_force_diversity(apply_fn, params, obs, action):
-    """EDAC's eq. 4 pair by pair: sum_{i != j} cos(grad_a Q_i, grad_a Q_j) / (N - 1), batch mean."""
-    num = len(
-        jax.tree.leaves(params)[0]
-    )  # Q_i(s_b, a_b) reads a_b alone: grad of the sum per critic
-    grads = [jax.grad(lambda a, i=i: apply_fn(params, obs, a)[i].sum())(action) for i in range(num)]
-    unit = [g / (jnp.linalg.norm(g, axis=-1, keepdims=True) + 1e-6) for g in grads]
-    pairs = [(unit[i] * unit[j]).sum(-1) for i in range(num) for j in range(num) if i != j]
-    return (sum(pairs) / (num - 1)).mean()
-
-
 class TestEDAC:
     def test_critic_loss_is_the_soft_target_plus_the_diversity_term(self):
         edac, data = load_method("edac"), transitions()
@@ -147,7 +136,7 @@ class TestEDAC:
         target = soft_target(state, batch, k_critic)
 
         def loss(params):
-            diversity = brute_force_diversity(
+            diversity, _ = brute_force_diversity(
                 state.critic.apply_fn, params, batch.obs, batch.action
             )
             return squared_error(state, params, batch, target) + 0.7 * diversity

@@ -12,12 +12,8 @@ from flax import serialization
 from flax.traverse_util import flatten_dict
 
 from conftest import REPO, episode_mean_return, load_method
-from unifloral_kit.methods import (
-    STANDALONE,
-    UNIFLORAL_NAMES,
-    unifloral_args,
-    unifloral_config_args as config_args,
-)
+from helpers import EVAL, STANDALONE, UNIFLORAL_NAMES, unifloral_args
+from helpers import unifloral_config_args as config_args
 from unifloral_kit.records import iter_records, load_record
 from unifloral_kit.sweep import SweepArgs, load_config, sweep
 
@@ -29,15 +25,7 @@ SWEPT_VALUES = {
     "sac_n": dict(num_critics=3),
     "edac": dict(num_critics=3, eta=5.0),
 }
-RUN = dict(
-    eval_interval=1000,
-    eval_episodes=3,
-    eval_workers=5,
-    eval_final_episodes=10,
-    batch_size=64,
-    actor_hidden_dims=(64, 64),
-    critic_hidden_dims=(64, 64),
-)
+RUN = dict(**EVAL, batch_size=64, actor_hidden_dims=(64, 64), critic_hidden_dims=(64, 64))
 
 
 def config(name: str) -> dict:
@@ -373,9 +361,8 @@ def test_the_actor_loss_and_its_gradient_are_the_formula(name, overrides, hopper
         )
     rng = jax.random.PRNGKey(1)
     after, metrics = jax.jit(uni.make_train_step(args, data))(state, rng)
-    batch = uni.sample_batch(
-        data, args.batch_size, jax.random.split(rng, 5)[0]
-    )  # the update's batch key
+    # the update's batch key
+    batch = uni.sample_batch(data, args.batch_size, jax.random.split(rng, 5)[0])
     loss, grads = jax.value_and_grad(lambda p: actor_objective(args, state, batch, p))(
         state.actor.params
     )
@@ -395,9 +382,8 @@ def test_the_actor_loss_and_its_gradient_are_the_formula(name, overrides, hopper
                 )
             )
         )
-        assert weights.std() > 0.1, (
-            weights
-        )  # the weights differ between transitions, so dropping them shows
+        # the weights differ between transitions, so dropping them shows
+        assert weights.std() > 0.1, weights
 
 
 @pytest.mark.parametrize(

@@ -102,9 +102,8 @@ def ucb_curves(episodes, counts, true_means, policies, max_pulls, alpha, repeats
 def bootstrap_ci(curves, confidence, resamples, rng):
     """Percentile bootstrap of the mean over repeats, for every pull count at once."""
     repeats = len(curves)
-    weights = rng.multinomial(
-        repeats, np.full(repeats, 1 / repeats), size=resamples
-    )  # (resamples, repeats)
+    # (resamples, repeats)
+    weights = rng.multinomial(repeats, np.full(repeats, 1 / repeats), size=resamples)
     means = weights @ curves / repeats
     tail = 100 * (1 - confidence) / 2
     return np.percentile(means, tail, axis=0), np.percentile(means, 100 - tail, axis=0)

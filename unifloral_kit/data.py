@@ -95,15 +95,10 @@ class DatasetInfo(NamedTuple):
 
     def score(self, returns) -> np.ndarray | None:
         """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores."""
-        return normalised_score(returns, self)
-
-
-def normalised_score(returns, info: DatasetInfo) -> np.ndarray | None:
-    """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores."""
-    lo, hi = info.ref_min_score, info.ref_max_score
-    if lo is None or hi is None:
-        return None
-    return 100 * (np.asarray(returns) - lo) / (hi - lo)
+        lo, hi = self.ref_min_score, self.ref_max_score
+        if lo is None or hi is None:
+            return None
+        return 100 * (np.asarray(returns) - lo) / (hi - lo)
 
 
 def dataset_error(name: str, reason: str, hint: str = "") -> SystemExit:

@@ -6,11 +6,12 @@ caller (the environment checker and order enforcement); its time limit stays, so
 terminations and truncations are the environment's own (tests/test_eval_envs.py steps both with
 the same actions). An environment whose episode ends is reset at once, without a seed, as
 gymnasium's same-step autoreset does, so a worker's episodes are those of a vector environment
-seeded the same way. The copies are stepped one after another in this process ("sync"), or in
-groups in one subprocess per core ("async", the runner's `--eval_backend`), so that a many-core
-machine steps them in parallel; the subprocesses outlive an evaluation and serve the next one of
-the same environment and size (every evaluation resets every copy with its own seeds), so that
-frequent short evaluations do not pay for starting them.
+seeded the same way. The copies are split into one group per core, stepped in parallel: by
+threads of this process ("sync": MuJoCo releases the GIL while it steps), or by one subprocess per
+group ("async", the runner's `--eval_backend`). The subprocesses outlive an evaluation and serve
+the next one of the same environment and size (every evaluation resets every copy with its own
+seeds), so that frequent short evaluations do not pay for starting them. The copies are
+independent, so the grouping never changes a number.
 """
 
 import atexit
@@ -18,6 +19,7 @@ import dataclasses
 import multiprocessing
 import os
 import pickle
+from concurrent.futures import ThreadPoolExecutor
 
 import gymnasium as gym
 import numpy as np
@@ -74,6 +76,13 @@ def serve(conn, env_spec, n: int):
 
 
 IDLE: dict = {}  # (pickled env spec, size) -> subprocess groups free for the next evaluation
+POOL: list = []  # the threads that step in-process groups, one per core, made on first use
+
+
+def threads() -> ThreadPoolExecutor:
+    if not POOL:
+        POOL.append(ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="eval-envs"))
+    return POOL[0]
 
 
 class Remote:
@@ -125,20 +134,22 @@ class EvalEnvs:
 
     def __init__(self, env_spec, n: int, low, high, backend: str = "sync"):
         self.low, self.high = low, high
-        processes = min(n, os.cpu_count() or 1) if backend == "async" else 1
-        bounds = np.linspace(0, n, processes + 1).astype(int)
+        bounds = np.linspace(0, n, min(n, os.cpu_count() or 1) + 1).astype(int)
         self.slices = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
         if backend == "async":
             self.groups = [Remote.take(env_spec, len(s)) for s in self.slices]
         else:
-            self.groups = [Group(env_spec, n)]
+            self.groups = [Group(env_spec, len(s)) for s in self.slices]
         self.obs = None
         self.steps = 0  # environment steps taken, every worker's
 
     def call(self, command, per_group):
-        """Runs `command` on every group with its arguments, the remote ones in parallel."""
+        """Runs `command` on every group with its arguments, the groups in parallel."""
         if isinstance(self.groups[0], Group):
-            return [getattr(self.groups[0], command)(*per_group[0])]
+            calls = [getattr(g, command) for g in self.groups]
+            if len(calls) == 1:
+                return [calls[0](*per_group[0])]
+            return list(threads().map(lambda call, args: call(*args), calls, per_group))
         for group, payload in zip(self.groups, per_group):
             group.send(command, *payload)
         return [group.recv() for group in self.groups]

@@ -179,13 +179,20 @@ def load_results_dataframe(results_dir):
     rows = []
     for rec in iter_records(results_dir):
         meta = rec.meta
-        row = {k: meta.get(k) for k in ("algorithm", "dataset", "group", "run_id")}
-        row.update({k: tuple(v) if isinstance(v, list) else v for k, v in meta["args"].items()})
-        row.update(algorithm=meta["algorithm"], dataset=meta["dataset"], group=meta.get("group"))
+        own = {k: meta.get(k) for k in ("algorithm", "dataset", "group", "run_id")}
+        settings = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["args"].items()}
         mean_score = meta["mean_score"] if meta["mean_score"] is not None else float("nan")
-        row.update(mean_return=meta["mean_return"], mean_score=mean_score)
-        row.update(num_episodes=meta["num_episodes"], diverged=bool(meta.get("diverged")))
-        row.update(wall_time_s=meta.get("wall_time_s"), returns=rec.returns, scores=rec.scores)
-        row["path"] = str(rec.path)
+        row = {
+            **own,  # the record's own: the dataset's Minari id, where the args may hold a short name
+            **{k: v for k, v in settings.items() if k not in own},
+            "mean_return": meta["mean_return"],
+            "mean_score": mean_score,
+            "num_episodes": meta["num_episodes"],
+            "diverged": bool(meta.get("diverged")),
+            "wall_time_s": meta.get("wall_time_s"),
+            "returns": rec.returns,
+            "scores": rec.scores,
+            "path": str(rec.path),
+        }
         rows.append(row)
     return pd.DataFrame(rows)

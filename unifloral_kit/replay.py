@@ -23,6 +23,7 @@ import tyro
 
 from unifloral_kit.methods import ALGORITHMS
 from unifloral_kit.records import RECORD_FORMAT, load_record
+from unifloral_kit.run import OPTION_NAMES
 
 
 @dataclass
@@ -35,9 +36,6 @@ class ReplayArgs:
     video_episodes: int = 1  # episodes in the video
     video_size: tuple[int, int] = (480, 360)  # width, height of the frames
     fps: int = 30  # frames per second of the video
-
-
-RUNNER_FLAGS = ("eval_backend", "checkpoint_interval_s", "resume", "resume_id", "num_policies")
 
 
 def pick_gl_backend() -> str:
@@ -77,7 +75,7 @@ def load_policy(path):
     method = load_method(program)
     fields = {f.name for f in dataclasses.fields(method.Args)}
     # Records from before the runner carried its flags among the method's: they do not change a policy.
-    saved = {k: v for k, v in rec.meta["args"].items() if k not in RUNNER_FLAGS}
+    saved = {k: v for k, v in rec.meta["args"].items() if k not in OPTION_NAMES}
     unknown = sorted(set(saved) - fields)
     if unknown:
         raise SystemExit(
@@ -141,9 +139,8 @@ def record_video(
 
     import gymnasium as gym
 
-    warnings.filterwarnings(
-        "ignore", message=r"os\.fork\(\) was called"
-    )  # imageio starts ffmpeg; JAX only warns
+    # imageio starts ffmpeg; JAX only warns
+    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
     try:
         recorder = frame_recorder(path, episodes, fps)
     except ImportError:
@@ -168,9 +165,8 @@ def record_video(
 
 def replay(args: ReplayArgs) -> dict:
     if args.video:
-        os.environ["MUJOCO_GL"] = os.environ["PYOPENGL_PLATFORM"] = (
-            pick_gl_backend()
-        )  # before MuJoCo is imported
+        # before MuJoCo is imported
+        os.environ["MUJOCO_GL"] = os.environ["PYOPENGL_PLATFORM"] = pick_gl_backend()
     rec, method, run_args, info = load_policy(args.record)
     episodes = rec.meta["num_episodes"] if args.episodes is None else args.episodes
     if (

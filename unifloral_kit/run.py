@@ -56,7 +56,14 @@ class Options:
     eval_backend: Literal["auto", "sync", "async"] = "auto"
 
 
-OPTION_NAMES = {f.name for f in dataclasses.fields(Options)}
+OPTION_NAMES = {f.name for f in dataclasses.fields(Options)}  # sweep and replay read these too
+
+
+def is_learning_rate(name: str) -> bool:
+    """A learning rate is built into the optimiser, so it cannot differ between packed policies."""
+    return "lr" in name.split("_")
+
+
 CLI = dict(config=(tyro.conf.FlagConversionOff,), use_underscores=True)
 
 
@@ -92,7 +99,7 @@ def listed_values(Args, argv: list[str]) -> tuple[list[str], dict]:
 def policy_args(args, num_policies: int, varied: dict) -> list:
     """Each packed policy's Args, as its own single run would have them: seed + i (or the listed
     seed) and the i-th value of every listed setting."""
-    lrs = [k for k in varied if "lr" in k.split("_")]
+    lrs = [k for k in varied if is_learning_rate(k)]
     if lrs:
         raise SystemExit(
             f"error: --{lrs[0]} cannot differ between packed policies (learning rates are built "
@@ -139,7 +146,6 @@ def check_args(args, options: Options):
 
 
 # --- checkpoints --------------------------------------------------------------------------------
-RESUME_OPTIONS = ("resume", "resume_id", "checkpoint_interval_s", "eval_backend")
 
 
 def run_args(args, options: Options, varied: dict) -> dict:

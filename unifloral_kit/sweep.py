@@ -26,6 +26,7 @@ import shutil
 import subprocess
 import sys
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -36,15 +37,15 @@ import yaml
 
 from unifloral_kit.methods import load_method
 from unifloral_kit.records import iter_records
+from unifloral_kit.run import OPTION_NAMES, is_learning_rate
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 @dataclass
 class SweepArgs:
-    config: tyro.conf.Positional[
-        str
-    ]  # wandb-format sweep YAML, e.g. configs/algorithms/td3_bc.yaml
+    # wandb-format sweep YAML, e.g. configs/algorithms/td3_bc.yaml
+    config: tyro.conf.Positional[str]
     dataset: str | None = None  # overrides the config's dataset
     runs: int = 8  # P: configurations to sample and train
     workers: int = 1  # W: runs in parallel
@@ -72,18 +73,38 @@ def cli_value(v) -> str:
     return str(v) if not isinstance(v, (list, tuple)) else " ".join(map(str, v))
 
 
-def parse_method_args(Args, assignments: dict):
-    """Parse through the method's real CLI; returns the Args instance or raises ValueError with tyro's message."""
+def method_cli(Args, assignments: dict):
+    """The method's own CLI on these settings, silenced (it exits on a value it refuses)."""
     argv = [x for k, v in assignments.items() for x in (f"--{k}", *cli_value(v).split(" "))]
-    err = io.StringIO()
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+        return tyro.cli(
+            Args, args=argv, config=(tyro.conf.FlagConversionOff,), use_underscores=True
+        )
+
+
+def type_name(annotation) -> str:
+    """What a setting takes, as its user reads it: "of type int", "one of 'a', 'b'"."""
+    if typing.get_origin(annotation) is Literal:
+        return "one of " + ", ".join(map(repr, typing.get_args(annotation)))
+    name = getattr(annotation, "__name__", None) or str(annotation).replace("typing.", "")
+    return f"of type {name}"
+
+
+def parse_method_args(Args, assignments: dict):
+    """Parse through the method's real CLI; returns the Args instance, or raises ValueError
+    naming the first setting it refuses and the type that setting takes."""
     try:
-        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-            return tyro.cli(
-                Args, args=argv, config=(tyro.conf.FlagConversionOff,), use_underscores=True
-            )
+        return method_cli(Args, assignments)
     except SystemExit:
-        lines = [ln.strip(" │╭╰─") for ln in err.getvalue().splitlines()]
-        raise ValueError(" ".join(ln for ln in lines if ln)[:400]) from None
+        types = {f.name: f.type for f in dataclasses.fields(Args)}
+        for key, value in assignments.items():
+            try:
+                method_cli(Args, {key: value})
+            except SystemExit:
+                if key not in types:
+                    raise ValueError(f"{key} is not one of {Args.__name__}'s settings") from None
+                raise ValueError(f"{key}={value!r} is not {type_name(types[key])}") from None
+        raise ValueError(f"the settings {sorted(assignments)} are not accepted together") from None
 
 
 def load_config(path: str, dataset: str | None, overrides: tuple[str, ...]):
@@ -136,9 +157,7 @@ def load_config(path: str, dataset: str | None, overrides: tuple[str, ...]):
             try:
                 parse_method_args(Args, {key: v})
             except ValueError as e:
-                raise ConfigError(
-                    f"error: {path}: {key}={v!r} is not accepted by {program.name}: {e}"
-                )
+                raise ConfigError(f"error: {path}: {e}, so {program.name} does not accept it")
     return program, Args, fixed, swept
 
 
@@ -171,7 +190,7 @@ def canonical(args_obj) -> dict:
 
 def check_group(results_dir: Path, algorithm: str, group: str, planned: dict, swept: set):
     """One group, one method: its records share every argument except the seed and the swept ones."""
-    ignore = {"seed", "results_dir", "resume", "resume_id", "checkpoint_interval_s", *swept}
+    ignore = {"seed", "results_dir", *OPTION_NAMES, *swept}
     mine = {k: v for k, v in planned.items() if k not in ignore}
     for rec in iter_records(results_dir) if results_dir.exists() else ():
         theirs = {k: v for k, v in rec.meta["args"].items() if k not in ignore}
@@ -232,7 +251,10 @@ def pack_runs(todo: list, pack: int, Args) -> list:
     if pack <= 1:
         return [(key, a, [(key, a)]) for key, a in todo]
     types = {f.name: f.type for f in dataclasses.fields(Args)}
-    listed = lambda k: k == "seed" or (types.get(k) is float and "lr" not in k.split("_"))  # noqa: E731
+
+    def listed(k):  # one value per policy: the seed and the floats but the learning rates
+        return k == "seed" or (types.get(k) is float and not is_learning_rate(k))
+
     groups: dict = {}
     for key, a in todo:
         groups.setdefault(
@@ -380,9 +402,8 @@ def sweep(args: SweepArgs) -> dict:
     results_dir = Path(args.results_dir)
     algorithm = program.stem
     names = {f.name for f in dataclasses.fields(Args)}
-    model_based = (
-        fixed.get("model_based", "model_based" not in names) is True
-    )  # unifloral.py: only with --model_based True
+    # unifloral.py: only with --model_based True
+    model_based = fixed.get("model_based", "model_based" not in names) is True
     if (
         "dynamics" in names
         and model_based

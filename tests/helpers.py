@@ -1,0 +1,72 @@
+"""What several test files share: the small budgets, the unified configs' standalone runs, and a
+brute-force reference for EDAC's diversity term."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import yaml
+
+from unifloral_kit.methods import ALGORITHMS, load_method
+
+# A short evaluation: 3 episodes between chunks of 1,000 updates, 10 at the end, on 5 workers.
+EVAL = dict(eval_interval=1000, eval_episodes=3, eval_workers=5, eval_final_episodes=10)
+# ... and small networks and batches: the learning tests' budget on the InvertedPendulum fixtures.
+FAST = dict(**EVAL, batch_size=64, hidden_dims=(64, 64))
+
+CONFIGS = ALGORITHMS.parent / "configs"
+UNIFLORAL_NAMES = {
+    "td3_alpha": "actor_q_coef",
+    "beta": "awr_temperature",
+    "expectile": "value_expectile",
+    "exp_adv_clip": "awr_exp_adv_clip",
+    "eta": "diversity_coef",
+}  # standalone name -> unifloral switch
+
+
+# What turns a configs/unifloral/ config (the paper's table and the released unified file's fixed choices) into the
+# standalone file of the same name (the released standalone file's defaults), where the two disagree.
+STANDALONE = {
+    "bc": {"init": "default", "bc_mean_over_actions": True},
+    "td3_bc": {"init": "default", "bc_mean_over_actions": True},
+    "iql": {"init": "default"},
+    "rebrac": {"actor_ln": False},
+}
+
+
+def unifloral_config_args(name: str, **values):
+    """unifloral.py's Args from configs/unifloral/<name>.yaml's fixed settings plus `values` (for the swept ones)."""
+    spec = yaml.safe_load((CONFIGS / "unifloral" / f"{name}.yaml").read_text())["parameters"]
+    fixed = {
+        k: tuple(s["value"]) if isinstance(s["value"], list) else s["value"]
+        for k, s in spec.items()
+        if "value" in s
+    }
+    return load_method("unifloral").Args(**{**fixed, **values})
+
+
+def unifloral_args(name: str, standalone):
+    """The config `name` carrying a standalone run's method settings (its Args from `lr` on), in unifloral's names,
+    with the STANDALONE switches: the unified run that reproduces that standalone run."""
+    fields = [f.name for f in dataclasses.fields(standalone)]
+    values = {"num_updates": standalone.num_updates, **STANDALONE.get(name, {})}
+    for field in fields[fields.index("lr") :]:
+        v = getattr(standalone, field)
+        if field == "hidden_dims":
+            values.update(actor_hidden_dims=v, critic_hidden_dims=v)
+        elif field == "lr":
+            values.update(lr=v, actor_lr=v)
+        else:
+            values[UNIFLORAL_NAMES.get(field, field)] = v
+    return unifloral_config_args(name, **values)
+
+
+def brute_force_diversity(apply_fn, params, obs, action):
+    """EDAC's eq. 4 pair by pair: sum_{i != j} cos(grad_a Q_i, grad_a Q_j) / (N - 1), batch mean;
+    and the per-critic action gradients, (N, batch, |A|). Differentiable in the parameters."""
+    # Q_i(s_b, a_b) reads a_b alone: grad of the sum per critic
+    num = len(jax.tree.leaves(params)[0])
+    grads = [jax.grad(lambda a, i=i: apply_fn(params, obs, a)[i].sum())(action) for i in range(num)]
+    unit = [g / (jnp.linalg.norm(g, axis=-1, keepdims=True) + 1e-6) for g in grads]
+    pairs = [(unit[i] * unit[j]).sum(-1) for i in range(num) for j in range(num) if i != j]
+    return (sum(pairs) / (num - 1)).mean(), jnp.stack(grads)
