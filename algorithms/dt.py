@@ -59,16 +59,17 @@ class Args:
     target_multiple: float | None = None  # instead: this multiple of the dataset's best return
 
 
-# By exact environment name: the targets of the DT paper's D4RL table (its appendix A). The original code evaluates
-# two targets per environment (Hopper 3600 and 1800, HalfCheetah 12000 and 6000, Walker2d 5000 and 2500; CORL the
-# same): pass the other as --target_return.
+# By exact environment name: the targets of the DT paper's D4RL table (its appendix A). The original
+# code evaluates two targets per environment (Hopper 3600 and 1800, HalfCheetah 12000 and 6000,
+# Walker2d 5000 and 2500; CORL the same): pass the other as --target_return.
 DT_TARGET_RETURNS = {"Hopper": 3600.0, "HalfCheetah": 6000.0, "Walker2d": 5000.0}
 INIT = nn.initializers.normal(0.02)  # GPT-2's (and CORL's) for every linear and embedding weight
 
 
 class Block(nn.Module):
-    """GPT-2 block: pre-LayerNorm masked self-attention and a GELU MLP, each added to the residual stream. With
-    last_only, only the last token's output is computed (its query attends to every token's key and value)."""
+    """GPT-2 block: pre-LayerNorm masked self-attention and a GELU MLP, each added to the residual
+    stream. With last_only, only the last token's output is computed (its query attends to every
+    token's key and value)."""
 
     embed_dim: int
     num_heads: int
@@ -100,10 +101,11 @@ class DecisionTransformer(nn.Module):
 
     @nn.compact
     def __call__(self, rtg, obs, action, timestep, valid, deterministic=True, newest_only=False):
-        """(batch, K) returns-to-go, (batch, K, obs_dim) states, (batch, K, |A|) actions, (batch, K) timesteps and
-        valid-step flags -> (batch, K, |A|) actions in [-1, 1], each predicted from its step's state token.
-        newest_only: (batch, |A|), the last step's action only, the same numbers with less work: its own action token
-        (which nothing before it attends to) is left out, and the last block computes the state token alone."""
+        """(batch, K) returns-to-go, (batch, K, obs_dim) states, (batch, K, |A|) actions, (batch, K)
+        timesteps and valid-step flags -> (batch, K, |A|) actions in [-1, 1], each predicted from
+        its step's state token. newest_only: (batch, |A|), the last step's action only, the same
+        numbers with less work: its own action token (which nothing before it attends to) is left
+        out, and the last block computes the state token alone."""
         batch, k = rtg.shape
         timestep = jnp.clip(timestep, 0, self.max_timestep - 1)
         time = nn.Embed(self.max_timestep, self.embed_dim, embedding_init=INIT)(timestep)
@@ -152,8 +154,9 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
 
 
 def returns_to_go(reward, timestep):
-    """sum_{i >= t} r_i within each episode (transitions are stored episode after episode; timestep 0 starts one):
-    a segmented cumulative sum from the end, restarting at every episode's last step."""
+    """sum_{i >= t} r_i within each episode (transitions are stored episode after episode; timestep
+    0 starts one): a segmented cumulative sum from the end, restarting at every episode's last
+    step."""
     last = jnp.append(timestep[1:] == 0, True)
 
     def segment_sum(a, b):
@@ -163,7 +166,8 @@ def returns_to_go(reward, timestep):
 
 
 def episode_ends(timestep):
-    """The index of each transition's episode's last step (transitions are stored episode after episode)."""
+    """The index of each transition's episode's last step (transitions are stored episode after
+    episode)."""
     last = jnp.append(timestep[1:] == 0, True)
     return jax.lax.cummin(jnp.where(last, jnp.arange(len(timestep)), len(timestep)), reverse=True)
 
@@ -180,10 +184,10 @@ class Context(NamedTuple):
 
 
 def sample_windows(data: Transitions, rtg, ends, batch_size: int, context_len: int, rng):
-    """Sub-trajectories of up to K steps from a uniformly drawn transition on, cut at its episode's end (the DT code's
-    and CORL's sampling: every step of an episode but its first K-1 is in K windows' losses), aligned to end at the
-    window's last position. Positions before the start are padding: zeroed and flagged invalid, so no context crosses
-    an episode boundary."""
+    """Sub-trajectories of up to K steps from a uniformly drawn transition on, cut at its episode's
+    end (the DT code's and CORL's sampling: every step of an episode but its first K-1 is in K
+    windows' losses), aligned to end at the window's last position. Positions before the start are
+    padding: zeroed and flagged invalid, so no context crosses an episode boundary."""
     start = jax.random.randint(rng, (batch_size,), 0, data.obs.shape[0])
     end = jnp.minimum(start + context_len - 1, ends[start])
     idx = end[:, None] + jnp.arange(1 - context_len, 1)
@@ -219,9 +223,11 @@ def make_train_step(args, data):
 
 
 class ContextPolicy(NamedTuple):
-    """DT's policy for evaluation: the compiled forward pass (the current step's action) and how to condition it."""
+    """DT's policy for evaluation: the compiled forward pass (the current step's action) and how to
+    condition it."""
 
-    predict: object  # jitted (params, rtg, obs, action, timestep, valid) -> (workers, |A|): the newest step's action
+    # jitted (params, rtg, obs, action, timestep, valid) -> (workers, |A|): the newest step's action
+    predict: object
     context_len: int
     reward_scale: float
     target_return: float | None
@@ -236,7 +242,8 @@ def make_act(args, action_dim: int) -> ContextPolicy:
 
 
 def push_step(ctx: Context, obs, rtg, new_episode) -> Context:
-    """Shift every worker's context one step and append (rtg, obs); a worker starting a new episode forgets its old one."""
+    """Shift every worker's context one step and append (rtg, obs); a worker starting a new episode
+    forgets its old one."""
 
     def shift(x, new):
         return np.concatenate([x[:, 1:], new[:, None].astype(x.dtype)], axis=1)
@@ -278,7 +285,8 @@ def evaluate(
 ):
     """The shared evaluation's protocol (exactly `num_episodes` episodes in fixed per-worker quotas,
     seeded resets), with a context per worker: its return-to-go starts at the target and falls by
-    each reward received, and a worker whose episode ends starts a fresh context with the next one."""
+    each reward received, and a worker whose episode ends starts a fresh context with the next
+    one."""
     n, target = min(num_workers, num_episodes), target_return(act, info) * act.reward_scale
     quota = num_episodes // n + (np.arange(n) < num_episodes % n)
     envs = info.make_envs(n)
@@ -327,7 +335,7 @@ def normalise(data, normalize_obs: bool):
 
 
 def evaluation_seed(seed: int, chunk: int = 0) -> int:
-    """The seed of the evaluation after `chunk` chunks (0: the final one) of the run seeded `seed`."""
+    """The seed of a run's evaluation after `chunk` chunks (0: its final evaluation)."""
     return seed * 100_003 + chunk
 
 

@@ -27,7 +27,8 @@ from flax.training.train_state import TrainState
 from unifloral_kit.data import D4RL_TO_MINARI, Transitions, load_dataset
 
 FORMAT_VERSION = 1  # of the checkpoint file; a reader refuses newer ones
-MAGIC = b"unifloral-dynamics\n"  # first line of every checkpoint; then one JSON header line; then the msgpack payload
+# first line of every checkpoint; then one JSON header line; then the msgpack payload
+MAGIC = b"unifloral-dynamics\n"
 
 
 @dataclass
@@ -61,8 +62,8 @@ class Args:
 
 
 class Member(nn.Module):
-    """One member: (normalised obs, action) -> mean and log-variance of the normalised (delta obs, reward), with the
-    log-variance softly bounded by learned limits (PETS, appendix A.1)."""
+    """One member: (normalised obs, action) -> mean and log-variance of the normalised (delta obs,
+    reward), with the log-variance softly bounded by learned limits (PETS, appendix A.1)."""
 
     out_dim: int
     num_layers: int
@@ -83,7 +84,8 @@ class Member(nn.Module):
 
 @struct.dataclass
 class WorldModel:
-    """The elites of a trained ensemble, ready to step: a pytree (it travels inside a method's training state)."""
+    """The elites of a trained ensemble, ready to step: a pytree (it travels inside a method's
+    training state)."""
 
     params: dict  # member parameters stacked on a leading axis (elites only)
     in_mean: jax.Array  # input normalisation: (obs, action)
@@ -98,8 +100,8 @@ class WorldModel:
     disagreement_reward: bool = struct.field(pytree_node=False, default=False)
 
     def predict(self, obs, action):
-        """Every elite's Gaussian for the same inputs, in data units: mean and std, (elites, batch, obs_dim + 1),
-        the last column the reward."""
+        """Every elite's Gaussian for the same inputs, in data units: mean and std, (elites, batch,
+        obs_dim + 1), the last column the reward."""
         x = (jnp.concatenate([obs, action], -1) - self.in_mean) / self.in_std
         mean, logvar = jax.vmap(self.member.apply, in_axes=(0, None))(self.params, x)
         return mean * self.out_std + self.out_mean, jnp.exp(0.5 * logvar) * self.out_std
@@ -113,16 +115,18 @@ class WorldModel:
 
     @staticmethod
     def uncertainty(mean, std, penalty_type: str):
-        """MOPO's u(s, a), (elites, batch, obs_dim + 1) -> (batch,). max_std: the largest norm of an elite's predicted
-        std, reward included (MOPO's paper, the released code; the configs' eta ranges were tuned for it). ensemble_std:
-        the norm of the elites' std of the predicted mean state change (the unified paper's equation)."""
+        """MOPO's u(s, a), (elites, batch, obs_dim + 1) -> (batch,). max_std: the largest norm of an
+        elite's predicted std, reward included (MOPO's paper, the released code; the configs' eta
+        ranges were tuned for it). ensemble_std: the norm of the elites' std of the predicted mean
+        state change (the unified paper's equation)."""
         if penalty_type == "max_std":
             return jnp.linalg.norm(std, axis=-1).max(0)
         return jnp.linalg.norm(mean[..., :-1].std(0), axis=-1)
 
     def disagreement(self, means):
-        """MOReL's discrepancy: the largest distance between two elites' predicted state changes for the same input
-        (and rewards, with disagreement_reward: the released file's), (elites, batch, obs_dim + 1) -> (batch,)."""
+        """MOReL's discrepancy: the largest distance between two elites' predicted state changes for
+        the same input (and rewards, with disagreement_reward: the released file's), (elites, batch,
+        obs_dim + 1) -> (batch,)."""
         delta = means if self.disagreement_reward else means[..., :-1]
         return jnp.linalg.norm(delta[:, None] - delta[None, :], axis=-1).max((0, 1))
 
@@ -142,7 +146,8 @@ class RolloutBuffer(NamedTuple):
         return cls(data, jnp.zeros(slots, jnp.int32))
 
     def write(self, slot, new: Transitions, stored):
-        """Slot `slot` := the `stored` rows of `new` (both (steps, batch, ...)), stored ones first."""
+        """Slot `slot` := the `stored` rows of `new` (both (steps, batch, ...)), stored ones
+        first."""
         first = jnp.argsort(~stored.reshape(-1), stable=True)
 
         def rows(x):
@@ -200,7 +205,8 @@ def termination_rule(env_spec) -> dict:
 
 
 def terminated(rule: dict, next_obs):
-    """Boolean per row of next_obs (jnp or np), as the environment's `terminated` after reaching it."""
+    """Boolean per row of next_obs (jnp or np), as the environment's `terminated` after reaching
+    it."""
     name = rule["name"]
     if name == "never":
         return jnp.zeros(next_obs.shape[:-1], bool)
@@ -242,8 +248,8 @@ def gaussian_nll(params, member: Member, x, y, bound_coef: float, shared: bool =
 
 
 def make_epoch(args, member: Member, num_train: int):
-    """One pass over the training split for every member, each in its own random order: one compiled lax.scan. The
-    split is an argument, not a constant compiled into the program."""
+    """One pass over the training split for every member, each in its own random order: one compiled
+    lax.scan. The split is an argument, not a constant compiled into the program."""
     num_batches = max(num_train // args.batch_size, 1)
     size = min(num_batches * args.batch_size, num_train)
 
@@ -345,8 +351,8 @@ def train(args, data):
     best_params, best = params, np.asarray(holdout_error(params))
     print(
         f"[dynamics] {len(tr)} training and {len(hold)} holdout transitions, {args.num_members} "
-        f"members of {args.num_layers}x{args.layer_size} ({args.activation}); initial holdout error "
-        f"{best.mean():.4f}"
+        f"members of {args.num_layers}x{args.layer_size} ({args.activation}); initial holdout "
+        f"error {best.mean():.4f}"
     )
     keep = jax.jit(functools.partial(keep_better, shared=args.logvar_bounds == "shared"))
     start, since_improved = time.time(), 0
@@ -365,13 +371,15 @@ def train(args, data):
             sorted(np.argsort(best)[: args.num_elites].tolist()),
         )
         print(
-            f"[dynamics] epoch {i}/{args.num_epochs} | train nll {float(nll.mean()):8.4f} | holdout "
+            f"[dynamics] epoch {i}/{args.num_epochs} | train nll {float(nll.mean()):8.4f} | "
+            "holdout "
             f"error {error.mean():.4f} (best {best.mean():.4f}) | elites {elites} | {rate:.2f} "
             f"epochs/s | ETA {(args.num_epochs - i) / rate / 60:5.1f} min at most"
         )
         if since_improved >= args.patience:
             print(
-                f"[dynamics] stopping: no member improved by {args.min_improvement:.0%} in {args.patience} epochs"
+                f"[dynamics] stopping: no member improved by {args.min_improvement:.0%} in "
+                f"{args.patience} epochs"
             )
             break
     return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[: args.num_elites]), i
@@ -464,7 +472,10 @@ def header_problem(header) -> str | None:
         return "obs_dim and action_dim must be positive and max_disagreement a number"
     if rule_problem(header["termination"]):
         rule = header["termination"]
-        return f"termination rule {rule!r} is not one this code knows ({', '.join(RULE_FIELDS)}, with their ranges)"
+        return (
+            f"termination rule {rule!r} is not one this code knows "
+            f"({', '.join(RULE_FIELDS)}, with their ranges)"
+        )
     return None
 
 
@@ -485,7 +496,8 @@ def read_header(path: Path, check_payload: bool = True) -> tuple[dict, bytes]:
         header = None
     if header is None:
         raise SystemExit(
-            f"error: {path} is not a unifloral dynamics checkpoint (train one with python algorithms/dynamics.py)"
+            f"error: {path} is not a unifloral dynamics checkpoint (train one with python "
+            "algorithms/dynamics.py)"
         ) from None
     if (
         isinstance(header, dict)
@@ -525,8 +537,10 @@ def newest_checkpoint(results_dir: str, dataset_id: str) -> Path:
             print(f"[dynamics] skipping {path}: {str(e).removeprefix('error: ')}")
     if not found:
         raise SystemExit(
-            f"error: no dynamics checkpoint for '{dataset_id}' in {Path(results_dir, 'dynamics')}; train "
-            f"one with: python algorithms/dynamics.py --dataset {dataset_id} --results_dir {results_dir}"
+            f"error: no dynamics checkpoint for '{dataset_id}' in "
+            f"{Path(results_dir, 'dynamics')}; train "
+            f"one with: python algorithms/dynamics.py --dataset {dataset_id} --results_dir "
+            f"{results_dir}"
         )
     return max(found, key=os.path.getmtime)
 
@@ -555,8 +569,9 @@ def read_payload(path: Path, blob: bytes, template, shapes: list):
 def load_world_model(
     path: str | None, results_dir: str, dataset: str, obs_dim: int, action_dim: int
 ):
-    """The checkpoint at `path` (default: the newest for this dataset under <results_dir>/dynamics/),
-    checked against the dataset and its dimensions; every refusal is one line."""
+    """The checkpoint at `path` (default: the newest for this dataset under
+    <results_dir>/dynamics/), checked against the dataset and its dimensions; every refusal is one
+    line."""
     dataset_id = resolve_dataset_id(dataset)
     path = Path(path) if path else newest_checkpoint(results_dir, dataset_id)
     header, blob = read_header(path)
@@ -566,7 +581,8 @@ def load_world_model(
     ]
     if mismatch:
         raise SystemExit(
-            f"error: dynamics checkpoint {path} was trained for another dataset: {'; '.join(mismatch)}"
+            f"error: dynamics checkpoint {path} was trained for another dataset: "
+            f"{'; '.join(mismatch)}"
         )
     member, elites = Member(obs_dim + 1, *header["member"]), np.asarray(header["elites"])
     keys = jax.random.split(jax.random.PRNGKey(0), header["num_members"])
@@ -646,7 +662,8 @@ def main(args) -> Path:
     data, info = load_dataset(args.dataset)
     rule = termination_rule(info.env_spec)  # refuses an environment without one before training
     print(
-        f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions, termination rule '{rule['name']}'"
+        f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions, termination rule "
+        f"'{rule['name']}'"
     )
     start = time.time()
     params, norm, errors, elites, epochs = train(args, data)
@@ -674,12 +691,14 @@ def main(args) -> Path:
         "train_time_s": time.time() - start,
         "args": asdict(args),
     }
-    name = f"{info.dataset_id.replace('/', '__')}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    name = f"{info.dataset_id.replace('/', '__')}-{stamp}-{uuid.uuid4().hex[:6]}"
     path = Path(args.checkpoint or Path(args.results_dir, "dynamics", f"{name}.dynamics"))
     write_checkpoint(path, header, {"params": params, **norm}, args.overwrite)
     print(
-        f"[dynamics] {epochs} epochs in {time.time() - start:.0f} s; elites {elites.tolist()} (holdout "
-        f"error {errors[elites].mean():.4f}); mean disagreement {mean_disagreement:.4f}; checkpoint: {path}"
+        f"[dynamics] {epochs} epochs in {time.time() - start:.0f} s; elites {elites.tolist()} "
+        f"(holdout error {errors[elites].mean():.4f}); mean disagreement {mean_disagreement:.4f}; "
+        f"checkpoint: {path}"
     )
     return path
 

@@ -617,7 +617,7 @@ def normalise(data, normalize_obs: bool):
 
 
 def evaluation_seed(seed: int, chunk: int = 0) -> int:
-    """The seed of the evaluation after `chunk` chunks (0: the final one) of the run seeded `seed`."""
+    """The seed of a run's evaluation after `chunk` chunks (0: its final evaluation)."""
     return seed * 100_003 + chunk
 
 

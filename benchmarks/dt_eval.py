@@ -1,9 +1,10 @@
-"""DT's evaluation speed, side by side: the full-context forward pass (every token of every worker's window, the
-action read at the newest state token) against the evaluation's forward pass (`newest_only`: the newest action token
-left out, the last block computing the newest state token alone). Rounds interleave the two; medians are printed.
+"""DT's evaluation speed, side by side: the full-context forward pass (every token of every worker's
+window, the action read at the newest state token) against the evaluation's forward pass
+(`newest_only`: the newest action token left out, the last block computing the newest state token
+alone). Rounds interleave the two; medians are printed.
 
-    python benchmarks/dt_eval.py                          # initialised parameters on the embedded Hopper dataset
-    python benchmarks/dt_eval.py --record results/dt-....msgpack --episodes 40
+    python benchmarks/dt_eval.py                          # initialised parameters on the embedded
+    Hopper dataset python benchmarks/dt_eval.py --record results/dt-....msgpack --episodes 40
 """
 
 import time
@@ -34,7 +35,8 @@ def main(bench: Bench):
         raise SystemExit(f"error: {e}") from None
     if rec and rec.meta["algorithm"] != "dt":
         raise SystemExit(
-            f"error: {bench.record} is a {rec.meta['algorithm']} record; this benchmark runs DT records"
+            f"error: {bench.record} is a {rec.meta['algorithm']} record; this benchmark runs DT "
+            "records"
         )
     args = (
         dt.Args(**{k: v for k, v in rec.meta["args"].items() if k in dt.Args.__dataclass_fields__})
@@ -82,7 +84,8 @@ def main(bench: Bench):
     )
     for name, r in rates.items():
         print(
-            f"  {name:13s} median {np.median(r):7,.0f} env-steps/s  (rounds: {', '.join(f'{x:,.0f}' for x in r)})"
+            f"  {name:13s} median {np.median(r):7,.0f} env-steps/s  (rounds: "
+            f"{', '.join(f'{x:,.0f}' for x in r)})"
         )
     return {name: float(np.median(r)) for name, r in rates.items()}
 

@@ -134,8 +134,10 @@ def main(opts: Options) -> None:
                 assert steps == useful and np.array_equal(ours, returns)  # same episodes
                 add(f"evaluate ({backend}), {n} workers", (steps / seconds, steps / seconds))
     raw = statistics.median(r[0] for r in rows["raw physics (mj_step x frame skip)"])
-    print(f"\nHopper-v5, {opts.episodes} episodes of mean length {useful / opts.episodes:.0f} "
-          f"(return {returns.mean():.0f}); medians of {opts.rounds} rounds\n")  # fmt: skip
+    print(
+        f"\nHopper-v5, {opts.episodes} episodes of mean length {useful / opts.episodes:.0f} "
+        f"(return {returns.mean():.0f}); medians of {opts.rounds} rounds\n"
+    )
     print("| what | useful steps/s | total steps/s | useful / raw physics |")
     print("|---|---|---|---|")
     for name, values in rows.items():
@@ -150,9 +152,11 @@ def main(opts: Options) -> None:
     train_s = 1_000_000 / opts.updates_per_s
     for name, rate in (("vector evaluation", old), ("evaluate", best)):
         share = eval_steps / rate / (eval_steps / rate + train_s)
-        print(f"default protocol, {name}: {eval_steps:,.0f} steps at {rate:,.0f}/s = "
-              f"{eval_steps / rate / 60:.0f} min against {train_s / 60:.0f} min of training: "
-              f"{share:.0%} of the run")  # fmt: skip
+        print(
+            f"default protocol, {name}: {eval_steps:,.0f} steps at {rate:,.0f}/s = "
+            f"{eval_steps / rate / 60:.0f} min against {train_s / 60:.0f} min of training: "
+            f"{share:.0%} of the run"
+        )
 
 
 if __name__ == "__main__":

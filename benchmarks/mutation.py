@@ -3,7 +3,8 @@
     pip install -e ".[mutation]"
     python benchmarks/mutation.py --kind catalogue                # every file's known mistakes
     python benchmarks/mutation.py --kind tool --methods td3_bc iql --workers 2
-    python benchmarks/mutation.py --table_only True                    # rewrite the table from saved results
+    python benchmarks/mutation.py --table_only True                    # rewrite the table from
+    saved results
 
 Two kinds of mutant, both of a method file's own code only: its lines outside the shared blocks and
 outside the experiment and logging settings of its Args (the plumbing every file repeats).
@@ -49,12 +50,31 @@ DOCS = REPO / "docs" / "testing.md"
 METHODS = ["bc", "td3_bc", "iql", "rebrac", "sac_n", "edac", "cql", "dt"]
 METHODS += ["mopo", "morel", "combo", "unifloral", "dynamics"]
 
-OPERATORS = [f"core/ReplaceBinaryOperator_{a}_{b}" for a, b in
-             [("Add", "Sub"), ("Sub", "Add"), ("Mul", "Div"), ("Div", "Mul"), ("Pow", "Mul"),
-              ("FloorDiv", "Div"), ("Mod", "FloorDiv")]]  # fmt: skip
-OPERATORS += [f"core/ReplaceComparisonOperator_{a}_{b}" for a, b in
-              [("Lt", "Gt"), ("Gt", "Lt"), ("LtE", "GtE"), ("GtE", "LtE"), ("Eq", "NotEq"),
-               ("NotEq", "Eq"), ("Is", "IsNot"), ("IsNot", "Is")]]  # fmt: skip
+OPERATORS = [
+    f"core/ReplaceBinaryOperator_{a}_{b}"
+    for a, b in [
+        ("Add", "Sub"),
+        ("Sub", "Add"),
+        ("Mul", "Div"),
+        ("Div", "Mul"),
+        ("Pow", "Mul"),
+        ("FloorDiv", "Div"),
+        ("Mod", "FloorDiv"),
+    ]
+]
+OPERATORS += [
+    f"core/ReplaceComparisonOperator_{a}_{b}"
+    for a, b in [
+        ("Lt", "Gt"),
+        ("Gt", "Lt"),
+        ("LtE", "GtE"),
+        ("GtE", "LtE"),
+        ("Eq", "NotEq"),
+        ("NotEq", "Eq"),
+        ("Is", "IsNot"),
+        ("IsNot", "Is"),
+    ]
+]
 OPERATORS += ["core/ReplaceUnaryOperator_USub_UAdd", "core/ReplaceUnaryOperator_Delete_Not"]
 OPERATORS += ["core/NumberReplacer", "core/ReplaceTrueWithFalse", "core/ReplaceFalseWithTrue"]
 OPERATORS += ["core/ReplaceAndWithOr", "core/ReplaceOrWithAnd", "core/AddNot"]
@@ -297,8 +317,16 @@ def tool_mutants(method: str) -> list[Mutant]:
             changed = [b for a, b in zip(lines, new) if a != b] or ["(lines removed)"]
             label = name.removeprefix("core/")
             mutants.append(
-                Mutant(method, "tool", line, lines[line - 1].strip(), " / ".join(c.strip() for c in changed), label, mutated)
-            )  # fmt: skip
+                Mutant(
+                    method,
+                    "tool",
+                    line,
+                    lines[line - 1].strip(),
+                    " / ".join(c.strip() for c in changed),
+                    label,
+                    mutated,
+                )
+            )
     return mutants
 
 
@@ -346,7 +374,9 @@ def run_tests(work: Path, tests: list[str], timeout_s: float) -> tuple[str, str]
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONDONTWRITEBYTECODE": "1"}
     env["JAX_COMPILATION_CACHE_DIR"] = str(work / ".jax-cache")  # what a mutant leaves unchanged
     try:
-        out = subprocess.run(cmd + tests, cwd=work, capture_output=True, text=True, timeout=timeout_s, env=env)  # fmt: skip
+        out = subprocess.run(
+            cmd + tests, cwd=work, capture_output=True, text=True, timeout=timeout_s, env=env
+        )
     except subprocess.TimeoutExpired:
         return "timeout", ""
     if out.returncode == 0:
@@ -361,7 +391,9 @@ def test_mutants(mutants: list[Mutant], opts: Options) -> None:
     free = [make_workdir(root, i) for i in range(opts.workers)]
     lock, done, start = threading.Lock(), [0], time.time()
     files = {m.method: (REPO / "algorithms" / f"{m.method}.py").read_text() for m in mutants}
-    baselines = [Mutant(method, "none", 0, "", "", "unmutated", source) for method, source in files.items()]  # fmt: skip
+    baselines = [
+        Mutant(method, "none", 0, "", "", "unmutated", source) for method, source in files.items()
+    ]
 
     def one(mutant: Mutant):
         with lock:
@@ -381,14 +413,20 @@ def test_mutants(mutants: list[Mutant], opts: Options) -> None:
                     done[0] += 1
                     rate = done[0] / (time.time() - start)
                     eta = (len(mutants) - done[0]) / rate / 60
-                    print(f"[mutation] {done[0]}/{len(mutants)} {mutant.method}:{mutant.line} "
-                          f"{mutant.outcome} {mutant.killed_by} ({mutant.seconds:.0f} s) | ETA {eta:.0f} min", flush=True)  # fmt: skip
+                    print(
+                        f"[mutation] {done[0]}/{len(mutants)} {mutant.method}:{mutant.line} "
+                        f"{mutant.outcome} {mutant.killed_by} ({mutant.seconds:.0f} s) | ETA "
+                        f"{eta:.0f} min",
+                        flush=True,
+                    )
 
     with ThreadPoolExecutor(opts.workers) as pool:
         list(pool.map(one, baselines))  # an unmutated file must pass its tests
         for b in baselines:
             if b.outcome != "survived":
-                raise SystemExit(f"error: {b.method}'s tests fail without a mutant ({b.outcome}: {b.killed_by})")  # fmt: skip
+                raise SystemExit(
+                    f"error: {b.method}'s tests fail without a mutant ({b.outcome}: {b.killed_by})"
+                )
         print(f"[mutation] every file passes its tests unmutated ({time.time() - start:.0f} s)")
         start = time.time()
         list(pool.map(one, mutants))
@@ -432,8 +470,10 @@ def table(out: Path, before: Path) -> str:
         "|---|---|---|---|",
     ]
     for method in METHODS:
-        cells = [score_line(r[f"{method}-{k}"]) if f"{method}-{k}" in r else "not run"
-                 for r, k in ((earlier, "catalogue"), (results, "catalogue"), (results, "tool"))]  # fmt: skip
+        cells = [
+            score_line(r[f"{method}-{k}"]) if f"{method}-{k}" in r else "not run"
+            for r, k in ((earlier, "catalogue"), (results, "catalogue"), (results, "tool"))
+        ]
         lines.append(f"| {method} | {' | '.join(cells)} |")
     lines += ["", "Catalogue (each mutant and the test that kills it):", ""]
     lines += ["| file:line | mutated line | models | killed by |", "|---|---|---|---|"]
@@ -446,8 +486,12 @@ def table(out: Path, before: Path) -> str:
                 )
             mutated = r["mutated"].replace("|", "\\|")
             lines.append(f"| {method}:{r['line']} | `{mutated}` | {r['models']} | {verdict} |")
-    survivors = [(method, r) for method in METHODS for r in results.get(f"{method}-tool", [])
-                 if r["outcome"] == "survived"]  # fmt: skip
+    survivors = [
+        (method, r)
+        for method in METHODS
+        for r in results.get(f"{method}-tool", [])
+        if r["outcome"] == "survived"
+    ]
     lines += [
         "",
         "Tool survivors (each with the reason it cannot change an output, or unexplained):",
@@ -478,9 +522,16 @@ def main(opts: Options) -> None:
         make = catalogue_mutants if opts.kind == "catalogue" else tool_mutants
         mutants = [m for method in opts.methods for m in make(method)[: opts.limit]]
         if opts.rerun:  # e.g. the learning tests on what the fast tests left
-            rows = [r for p in (REPO / opts.rerun).glob(f"*-{opts.kind}.json") for r in json.loads(p.read_text())]  # fmt: skip
-            keep = {(r["method"], r["line"], r["mutated"]) for r in rows
-                    if re.search(opts.rerun_if, f"{r['outcome']} {r['killed_by']}")}  # fmt: skip
+            rows = [
+                r
+                for p in (REPO / opts.rerun).glob(f"*-{opts.kind}.json")
+                for r in json.loads(p.read_text())
+            ]
+            keep = {
+                (r["method"], r["line"], r["mutated"])
+                for r in rows
+                if re.search(opts.rerun_if, f"{r['outcome']} {r['killed_by']}")
+            }
             mutants = [m for m in mutants if (m.method, m.line, m.mutated) in keep]
         print(f"[mutation] {len(mutants)} {opts.kind} mutants of {', '.join(opts.methods)}")
         test_mutants(mutants, opts)

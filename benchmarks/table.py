@@ -1,11 +1,14 @@
-"""One table: every method at its paper settings, 1 and N policies in one compiled program, on this machine.
+"""One table: every method at its paper settings, 1 and N policies in one compiled program, on this
+machine.
 
     python benchmarks/table.py                            # CPU: N = 1, 4, 8
-    python benchmarks/table.py --policies 1 8 20 --scale 10   # a GPU (benchmarks/gpu.sh): longer chunks
+    python benchmarks/table.py --policies 1 8 20 --scale 10   # a GPU (benchmarks/gpu.sh): longer
+    chunks
 
-Each row is benchmarks/throughput.py for one (method, N): steady updates/s of each policy and in all, the 1M-update
-time, matmul FLOP/s against the machine's f32 matmul peak (measured in the same call), and evaluation env-steps/s with synchronous and subprocess workers.
-The model-based methods need a world model for the dataset; one is trained first (5 epochs) if there is none.
+Each row is benchmarks/throughput.py for one (method, N): steady updates/s of each policy and in
+all, the 1M-update time, matmul FLOP/s against the machine's f32 matmul peak (measured in the same
+call), and evaluation env-steps/s with synchronous and subprocess workers. The model-based methods
+need a world model for the dataset; one is trained first (5 epochs) if there is none.
 """
 
 import subprocess
@@ -69,7 +72,8 @@ def main(t: Table):
             )
             rows.append((method, n, throughput.run(bench, [])))
     print(
-        "\n| method | N | updates/s, each policy | policy-updates/s | vs N=1 | 1M updates, min | matmul GFLOP/s | of peak | env-steps/s sync / async |"
+        "\n| method | N | updates/s, each policy | policy-updates/s | vs N=1 | 1M updates, min "
+        "| matmul GFLOP/s | of peak | env-steps/s sync / async |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
     single = {m: f["policy_updates_per_s"] for m, n, f in rows if n == 1}
@@ -77,9 +81,11 @@ def main(t: Table):
         gflops = f["flops_per_update"] * f["policy_updates_per_s"] / 1e9
         print(
             f"| {method} | {n} | {f['updates_per_s']:,.1f} | {f['policy_updates_per_s']:,.1f} | "
-            f"{f['policy_updates_per_s'] / single.get(method, f['policy_updates_per_s']):.2f}x | {1e6 / f['updates_per_s'] / 60:,.1f} | "
+            f"{f['policy_updates_per_s'] / single.get(method, f['policy_updates_per_s']):.2f}x "
+            f"| {1e6 / f['updates_per_s'] / 60:,.1f} | "
             f"{gflops:,.1f} | {gflops * 1e9 / f['matmul_peak_flops']:.0%} | "
-            f"{f.get('env_steps_per_s_sync', f['env_steps_per_s']):,.0f} / {f.get('env_steps_per_s_async', float('nan')):,.0f} |"
+            f"{f.get('env_steps_per_s_sync', f['env_steps_per_s']):,.0f} / "
+            f"{f.get('env_steps_per_s_async', float('nan')):,.0f} |"
         )
     print(f"\ntotal {time.time() - start:.0f} s")
 

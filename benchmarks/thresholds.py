@@ -1,7 +1,9 @@
-"""The learning tests' margins, measured: every learning test over several seeds of the correct method.
+"""The learning tests' margins, measured: every learning test over several seeds of the correct
+method.
 
     python benchmarks/thresholds.py                      # seeds 0-4, every learning test
-    python benchmarks/thresholds.py --tests tests/test_model_free.py::test_ensemble_methods_beat_the_random_dataset
+    python benchmarks/thresholds.py --tests
+    tests/test_model_free.py::test_ensemble_methods_beat_the_random_dataset
 
 A learning test asserts that a run's mean return beats a baseline (the dataset's mean return, or
 90% of the expert's) by more than a margin, `min_gain`. A margin is only as strong as its distance
@@ -63,8 +65,10 @@ def main(opts: Options) -> None:
     for seed in opts.seeds:
         for test, figures in run_seed(seed, opts.tests).items():
             per_test[test][seed] = figures
-    print(f"\n| test | gain per seed ({', '.join(map(str, opts.seeds))}; - : no figure) | smallest | "
-          f"{opts.share:.0%} of it | margin used |")  # fmt: skip
+    print(
+        f"\n| test | gain per seed ({', '.join(map(str, opts.seeds))}; - : no figure) | smallest | "
+        f"{opts.share:.0%} of it | margin used |"
+    )
     print("|---|---|---|---|---|")
     for test, seeds in sorted(per_test.items()):
         seeds = {s: f for s, f in seeds.items() if "achieved" in f}  # a run that errored has none
@@ -76,7 +80,10 @@ def main(opts: Options) -> None:
         cells = ", ".join(
             f"{g:.1f}" + ("!" if f["failed"] else "") for g, f in zip(gains, seeds.values())
         )
-        print(f"| {test.split('.')[-1]} | {cells} | {min(gains):.1f} | {opts.share * min(gains):.1f} | {used:.1f} |")  # fmt: skip
+        print(
+            f"| {test.split('.')[-1]} | {cells} | {min(gains):.1f} | "
+            f"{opts.share * min(gains):.1f} | {used:.1f} |"
+        )
     print("(! marks a seed whose test failed at the margin used)")
 
 

@@ -1,8 +1,9 @@
-"""Throughput of a method file: compile time, steady-state updates/s and gradient steps/s, matmul FLOP/s against this machine's
-measured f32 matmul peak, evaluation env-steps/s, peak memory.
+"""Throughput of a method file: compile time, steady-state updates/s and gradient steps/s, matmul
+FLOP/s against this machine's measured f32 matmul peak, evaluation env-steps/s, peak memory.
 
     python benchmarks/throughput.py --method td3_bc
-    python benchmarks/throughput.py --method bc --dataset hopper-medium --chunks 5 --chunk_updates 1000
+    python benchmarks/throughput.py --method bc --dataset hopper-medium --chunks 5 --chunk_updates
+    1000
 
 Any method file plugs in: it only needs the shared blocks plus create_state / make_train_step /
 make_act, which every method file defines; N policies are packed into one program as the runner
@@ -124,11 +125,12 @@ def run(bench: Bench, method_argv: list[str]):
     stats = device.memory_stats() or {}
     peak_device = stats.get("peak_bytes_in_use")
     print(
-        f"method {bench.method} | dataset {info.dataset_id} ({len(data.obs)} transitions) | device {device.platform}"
+        f"method {bench.method} | dataset {info.dataset_id} ({len(data.obs)} transitions) | "
+        f"device {device.platform}"
     )
     print(
-        f"  batch {args.batch_size} | compile {compile_time:.1f} s | steady {steady:,.0f} updates/s "
-        f"({1e3 / steady:.2f} ms/update; {1e6 / steady / 60:.1f} min per 1M updates)"
+        f"  batch {args.batch_size} | compile {compile_time:.1f} s | steady {steady:,.0f} "
+        f"updates/s ({1e3 / steady:.2f} ms/update; {1e6 / steady / 60:.1f} min per 1M updates)"
         + (
             f" for each of {n} policies in one program: {n * steady:,.1f} policy-updates/s in all"
             if n > 1
@@ -141,8 +143,10 @@ def run(bench: Bench, method_argv: list[str]):
     )
     if flops:
         print(
-            f"  {flops / 1e6:,.2f} matmul MFLOP per update (counted from the jaxpr) -> {n * flops * steady / 1e9:,.2f} GFLOP/s, "
-            f"{n * flops * steady / peak:.0%} of this machine's f32 matmul peak ({peak / 1e9:,.1f} GFLOP/s, measured now)"
+            f"  {flops / 1e6:,.2f} matmul MFLOP per update (counted from the jaxpr) -> "
+            f"{n * flops * steady / 1e9:,.2f} GFLOP/s, "
+            f"{n * flops * steady / peak:.0%} of this machine's f32 matmul peak ({peak / 1e9:,.1f} "
+            "GFLOP/s, measured now)"
         )
     print(
         f"  evaluation ({bench.eval_workers} workers): "
@@ -168,10 +172,10 @@ def run(bench: Bench, method_argv: list[str]):
 
 
 def update_flops(m, args, state, data) -> float:
-    """Matmul FLOPs of one update, counted from its jaxpr: every dot_general, each scan body times its length, a cond
-    at its cheaper branch, so a model-based update leaves out the rollout it runs once every rollout_interval updates.
-    (XLA's cost analysis counts a loop body once: it gives TD3-BC's update with 1, 2 or 4 critic steps the same
-    498.65 MFLOP.)"""
+    """Matmul FLOPs of one update, counted from its jaxpr: every dot_general, each scan body times
+    its length, a cond at its cheaper branch, so a model-based update leaves out the rollout it runs
+    once every rollout_interval updates. (XLA's cost analysis counts a loop body once: it gives
+    TD3-BC's update with 1, 2 or 4 critic steps the same 498.65 MFLOP.)"""
 
     def count(jaxpr) -> float:
         total = 0.0
@@ -197,7 +201,8 @@ def update_flops(m, args, state, data) -> float:
 
 
 def matmul_peak_flops(n: int = 2048, repeats: int = 5) -> float:
-    """The best of `repeats` timed n x n f32 matmuls on the default device: what this machine reaches at best."""
+    """The best of `repeats` timed n x n f32 matmuls on the default device: what this machine
+    reaches at best."""
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
     matmul = jax.jit(lambda x: x @ x)
     jax.block_until_ready(matmul(a))

@@ -1,11 +1,13 @@
-"""Updates/s of unifloral.py under each prior method's config against that method's own file, in one run.
+"""Updates/s of unifloral.py under each prior method's config against that method's own file, in one
+run.
 
-    python benchmarks/unifloral.py                       # every prior method at its paper settings, embedded dataset
-    python benchmarks/unifloral.py --methods td3_bc iql --chunk_updates 500
+    python benchmarks/unifloral.py                       # every prior method at its paper settings,
+    embedded dataset python benchmarks/unifloral.py --methods td3_bc iql --chunk_updates 500
 
-Each method's standalone Args are its defaults; the unified run is configs/unifloral/<method>.yaml carrying the same
-settings (the pair the equivalence tests compare). The two compiled programs run interleaved, and the median of
-`--repeats` timed chunks is reported, so the machine's drift hits both alike.
+Each method's standalone Args are its defaults; the unified run is configs/unifloral/<method>.yaml
+carrying the same settings (the pair the equivalence tests compare). The two compiled programs run
+interleaved, and the median of `--repeats` timed chunks is reported, so the machine's drift hits
+both alike.
 """
 
 import sys
@@ -62,7 +64,8 @@ def main(bench: Bench):
         rates = [bench.chunk_updates / np.median(t) for t in times]
         rows.append((name, *rates))
         print(
-            f"{name:8s} standalone {rates[0]:8.1f} updates/s | unifloral {rates[1]:8.1f} updates/s | "
+            f"{name:8s} standalone {rates[0]:8.1f} updates/s | unifloral {rates[1]:8.1f} "
+            "updates/s | "
             f"ratio {rates[1] / rates[0]:.2f}",
             flush=True,
         )

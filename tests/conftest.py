@@ -19,9 +19,10 @@ REPO = Path(__file__).resolve().parents[1]
 _ROOT = tempfile.mkdtemp(prefix="unifloral-minari-")
 os.environ["MINARI_DATASETS_PATH"] = _ROOT  # before anything touches minari
 os.environ.setdefault("WANDB_SILENT", "true")
-# The tests compile the same small programs many times, here and in the method processes they start: a session-wide
-# on-disk cache of compiled programs (the same executable on a hit, so the same numbers) saves most of that time.
-# One per test process, unless the caller names one (benchmarks/mutation.py: one per worker, across its mutants).
+# The tests compile the same small programs many times, here and in the method processes they start:
+# a session-wide on-disk cache of compiled programs (the same executable on a hit, so the same
+# numbers) saves most of that time. One per test process, unless the caller names one
+# (benchmarks/mutation.py: one per worker, across its mutants).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="unifloral-jax-cache-"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
@@ -47,8 +48,9 @@ def pytest_addoption(parser):
 @pytest.fixture
 def learned(request, record_property):
     """(seed, check) for a learning test: check(achieved, baseline, min_gain) asserts the run's mean
-    return beat `baseline` by more than `min_gain`, a margin set by measurement (benchmarks/thresholds.py:
-    70% of the smallest gain of five seeds of the correct method), and records the figures."""
+    return beat `baseline` by more than `min_gain`, a margin set by measurement
+    (benchmarks/thresholds.py: 70% of the smallest gain of five seeds of the correct method), and
+    records the figures."""
     seed = request.config.getoption("learning_seed")
 
     def check(achieved, baseline, min_gain):
@@ -62,12 +64,14 @@ def learned(request, record_property):
 
 
 def pytest_xdist_auto_num_workers(config):
-    """`-n auto` (pyproject.toml): one test process more than cores, since tests wait on the processes they start and on
-    environment steps; at most 4 (each holds JAX and its fixture datasets). on 2 cores 3 processes finish sooner than 2."""
+    """`-n auto` (pyproject.toml): one test process more than cores, since tests wait on the
+    processes they start and on environment steps; at most 4 (each holds JAX and its fixture
+    datasets). on 2 cores 3 processes finish sooner than 2."""
     return min(4, (os.cpu_count() or 1) + 1)
 
 
-# Changed lines of `diff parent child` in the paper's released code: no child of ours may add more (README's table).
+# Changed lines of `diff parent child` in the paper's released code: no child of ours may add more
+# (README's table).
 RELEASED_DIFF = {
     ("bc", "td3_bc"): 142,
     ("td3_bc", "rebrac"): 84,
@@ -96,7 +100,8 @@ PENDULUM_GAINS = np.array([1.0, 20.0, 2.0, 2.0])  # linear state feedback: balan
 
 
 def pendulum_controller(noise: float, gain: float = 1.0):
-    """Policy factory (env -> policy(obs, rng)) for the linear controller (gains scaled by `gain`) plus Gaussian noise."""
+    """Policy factory (env -> policy(obs, rng)) for the linear controller (gains scaled by `gain`)
+    plus Gaussian noise."""
     return lambda env: (
         lambda obs, rng: np.clip([gain * PENDULUM_GAINS @ obs + noise * rng.normal()], -3.0, 3.0)
     )
@@ -108,7 +113,8 @@ def random_policy(env):
 
 
 def make_fixture(dataset_id, env_id, policies, steps, seed=0, env_kwargs=None, refs=(None, None)):
-    """Concatenate whole episodes of each (policy factory, steps) pair and write them with minari."""
+    """Concatenate whole episodes of each (policy factory, steps) pair and write them with
+    minari."""
     if dataset_id in _built:
         return dataset_id
     env = gym.make(env_id, **(env_kwargs or {}))
@@ -136,7 +142,8 @@ def episode_mean_return(dataset_id):
 
 @pytest.fixture(scope="session")
 def pendulum_model(pendulum_random, tmp_path_factory):
-    """(results_dir, checkpoint): a small ensemble trained on the random InvertedPendulum fixture (seconds)."""
+    """(results_dir, checkpoint): a small ensemble trained on the random InvertedPendulum fixture
+    (seconds)."""
     results = tmp_path_factory.mktemp("model-based")
     dynamics = load_method("dynamics")
     args = dict(num_epochs=60, patience=10, num_layers=3, layer_size=64, batch_size=64)
@@ -165,7 +172,8 @@ def pendulum_expert():
 
 @pytest.fixture(scope="session")
 def pendulum_mixed():
-    """Expert episodes plus noisy-controller episodes: the dataset's mean return is far below 200."""
+    """Expert episodes plus noisy-controller episodes: the dataset's mean return is far below
+    200."""
     return make_fixture(
         "unifloral-test/invertedpendulum/mixed-v0",
         PENDULUM["env_id"],
@@ -178,8 +186,9 @@ def pendulum_mixed():
 
 @pytest.fixture(scope="session")
 def pendulum_expert_and_weak():
-    """Expert episodes (return 200) and a weak controller's (5% of the gains: it topples the pole after ~75 steps). Two
-    behaviours a return-conditioned policy can tell apart, unlike pure action noise, which no deterministic policy imitates."""
+    """Expert episodes (return 200) and a weak controller's (5% of the gains: it topples the pole
+    after ~75 steps). Two behaviours a return-conditioned policy can tell apart, unlike pure action
+    noise, which no deterministic policy imitates."""
     return make_fixture(
         "unifloral-test/invertedpendulum/expert-weak-v0",
         PENDULUM["env_id"],

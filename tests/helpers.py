@@ -24,8 +24,9 @@ UNIFLORAL_NAMES = {
 }  # standalone name -> unifloral switch
 
 
-# What turns a configs/unifloral/ config (the paper's table and the released unified file's fixed choices) into the
-# standalone file of the same name (the released standalone file's defaults), where the two disagree.
+# What turns a configs/unifloral/ config (the paper's table and the released unified file's fixed
+# choices) into the standalone file of the same name (the released standalone file's defaults),
+# where the two disagree.
 STANDALONE = {
     "bc": {"init": "default", "bc_mean_over_actions": True},
     "td3_bc": {"init": "default", "bc_mean_over_actions": True},
@@ -35,7 +36,8 @@ STANDALONE = {
 
 
 def unifloral_config_args(name: str, **values):
-    """unifloral.py's Args from configs/unifloral/<name>.yaml's fixed settings plus `values` (for the swept ones)."""
+    """unifloral.py's Args from configs/unifloral/<name>.yaml's fixed settings plus `values` (for
+    the swept ones)."""
     spec = yaml.safe_load((CONFIGS / "unifloral" / f"{name}.yaml").read_text())["parameters"]
     fixed = {
         k: tuple(s["value"]) if isinstance(s["value"], list) else s["value"]
@@ -46,8 +48,9 @@ def unifloral_config_args(name: str, **values):
 
 
 def unifloral_args(name: str, standalone):
-    """The config `name` carrying a standalone run's method settings (its Args from `lr` on), in unifloral's names,
-    with the STANDALONE switches: the unified run that reproduces that standalone run."""
+    """The config `name` carrying a standalone run's method settings (its Args from `lr` on), in
+    unifloral's names, with the STANDALONE switches: the unified run that reproduces that standalone
+    run."""
     fields = [f.name for f in dataclasses.fields(standalone)]
     values = {"num_updates": standalone.num_updates, **STANDALONE.get(name, {})}
     for field in fields[fields.index("lr") :]:

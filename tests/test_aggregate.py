@@ -1,5 +1,5 @@
-"""Aggregates across datasets at each tuning budget (rliable): IQM, optimality gap, profiles, probability of
-improvement, and which datasets enter them."""
+"""Aggregates across datasets at each tuning budget (rliable): IQM, optimality gap, profiles,
+probability of improvement, and which datasets enter them."""
 
 import csv
 
@@ -34,7 +34,8 @@ def test_iqm_and_optimality_gap_equal_hand_computed_values_and_intervals_are_rli
 
 
 def synthetic_curves(offsets: dict, datasets=("a", "b", "c"), repeats=200, max_pulls=100, seed=0):
-    """(method, dataset) -> (repeats, max_pulls) curve of scores around 50 + offset, noisy across repeats."""
+    """(method, dataset) -> (repeats, max_pulls) curve of scores around 50 + offset, noisy across
+    repeats."""
     rng = np.random.default_rng(seed)
     return {
         (m, d): 50 + off + rng.normal(0, 5, (repeats, max_pulls))
@@ -67,8 +68,9 @@ def test_identical_methods_improve_on_each_other_with_probability_one_half(tmp_p
 
 
 def test_the_budget_axis_means_what_it_says(tmp_path):
-    """A distractor (mean 90, best single episode 180) beats the best policy (100 every episode) early; only many
-    pulls tell them apart, so the IQM over three datasets is higher after 100 pulls than after 1."""
+    """A distractor (mean 90, best single episode 180) beats the best policy (100 every episode)
+    early; only many pulls tell them apart, so the IQM over three datasets is higher after 100 pulls
+    than after 1."""
     curves = {}
     for i, d in enumerate("abc"):
         arms = [[100.0] * 10, [0.0, 180.0] * 5, [20.0 + i] * 10, [10.0] * 10]

@@ -1,5 +1,6 @@
-"""The evaluation protocol from Python: records as a DataFrame and the bandit on an array (the released script's
-`load_results_dataframe` and `bootstrap_bandit_trials`, with its names, defaults and keys)."""
+"""The evaluation protocol from Python: records as a DataFrame and the bandit on an array (the
+released script's `load_results_dataframe` and `bootstrap_bandit_trials`, with its names, defaults
+and keys)."""
 
 import csv
 import re
@@ -47,7 +48,8 @@ def test_both_functions_are_importable_from_the_top_level_and_their_modules():
 
 
 def test_the_commands_curve_is_the_functions_on_the_groups_score_matrix(tmp_path):
-    """Two groups, ragged episode counts: each group's CSV curve equals the function's, exactly, for the same seed."""
+    """Two groups, ragged episode counts: each group's CSV curve equals the function's, exactly, for
+    the same seed."""
     rng = np.random.default_rng(0)
     for algorithm, base in (("td3_bc", 60.0), ("bc", 40.0)):
         for k in range(5):
@@ -157,7 +159,8 @@ def test_the_dataframe_has_a_row_per_record_and_a_column_per_argument(tmp_path):
 
 
 def test_the_docs_example_runs_on_a_results_folder(tmp_path, monkeypatch, capsys):
-    """docs/protocol.md's Python example: the DataFrame, the best learning rate, the bandit on one group's array."""
+    """docs/protocol.md's Python example: the DataFrame, the best learning rate, the bandit on one
+    group's array."""
     text = (REPO / "docs" / "protocol.md").read_text()
     example = next(
         b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "bootstrap_bandit_trials" in b

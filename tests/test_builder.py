@@ -1,4 +1,5 @@
-"""The offline dataset builder: SAC behaviour policy -> real Minari datasets, and rebuilds from saved weights."""
+"""The offline dataset builder: SAC behaviour policy -> real Minari datasets, and rebuilds from
+saved weights."""
 
 import subprocess
 import sys
@@ -69,7 +70,8 @@ def test_builder_writes_ref_scores_and_medium_beats_random(tmp_path, capsys):
 
 
 def test_embedded_default_builds_offline_and_loads():
-    """The shipped Hopper-v5 behaviour policy rebuilds the default dataset with no network or training."""
+    """The shipped Hopper-v5 behaviour policy rebuilds the default dataset with no network or
+    training."""
     bc = load_method("bc")
     data, info = bc.load_dataset(bc.Args().dataset)
     assert info.dataset_id == "unifloral-local/hopper/medium-v0" and info.env_spec.id == "Hopper-v5"
@@ -123,8 +125,8 @@ def test_corrupt_weights_give_a_clear_error(tmp_path):
 
 
 def test_two_processes_asking_for_one_local_dataset_build_it_once(tmp_path):
-    """Two sweep workers needing the same embedded dataset on first use: one builds it, the other waits for it and
-    uses it (before, the second failed with "already exists locally")."""
+    """Two sweep workers needing the same embedded dataset on first use: one builds it, the other
+    waits for it and uses it (before, the second failed with "already exists locally")."""
     did = "unifloral-local/hopper/medium-v7"
     cmd = [
         sys.executable,

@@ -1,5 +1,5 @@
-"""Every method's settings default to the paper's configuration (docs/settings.md): a changed default
-changes every run that does not set it, and no other test would see it."""
+"""Every method's settings default to the paper's configuration (docs/settings.md): a changed
+default changes every run that does not set it, and no other test would see it."""
 
 import dataclasses
 

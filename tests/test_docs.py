@@ -1,13 +1,16 @@
 """Docs that cannot rot: every shell command in README.md and docs/ is checked.
 
-- Every `python` command is parsed by its own program: the file or module runs as `__main__` until its command line
-  is parsed (tyro, with the program's own argument handling), so an unknown flag or a value of the wrong type fails.
-  Files the command names in the repository must exist; `pip install` extras must be in pyproject.toml.
-- Commands in a block fenced as ```bash tested run, with a tiny budget appended (the last value of a flag wins), on
-  small real Minari datasets stored under the ids the commands name, in a Minari root of their own. Their start-up
-  must print no third-party warning, and the Adroit reward notice only for an Adroit dataset.
-- Every `diff` runs, and a number in its comment must be its count of changed lines; the README's method table and
-  shared-block count are checked against the files and the released counts the diff test holds.
+- Every `python` command is parsed by its own program: the file or module runs as `__main__` until
+  its command line is parsed (tyro, with the program's own argument handling), so an unknown flag or
+  a value of the wrong type fails. Files the command names in the repository must exist; `pip
+  install` extras must be in pyproject.toml.
+- Commands in a block fenced as ```bash tested run, with a tiny budget appended (the last value of a
+  flag wins), on small real Minari datasets stored under the ids the commands name, in a Minari root
+  of their own. Their start-up must print no third-party warning, and the Adroit reward notice only
+  for an Adroit dataset.
+- Every `diff` runs, and a number in its comment must be its count of changed lines; the README's
+  method table and shared-block count are checked against the files and the released counts the diff
+  test holds.
 """
 
 import contextlib
@@ -49,7 +52,10 @@ TINY = [
     "--batch_size",
     "16",
 ]  # appended to a tested method command: seconds, not hours
-ROBOTICS_NOTICE = "AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1, AdroitHandDoorDense-v1 environment's reward"
+ROBOTICS_NOTICE = (
+    "AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1, AdroitHandDoorDense-v1 environment's "
+    "reward"
+)
 
 
 class Command(NamedTuple):
@@ -106,7 +112,8 @@ def parse_only(real_cli):
 
 
 def parse_python(argv: list[str], monkeypatch) -> object:
-    """Run `python ARGV` in this process up to its tyro parse; returns what the parse gave (SystemExit: a bad flag)."""
+    """Run `python ARGV` in this process up to its tyro parse; returns what the parse gave
+    (SystemExit: a bad flag)."""
     if argv[0] == "-m":
         target, args, run = (
             argv[1],
@@ -156,7 +163,8 @@ def parse_python(argv: list[str], monkeypatch) -> object:
 
 
 def parse_runner(args: list[str]):
-    """The runner splits its own flags from the method file's and parses both (--help exits cleanly)."""
+    """The runner splits its own flags from the method file's and parses both (--help exits
+    cleanly)."""
     from unifloral_kit import run
 
     stderr = io.StringIO()
@@ -188,7 +196,8 @@ def test_every_command_of_the_docs_names_real_programs_flags_and_files(command, 
         if argv[1] == "-m" and (
             argv[2] == "unifloral_kit.shared_blocks" or not argv[2].startswith("unifloral_kit")
         ):
-            # pytest, or the copy tool (no options; running it would rewrite the method files): the module exists
+            # pytest, or the copy tool (no options; running it would rewrite the method files): the
+            # module exists
             assert importlib.util.find_spec(argv[2]) and all((REPO / a).exists() for a in argv[3:])
             return
         parse_python(argv[1:], monkeypatch)
@@ -317,7 +326,8 @@ def test_tested_commands_run_and_start_quietly(command, docs_root, tmp_path):
 
 
 def test_the_install_puts_one_package_of_ours_on_the_path():
-    """One top-level package, named so that no method file run as a script (its folder first on the path) shadows it."""
+    """One top-level package, named so that no method file run as a script (its folder first on the
+    path) shadows it."""
     top_level = (
         importlib.metadata.distribution("unifloral").read_text("top_level.txt") or ""
     ).split()

@@ -1,4 +1,5 @@
-"""Decision Transformer: the causal mask, returns-to-go and windows, per-worker contexts, learning, conditioning."""
+"""Decision Transformer: the causal mask, returns-to-go and windows, per-worker contexts, learning,
+conditioning."""
 
 import jax
 import jax.numpy as jnp
@@ -71,9 +72,10 @@ def toy_episodes():
 
 
 def test_returns_to_go_and_windows_stay_inside_their_episode():
-    """Windows run from a uniformly drawn step to at most K steps on, cut at the episode's end: with K = 2 each step
-    of the 3-step episode is in windows drawn from it and from the step before, so the later steps weigh as much as
-    the first ones do in the DT code's sampling (only an episode's first step is in fewer windows)."""
+    """Windows run from a uniformly drawn step to at most K steps on, cut at the episode's end: with
+    K = 2 each step of the 3-step episode is in windows drawn from it and from the step before, so
+    the later steps weigh as much as the first ones do in the DT code's sampling (only an episode's
+    first step is in fewer windows)."""
     data = toy_episodes()
     rtg = dt.returns_to_go(data.reward, data.timestep)
     np.testing.assert_allclose(rtg, [6.0, 5.0, 3.0, 30.0, 20.0])  # by hand, per episode
@@ -101,7 +103,8 @@ def test_returns_to_go_and_windows_stay_inside_their_episode():
                 w_rtg[b, valid[b]],
                 np.asarray(rtg)[np.asarray(data.obs[:, 0]) == episode][timestep[b, valid[b]]],
             )
-    # Each step's share of the loss (its count over windows, K = 2): equal for all but an episode's first step.
+    # Each step's share of the loss (its count over windows, K = 2): equal for all but an episode's
+    # first step.
     counts = np.zeros(5)
     w_rtg, obs, _, timestep, valid = dt.sample_windows(
         data, rtg, ends, 20_000, 2, jax.random.PRNGKey(1)
@@ -119,7 +122,8 @@ def untrained(params):
 
 
 def test_each_worker_keeps_its_own_context(pendulum_random):
-    """Two workers, episodes of different lengths: each context counts its own steps and restarts with its own episode."""
+    """Two workers, episodes of different lengths: each context counts its own steps and restarts
+    with its own episode."""
     _, info = dt.load_dataset(pendulum_random)
     seen, rng = [], np.random.default_rng(0)
 
@@ -146,7 +150,8 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
             # reward 1 a step, scaled by 0.01
             np.testing.assert_allclose(rtg[i, -1], 0.5 - 0.01 * t, atol=1e-6)
             assert (action[i, -1] == 0).all()  # the newest step's action is not taken yet
-    # Reward 1 a step, 0 on the step that topples the pole: each worker's first return is its first episode's length - 1.
+    # Reward 1 a step, 0 on the step that topples the pole: each worker's first return is its first
+    # episode's length - 1.
     assert (returns[0], returns[3]) == (starts[0][1] - 1, starts[1][1] - 1)
 
 
@@ -170,7 +175,8 @@ def test_dt_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path, learned)
 
 
 def test_a_higher_target_return_gives_a_higher_return(pendulum_expert_and_weak, tmp_path):
-    """Conditioned on the expert's return it balances; on the weak controller's, it imitates the weak controller."""
+    """Conditioned on the expert's return it balances; on the weak controller's, it imitates the
+    weak controller."""
     args = dt.Args(
         dataset=pendulum_expert_and_weak,
         num_updates=2000,
@@ -197,8 +203,9 @@ def test_a_higher_target_return_gives_a_higher_return(pendulum_expert_and_weak, 
 
 
 def test_the_evaluation_forward_pass_equals_the_full_context(pendulum_expert):
-    """The evaluation's forward pass (the newest step's action only) gives the full-context model's action for the
-    newest step, on every context an evaluation meets: padded ones at an episode's start and full windows later."""
+    """The evaluation's forward pass (the newest step's action only) gives the full-context model's
+    action for the newest step, on every context an evaluation meets: padded ones at an episode's
+    start and full windows later."""
     args = dt.Args(**{**SMALL, "num_layers": 2, "context_len": 4}, dropout=0.0)
     _, info = dt.load_dataset(pendulum_expert)
     model, inputs = (

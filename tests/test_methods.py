@@ -52,8 +52,9 @@ def test_td3_bc_beats_the_dataset(pendulum_mixed, tmp_path, learned):
 
 
 def test_td3_bc_critic_loss_falls(pendulum_mixed):
-    """Per-update losses from the method's own compiled step: the first updates vs the last ones. A short horizon
-    (gamma 0.5) lets the bootstrapped target settle within the budget; at 0.99 the values are still growing."""
+    """Per-update losses from the method's own compiled step: the first updates vs the last ones. A
+    short horizon (gamma 0.5) lets the bootstrapped target settle within the budget; at 0.99 the
+    values are still growing."""
     data, _ = td3_bc.load_dataset(pendulum_mixed)
     args = td3_bc.Args(hidden_dims=(64, 64), batch_size=64, gamma=0.5)
     state = td3_bc.create_state(
@@ -238,8 +239,9 @@ def test_shared_blocks_are_identical_in_every_method_file():
 
 
 def test_the_method_comes_first_and_the_shared_blocks_stay_short():
-    """Docstring, imports, Args, the method (networks ... make_act), then the shared evaluation and training loop:
-    at most 130 lines (422 when the dataset loader, the record writer and the runner's features were in every file)."""
+    """Docstring, imports, Args, the method (networks ... make_act), then the shared evaluation and
+    training loop: at most 130 lines (422 when the dataset loader, the record writer and the
+    runner's features were in every file)."""
     for f in method_files():
         text = f.read_text()
         order = [
@@ -261,8 +263,9 @@ def shared_block_lines(text: str) -> int:
     return sum(block.count("\n") + 1 for block in extract_blocks(text).values())
 
 
-# Lines of the paper's released file for each method (BC's, TD3-BC's, ...): none of ours may be longer. DT has no
-# released file (450 is its budget); unifloral's 760 is the released 699 plus the switches the released file lacks.
+# Lines of the paper's released file for each method (BC's, TD3-BC's, ...): none of ours may be
+# longer. DT has no released file (450 is its budget); unifloral's 760 is the released 699 plus the
+# switches the released file lacks.
 RELEASED_LINES = {
     "bc": 263,
     "td3_bc": 379,
@@ -280,10 +283,12 @@ RELEASED_LINES = {
 }
 
 
-# dynamics.py holds what the released file lacks: the checkpoint format with its validated header (crafted files are
-# refused in one line), the environment termination rules, the rollout buffer the model-based files share.
+# dynamics.py holds what the released file lacks: the checkpoint format with its validated header
+# (crafted files are refused in one line), the environment termination rules, the rollout buffer the
+# model-based files share.
 OVER = {
-    "dynamics": "the checkpoint header's validation and the termination rules do not fit in 521 lines yet"
+    "dynamics": "the checkpoint header's validation and the termination rules do not fit in 521 "
+    "lines yet"
 }
 
 
@@ -312,8 +317,8 @@ def test_every_method_file_loads_data_through_the_package_loader(method, pendulu
 
 
 def test_method_files_import_only_the_loader_and_the_record_writer_of_ours():
-    """Third-party packages, the dataset loader (and its Transitions) and the record writer; the model-based files and
-    unifloral also import the world model from dynamics.py."""
+    """Third-party packages, the dataset loader (and its Transitions) and the record writer; the
+    model-based files and unifloral also import the world model from dynamics.py."""
     local = (
         {p.stem for p in REPO.iterdir()}
         | {p.stem for p in (REPO / "algorithms").iterdir()}
@@ -386,7 +391,8 @@ def test_throughput_benchmark_runs_any_method_file(method, pendulum_random, caps
 
 
 def test_async_evaluation_gives_the_synchronous_returns(pendulum_random):
-    """Subprocess workers (gymnasium's AsyncVectorEnv from a fork server) run the same seeded, fixed-quota episodes."""
+    """Subprocess workers (gymnasium's AsyncVectorEnv from a fork server) run the same seeded,
+    fixed-quota episodes."""
     act, policy, info = untrained_policy(pendulum_random)
     sync = bc.evaluate(act, policy, info, 7, 3, seed=11)
     async_info = info._replace(vector_backend="async")

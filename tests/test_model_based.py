@@ -53,8 +53,9 @@ def linear_system(n=4000, seed=0):
 
 
 def test_dynamics_learns_a_linear_system():
-    """s' = As + Ba, r = c.s + d.a: the holdout error (normalised units, where predicting the mean change scores
-    1.0) falls below 1%, and the elites predict the true change and reward in data units."""
+    """s' = As + Ba, r = c.s + d.a: the holdout error (normalised units, where predicting the mean
+    change scores 1.0) falls below 1%, and the elites predict the true change and reward in data
+    units."""
     data = linear_system()
     args = dyn.Args(
         num_epochs=80,
@@ -197,9 +198,10 @@ KEYWORDS = [
     + [("Hopper-v5", KEYWORDS[1])],
 )
 def test_termination_rule_agrees_with_the_environment(env_id, kwargs):
-    """Random actions, with resets, in the real environment (defaults, and the keyword arguments that move z in the
-    observation or switch termination off): the rule's verdict on each next observation equals the environment's own
-    `terminated` on every transition (and the environments that can terminate do)."""
+    """Random actions, with resets, in the real environment (defaults, and the keyword arguments
+    that move z in the observation or switch termination off): the rule's verdict on each next
+    observation equals the environment's own `terminated` on every transition (and the environments
+    that can terminate do)."""
     env = gym.make(env_id, **kwargs)
     rule, rng = dyn.termination_rule(env.spec), np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
@@ -268,8 +270,9 @@ def test_model_buffer_is_a_fifo_of_the_newest_rollout_batches(pendulum_model, pe
 
 
 def test_no_stored_transition_follows_a_predicted_terminal(pendulum_model, pendulum_random):
-    """An untrained policy topples the modelled pole within a few steps. Every stored transition must start from a
-    non-terminal state (a step after a terminal would start from one), and some must end in one."""
+    """An untrained policy topples the modelled pole within a few steps. Every stored transition
+    must start from a non-terminal state (a step after a terminal would start from one), and some
+    must end in one."""
     args, data, state = model_state(
         mopo, pendulum_model, pendulum_random, rollout_batch_size=400, rollout_length=10
     )
@@ -313,8 +316,8 @@ def test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise
 
 
 def test_morel_halts_unknown_transitions_with_the_penalty_reward(pendulum_model, pendulum_random):
-    """Threshold 0: every transition is unknown (the elites always disagree a little): each rollout halts at its first
-    step with the dataset's smallest reward plus the offset."""
+    """Threshold 0: every transition is unknown (the elites always disagree a little): each rollout
+    halts at its first step with the dataset's smallest reward plus the offset."""
     args, data, state = model_state(
         morel, pendulum_model, pendulum_random, threshold_coef=0.0, term_penalty_offset=-50.0
     )
@@ -385,8 +388,9 @@ def test_missing_checkpoint_names_the_command_that_trains_one(pendulum_random, t
 
 
 def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_random, tmp_path):
-    """The world model and the rollout buffer travel in the checkpoint: a run stopped by SIGTERM after its first
-    checkpoint and resumed gives the record of a run never stopped (rollouts every 250 updates, chunks of 250)."""
+    """The world model and the rollout buffer travel in the checkpoint: a run stopped by SIGTERM
+    after its first checkpoint and resumed gives the record of a run never stopped (rollouts every
+    250 updates, chunks of 250)."""
     _, path = pendulum_model
     settings = dict(
         FAST,
@@ -445,8 +449,9 @@ def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_rand
 def test_mopo_packs_two_policies_each_the_run_started_alone(
     pendulum_model, pendulum_random, tmp_path
 ):
-    """The world model and the rollout buffer are in MOPO's state: packed, each policy rolls out in its own buffer.
-    Policy 0 is the run started alone (float tolerance: the vmapped program may round sums differently)."""
+    """The world model and the rollout buffer are in MOPO's state: packed, each policy rolls out in
+    its own buffer. Policy 0 is the run started alone (float tolerance: the vmapped program may
+    round sums differently)."""
     _, path = pendulum_model
     settings = dict(
         FAST,
@@ -584,8 +589,9 @@ NOISE = np.array([0.1, 0.2, 0.4, 0.1])  # per output: the three state changes an
 
 
 def test_dynamics_recovers_the_noise_of_a_linear_system():
-    """Gaussian noise of known std on each predicted dimension: the elites' predicted std, averaged over fresh inputs,
-    is within 10% of it per dimension (an NLL with the wrong sign, or without its variance term, cannot learn it)."""
+    """Gaussian noise of known std on each predicted dimension: the elites' predicted std, averaged
+    over fresh inputs, is within 10% of it per dimension (an NLL with the wrong sign, or without its
+    variance term, cannot learn it)."""
     clean, rng = linear_system(20_000), np.random.default_rng(3)
     noise = rng.normal(size=(len(clean.obs), 4)) * NOISE
     data = clean._replace(
@@ -626,7 +632,8 @@ def test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_hol
     assert epochs < args.num_epochs  # it stopped
     # the lowest holdout errors
     np.testing.assert_array_equal(elites, np.sort(np.argsort(best)[:2]))
-    # The returned parameters are each member's best snapshot: their holdout error is the best one recorded.
+    # The returned parameters are each member's best snapshot: their holdout error is the best one
+    # recorded.
     x = np.concatenate([data.obs, data.action], 1)
     y = np.concatenate([data.next_obs - data.obs, data.reward[:, None]], 1)
     hold = np.random.default_rng(args.seed).permutation(len(x))[: int(args.holdout_ratio * len(x))]
@@ -651,9 +658,10 @@ def test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_hol
 def test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty(
     penalty_type, pendulum_model, pendulum_random
 ):
-    """Rollouts with the same key at eta = 2.5 and eta = 0 store the same transitions; the rewards differ by exactly
-    eta x u(s, a), u by hand from the elites' predictions for the stored (s, a). At eta = 0 they are the prediction:
-    COMBO's unpenalised rollout with the same actor and key stores the same rewards."""
+    """Rollouts with the same key at eta = 2.5 and eta = 0 store the same transitions; the rewards
+    differ by exactly eta x u(s, a), u by hand from the elites' predictions for the stored (s, a).
+    At eta = 0 they are the prediction: COMBO's unpenalised rollout with the same actor and key
+    stores the same rewards."""
     kept = {}
     for eta in (0.0, 2.5):
         args, data, state = model_state(
@@ -721,8 +729,9 @@ def test_morel_halts_exactly_the_transitions_above_its_threshold(
 def test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions_are_dropped(
     pendulum_model, pendulum_random
 ):
-    """Long rollouts of an untrained policy end early: the rows after each slot's stored count are zeros (not 1e5s
-    from stepping on past a terminal). A model whose predictions overflow stores nothing and counts every drop."""
+    """Long rollouts of an untrained policy end early: the rows after each slot's stored count are
+    zeros (not 1e5s from stepping on past a terminal). A model whose predictions overflow stores
+    nothing and counts every drop."""
     args, data, state = model_state(
         mopo, pendulum_model, pendulum_random, rollout_batch_size=200, rollout_length=50
     )
@@ -771,8 +780,8 @@ def test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for(
 def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(
     pendulum_model, pendulum_random, tmp_path, capsys
 ):
-    """Consistent-looking files with one thing wrong: each refused in one line naming it, and a results directory
-    holding them still finds its good checkpoint (naming the files it skipped)."""
+    """Consistent-looking files with one thing wrong: each refused in one line naming it, and a
+    results directory holding them still finds its good checkpoint (naming the files it skipped)."""
     results, path = pendulum_model
     raw = path.read_bytes()
     first, payload = raw[len(dyn.MAGIC) :].split(b"\n", 1)
@@ -840,8 +849,9 @@ def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(
 
 
 def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_model, pendulum_random):
-    """300 updates from the same state and keys with and without the conservative term: with it, Q at the model
-    buffer's (s, a) falls relative to Q at the dataset's (s, a) (COMBO eq. 2; a sign flip raises it instead)."""
+    """300 updates from the same state and keys with and without the conservative term: with it, Q
+    at the model buffer's (s, a) falls relative to Q at the dataset's (s, a) (COMBO eq. 2; a sign
+    flip raises it instead)."""
     gaps = {}
     for weight in (0.0, 5.0):
         args, data, state = model_state(

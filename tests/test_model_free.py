@@ -1,4 +1,5 @@
-"""IQL, ReBRAC, SAC-N, EDAC, CQL: learning on small fixtures and each method's term against hand computations."""
+"""IQL, ReBRAC, SAC-N, EDAC, CQL: learning on small fixtures and each method's term against hand
+computations."""
 
 import jax
 import jax.numpy as jnp
@@ -50,8 +51,9 @@ def test_bc_regularised_methods_beat_the_mixed_dataset(
     [
         (sac_n, {"num_critics": 5}),
         (edac, {"num_critics": 5}),
-        # The top of CQL's swept actor_lr range; judged on the policy's mean: after 2000 updates its std is still wide
-        # enough that sampled actions topple the pole (a sampled evaluation then scores ~12 against the bar of ~11).
+        # The top of CQL's swept actor_lr range; judged on the policy's mean: after 2000 updates its
+        # std is still wide enough that sampled actions topple the pole (a sampled evaluation then
+        # scores ~12 against the bar of ~11).
         (
             cql,
             {"num_critics": 2, "cql_num_samples": 4, "actor_lr": 3e-4, "deterministic_eval": True},
@@ -61,12 +63,12 @@ def test_bc_regularised_methods_beat_the_mixed_dataset(
 def test_ensemble_methods_beat_the_random_dataset(
     method, overrides, pendulum_random, tmp_path, learned
 ):
-    """The random fixture: uniform actions topple the pole in ~6 steps (mean return ~6), so a value-based
-    policy that learns to push the cart under the pole beats it in 2000 updates. Reaching the expert-heavy
-    mixed fixture's mean needs far longer for these methods (no BC term), so that is not the bar here.
-    EDAC does not clear it reliably in this budget: seeds have gained as little as 4-7 (its
-    diversity term slows early learning on 3000 random transitions), so its margin is low and
-    tests/test_terms.py's hand-written update carries the weight."""
+    """The random fixture: uniform actions topple the pole in ~6 steps (mean return ~6), so a
+    value-based policy that learns to push the cart under the pole beats it in 2000 updates.
+    Reaching the expert-heavy mixed fixture's mean needs far longer for these methods (no BC term),
+    so that is not the bar here. EDAC does not clear it reliably in this budget: seeds have gained
+    as little as 4-7 (its diversity term slows early learning on 3000 random transitions), so its
+    margin is low and tests/test_terms.py's hand-written update carries the weight."""
     seed, check = learned
     args = method.Args(
         seed=seed,
@@ -97,7 +99,8 @@ def test_awr_weights_and_their_clip():
 
 
 def one_transition(obs_dim=3, action_dim=2, seed=0):
-    """A dataset of one transition: every sampled batch is that row repeated, so losses are exact."""
+    """A dataset of one transition: every sampled batch is that row repeated, so losses are
+    exact."""
     r = np.random.default_rng(seed)
 
     def f(*shape):
@@ -160,7 +163,8 @@ def test_cql_conservative_term_equals_numpy_and_passes_gradients():
     rng = jax.random.PRNGKey(7)
     actions, log_density = cql.cql_actions(state, batch, rng, 5)
     assert actions.shape == (15, 3, 2) and log_density.shape == (15, 3)
-    # The same samples, drawn by hand with the same keys: uniform, then the policy at s and at s' (one actor call).
+    # The same samples, drawn by hand with the same keys: uniform, then the policy at s and at s'
+    # (one actor call).
     rng_rand, rng_pi = jax.random.split(rng)
     np.testing.assert_array_equal(
         actions[:5], jax.random.uniform(rng_rand, (5, 3, 2), minval=-1, maxval=1)
@@ -225,7 +229,8 @@ td3_bc = load_method("td3_bc")
 
 @pytest.mark.parametrize("method", [td3_bc, rebrac], ids=["td3_bc", "rebrac"])
 def test_one_update_is_two_critic_steps_then_one_actor_step(method):
-    """The paper's count: after N updates the critic optimiser has stepped 2N times and the actor's N times."""
+    """The paper's count: after N updates the critic optimiser has stepped 2N times and the actor's
+    N times."""
     data = one_transition()
     args = method.Args(hidden_dims=(16, 16), batch_size=4)
     state = method.create_state(args, 3, 2, jax.random.PRNGKey(0))

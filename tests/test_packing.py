@@ -1,5 +1,5 @@
-"""Many policies in one compiled program (the runner's --num_policies, the sweep's --pack): each writes its single
-run's record."""
+"""Many policies in one compiled program (the runner's --num_policies, the sweep's --pack): each
+writes its single run's record."""
 
 import dataclasses
 import signal
@@ -29,9 +29,9 @@ TINY = dict(
 
 
 def test_two_policies_in_one_program_are_two_separate_runs(pendulum_mixed, tmp_path):
-    """Seeds 5 and 6 (seed + i) and TD3-BC's alpha listed per policy. Each record has the arguments, history layout,
-    evaluation returns and parameters (float tolerance: the vmapped program may round sums differently) of the run
-    started alone with that seed and value."""
+    """Seeds 5 and 6 (seed + i) and TD3-BC's alpha listed per policy. Each record has the arguments,
+    history layout, evaluation returns and parameters (float tolerance: the vmapped program may
+    round sums differently) of the run started alone with that seed and value."""
     args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "packed"), seed=5, **TINY)
     packed = run(td3_bc, args, Options(num_policies=2), {"td3_alpha": [1.0, 4.0]})
     alone = [
@@ -84,8 +84,8 @@ def test_listed_settings_are_floats_or_the_seed_and_one_value_per_policy():
 
 
 def test_a_packed_sweep_writes_the_records_an_unpacked_one_would(sweep_config, tmp_path):
-    """The fixture's BC sweep swept lr and normalize_obs, neither packable: runs share a program only with their
-    equals. Rerun unpacked, the same sweep finds every run's record and skips it."""
+    """The fixture's BC sweep swept lr and normalize_obs, neither packable: runs share a program
+    only with their equals. Rerun unpacked, the same sweep finds every run's record and skips it."""
     path, _ = sweep_config
     results = tmp_path / "results"
     packed = sweep(SweepArgs(config=str(path), runs=6, results_dir=str(results), pack=4))
@@ -99,8 +99,8 @@ def test_a_packed_sweep_writes_the_records_an_unpacked_one_would(sweep_config, t
 
 
 def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_mixed, tmp_path):
-    """The pack is killed after its first checkpoint; continued with the same arguments and listed values (the CLI's
-    comma lists), both policies' records equal those of a pack never stopped."""
+    """The pack is killed after its first checkpoint; continued with the same arguments and listed
+    values (the CLI's comma lists), both policies' records equal those of a pack never stopped."""
     run_args = dict(TINY, num_updates=1200, eval_interval=100)
     flags = [
         x
@@ -164,7 +164,8 @@ def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_m
 def test_a_listed_float_the_program_branches_on_is_refused_before_training(
     pendulum_mixed, tmp_path
 ):
-    """unifloral.py compiles a term out when its coefficient is exactly 0, so diversity_coef 0,5 cannot share a program."""
+    """unifloral.py compiles a term out when its coefficient is exactly 0, so diversity_coef 0,5
+    cannot share a program."""
     uni = load_method("unifloral")
     args = uni.Args(
         dataset=pendulum_mixed,

@@ -105,7 +105,8 @@ def test_every_fixed_value_and_range_is_the_papers_table(name):
 
 
 def test_every_switch_of_unifloral_has_a_row_or_is_not_a_table_setting():
-    """A switch added to unifloral.py needs a row here (or a reason it is not one of the table's)."""
+    """A switch added to unifloral.py needs a row here (or a reason it is not one of the
+    table's)."""
     # value_critic: IQL's target critics (the released unified file reads the online ones, a
     # choice the table does not show: docs/settings.md)
     not_in_table = {"init_entropy_coef", "model_based", "num_updates", "eval_interval"}

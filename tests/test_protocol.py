@@ -59,10 +59,11 @@ def test_a_distractor_is_preferred_early_then_the_curve_recovers():
 
 
 def exact_released_curve(det, noisy, alpha=2.0, max_pulls=200):
-    """Exact mean and std (over bandit runs) of the released protocol's curve for K=2 arms: one arm always returns
-    `det`, the other returns noisy[0] or noisy[1] with probability 1/2 (its saved episodes). Dynamic programming over
-    (pulls of the noisy arm, how many of them were high), with the released rule: both arms once in random order, then
-    argmax of mean + sqrt(alpha * ln(t + 1) / n) after t pulls; report the true mean of the best empirical mean."""
+    """Exact mean and std (over bandit runs) of the released protocol's curve for K=2 arms: one arm
+    always returns `det`, the other returns noisy[0] or noisy[1] with probability 1/2 (its saved
+    episodes). Dynamic programming over (pulls of the noisy arm, how many of them were high), with
+    the released rule: both arms once in random order, then argmax of mean + sqrt(alpha * ln(t + 1)
+    / n) after t pulls; report the true mean of the best empirical mean."""
     lo, hi, true_noisy = noisy[0], noisy[1], (noisy[0] + noisy[1]) / 2
     n_c, h_c = np.meshgrid(np.arange(max_pulls + 1), np.arange(max_pulls + 1), indexing="ij")
     prob = np.zeros((max_pulls + 1, max_pulls + 1))
@@ -96,11 +97,12 @@ def exact_released_curve(det, noisy, alpha=2.0, max_pulls=200):
 
 
 def test_curve_matches_the_released_protocol_within_its_interval():
-    """Three policies, K=2 subsampled (each pair equally likely): A always 61.3, B always 40.7, C 20.1 or 90.2 (mean
-    55.15; no empirical mean of C can tie A or B within 200 pulls). The released script's curve, computed exactly by
-    dynamic programming per pair, has a 95% interval of about +-1.96 sigma / sqrt(1000) at its 1000 repeats; our
-    curve (20,000 repeats) must lie inside it at every pull count from 1 to 200. Rescaling the rewards to [0, 1] by the
-    group's range (the previous protocol here) moves it outside."""
+    """Three policies, K=2 subsampled (each pair equally likely): A always 61.3, B always 40.7, C
+    20.1 or 90.2 (mean 55.15; no empirical mean of C can tie A or B within 200 pulls). The released
+    script's curve, computed exactly by dynamic programming per pair, has a 95% interval of about
+    +-1.96 sigma / sqrt(1000) at its 1000 repeats; our curve (20,000 repeats) must lie inside it at
+    every pull count from 1 to 200. Rescaling the rewards to [0, 1] by the group's range (the
+    previous protocol here) moves it outside."""
     pairs = [exact_released_curve(61.3, (20.1, 90.2)), exact_released_curve(40.7, (20.1, 90.2))]
     # A and B: exact by hand
     pairs.append((np.r_[51.0, np.full(199, 61.3)], np.r_[10.3, np.zeros(199)]))

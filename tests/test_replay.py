@@ -80,8 +80,9 @@ def test_replay_errors_are_one_line(bc_record, tmp_path):
 def test_a_record_written_before_the_runner_still_loads_everywhere(
     pendulum_expert, tmp_path, capsys
 ):
-    """tests/fixtures/legacy-td3_bc-v1.npz was written by td3_bc.py when the runner's flags (num_policies, resume, ...)
-    were still in every method file: the bandit, the aggregates and replay read it, and replay reproduces its returns."""
+    """tests/fixtures/legacy-td3_bc-v1.npz was written by td3_bc.py when the runner's flags
+    (num_policies, resume, ...) were still in every method file: the bandit, the aggregates and
+    replay read it, and replay reproduces its returns."""
     import shutil
 
     from unifloral_kit import bandit

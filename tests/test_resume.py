@@ -1,5 +1,6 @@
-"""Long runs survive (the runner): a killed run resumes bit-identically, SIGTERM checkpoints, divergence is recorded,
-seeds repeat; and the runner with one policy writes the record the plain file writes."""
+"""Long runs survive (the runner): a killed run resumes bit-identically, SIGTERM checkpoints,
+divergence is recorded, seeds repeat; and the runner with one policy writes the record the plain
+file writes."""
 
 import re
 import signal
@@ -169,8 +170,8 @@ def test_a_diverging_run_stops_and_records_its_last_finite_policy(pendulum_mixed
 
 
 def test_a_diverging_packed_policy_is_frozen_while_the_other_trains_on(pendulum_mixed, tmp_path):
-    """An infinite td3_alpha makes policy 1's actor loss infinite and its Adam moments NaN at the first update; policy
-    0 (alpha 2.5) trains on and is the run started alone."""
+    """An infinite td3_alpha makes policy 1's actor loss infinite and its Adam moments NaN at the
+    first update; policy 0 (alpha 2.5) trains on and is the run started alone."""
     args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "packed"), **RUN)
     packed = [
         load_record(p)
@@ -291,7 +292,8 @@ def test_sweep_rerun_after_killing_the_runner_loses_and_duplicates_nothing(sweep
 
     while (len(list(results.glob("*.npz"))) < 1 or len(in_flight()) < 2) and time.time() < deadline:
         time.sleep(0.05)  # one run finished, the next one training
-    runner.kill()  # kill -9: its running method process gets SIGTERM (it dies with its parent) and stops
+    # kill -9: its running method process gets SIGTERM (it dies with its parent) and stops
+    runner.kill()
     runner.wait()
     time.sleep(3)
     before = {r.meta["run_id"] for r in iter_records(results)}
@@ -308,8 +310,9 @@ def test_sweep_rerun_after_killing_the_runner_loses_and_duplicates_nothing(sweep
 
 
 def test_the_docs_toy_method_gets_the_runner_without_a_line_of_its_own(pendulum_expert, tmp_path):
-    """docs/long-runs.md's toy method (its networks and losses only), plus an Args and the shared blocks copied from
-    bc.py, runs as a plain file and through the runner with two packed policies and a resume."""
+    """docs/long-runs.md's toy method (its networks and losses only), plus an Args and the shared
+    blocks copied from bc.py, runs as a plain file and through the runner with two packed policies
+    and a resume."""
     import re
 
     from unifloral_kit.shared_blocks import extract_blocks

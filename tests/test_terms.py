@@ -199,8 +199,8 @@ TD3_ARGS.update(critic_updates_per_step=1, policy_noise=0.4, noise_clip=0.3)
 
 
 def td3_target(state, batch, key, critic_bc=0.0):
-    """TD3's eqs. 14-15: r + gamma (1 - d) min_i Q'_i(s', a'), a' = clip(pi'(s') + clip(eps, -c, c), -1, 1)
-    (ReBRAC: minus beta_2 ||a' - a'_data||^2 inside)."""
+    """TD3's eqs. 14-15: r + gamma (1 - d) min_i Q'_i(s', a'), a' = clip(pi'(s') + clip(eps, -c, c),
+    -1, 1) (ReBRAC: minus beta_2 ||a' - a'_data||^2 inside)."""
     noise = jnp.clip(0.4 * jax.random.normal(key, batch.action.shape), -0.3, 0.3)
     action = jnp.clip(state.actor.apply_fn(state.actor_target, batch.next_obs) + noise, -1, 1)
     q = state.critic.apply_fn(state.critic_target, batch.next_obs, action).min(0)
@@ -262,7 +262,8 @@ class TestReBRAC:
 class TestIQL:
     def test_value_critic_actor_and_targets_are_the_equations(self):
         """IQL's eqs. 5-7: V regresses the tau-expectile of min_i Q'_i(s, a); Q regresses
-        r + gamma (1 - d) V(s'); the actor maximises min(exp(beta (Q'(s, a) - V(s))), clip) log pi(a|s)."""
+        r + gamma (1 - d) V(s'); the actor maximises min(exp(beta (Q'(s, a) - V(s))), clip) log
+        pi(a|s)."""
         iql, data = load_method("iql"), transitions()
         args = iql.Args(hidden_dims=(16, 16), batch_size=16, gamma=GAMMA, polyak_step=TAU)
         args = dataclasses.replace(args, expectile=0.8, beta=2.0, exp_adv_clip=1.5, num_updates=10)
@@ -331,16 +332,27 @@ class TestMOPO:
     def test_mopo_is_unifloral_sac_n_on_the_world_models_rollouts(
         self, pendulum_model, pendulum_random
     ):
-        """Two implementations of the same equations: MOPO's file and unifloral.py's SAC-N config with
-        model_based on (the same world model, rollouts, penalty and batch). Every part of the state
-        agrees after the first update (a rollout) and after 30 more (a second rollout at 25)."""
+        """Two implementations of the same equations: MOPO's file and unifloral.py's SAC-N config
+        with model_based on (the same world model, rollouts, penalty and batch). Every part of the
+        state agrees after the first update (a rollout) and after 30 more (a second rollout at
+        25)."""
         mopo, uni = load_method("mopo"), load_method("unifloral")
         _, path = pendulum_model
         args = mopo.Args(
-            dataset=pendulum_random, dynamics=str(path), hidden_dims=(16, 16), num_critics=3,
-            batch_size=32, rollout_batch_size=40, rollout_interval=25, rollout_length=3,
-            model_retain_epochs=2, real_ratio=0.25, penalty_coef=0.7, gamma=GAMMA, num_updates=100,
-        )  # fmt: skip
+            dataset=pendulum_random,
+            dynamics=str(path),
+            hidden_dims=(16, 16),
+            num_critics=3,
+            batch_size=32,
+            rollout_batch_size=40,
+            rollout_interval=25,
+            rollout_length=3,
+            model_retain_epochs=2,
+            real_ratio=0.25,
+            penalty_coef=0.7,
+            gamma=GAMMA,
+            num_updates=100,
+        )
         unified = unifloral_args("sac_n", args)
         unified = dataclasses.replace(unified, model_based=True, dataset=pendulum_random)
         data = jax.device_put(mopo.load_dataset(pendulum_random)[0])
@@ -375,10 +387,19 @@ def model_based_first_update(method, pendulum_model, pendulum_random, **override
     global OBS, ACT
     _, path = pendulum_model
     args = method.Args(
-        dataset=pendulum_random, dynamics=str(path), hidden_dims=(16, 16), num_critics=3,
-        batch_size=32, rollout_batch_size=40, rollout_length=3, gamma=GAMMA, polyak_step=TAU,
-        real_ratio=0.25, init_entropy_coef=0.5, **overrides,
-    )  # fmt: skip
+        dataset=pendulum_random,
+        dynamics=str(path),
+        hidden_dims=(16, 16),
+        num_critics=3,
+        batch_size=32,
+        rollout_batch_size=40,
+        rollout_length=3,
+        gamma=GAMMA,
+        polyak_step=TAU,
+        real_ratio=0.25,
+        init_entropy_coef=0.5,
+        **overrides,
+    )
     data = jax.device_put(method.load_dataset(pendulum_random)[0])
     OBS, ACT = 4, 1
     try:
@@ -487,8 +508,8 @@ class TestCOMBO:
 
 class TestDynamics:
     def test_gaussian_nll_is_the_formula(self):
-        """PETS' loss per member: mean over the batch and outputs of (mu - y)^2 / var + log var, plus
-        the bound penalty coef * sum(max_logvar - min_logvar)."""
+        """PETS' loss per member: mean over the batch and outputs of (mu - y)^2 / var + log var,
+        plus the bound penalty coef * sum(max_logvar - min_logvar)."""
         dyn = load_method("dynamics")
         member = dyn.Member(3, 2, 8, "swish")
         r = np.random.default_rng(0)

@@ -1,5 +1,6 @@
-"""Unifloral: under each prior method's config it is that method's file (same initial parameters, losses, gradients and
-parameters after 20 updates); the paper's two new methods run end to end; contradictory switches fail in one line each."""
+"""Unifloral: under each prior method's config it is that method's file (same initial parameters,
+losses, gradients and parameters after 20 updates); the paper's two new methods run end to end;
+contradictory switches fail in one line each."""
 
 import dataclasses
 import re
@@ -35,8 +36,9 @@ def config(name: str) -> dict:
 
 
 def assert_same(standalone_state, unified_state, rtol):
-    """Every part of the standalone state (parameters, optimiser moments, step counts) in the unified one, equal up to
-    `rtol` times each array's largest magnitude (float32 rounding of reordered sums)."""
+    """Every part of the standalone state (parameters, optimiser moments, step counts) in the
+    unified one, equal up to `rtol` times each array's largest magnitude (float32 rounding of
+    reordered sums)."""
     for part in standalone_state._fields:
         theirs = flatten_dict(serialization.to_state_dict(getattr(standalone_state, part)), sep="/")
         ours = flatten_dict(serialization.to_state_dict(getattr(unified_state, part)), sep="/")
@@ -50,10 +52,11 @@ def assert_same(standalone_state, unified_state, rtol):
 
 @pytest.mark.parametrize("name", PRIOR)
 def test_config_is_the_standalone_method(name, hopper_random):
-    """Hopper (11-d observations, 3-d actions, so a mean over action dimensions differs from a sum). Both files split
-    every key the same way (the batch, critic and actor keys in that order), so the equivalence is exact, not in
-    distribution: the same initial parameters, the same losses, the same gradients (Adam's first moment after one update
-    is 0.1 x the gradient, the second 0.001 x its square) and, after 20 updates, the same parameters and optimiser state."""
+    """Hopper (11-d observations, 3-d actions, so a mean over action dimensions differs from a sum).
+    Both files split every key the same way (the batch, critic and actor keys in that order), so the
+    equivalence is exact, not in distribution: the same initial parameters, the same losses, the
+    same gradients (Adam's first moment after one update is 0.1 x the gradient, the second 0.001 x
+    its square) and, after 20 updates, the same parameters and optimiser state."""
     method = load_method(name)
     depth = len(method.Args().hidden_dims)
     standalone = method.Args(
@@ -181,7 +184,8 @@ def test_contradictory_switches_fail_before_compiling_one_line_each(overrides, m
 
 
 def test_td3_awr_beats_the_random_dataset(pendulum_random, tmp_path, learned):
-    """The config's fixed settings, values from its swept ranges, small networks and batches: 2000 updates."""
+    """The config's fixed settings, values from its swept ranges, small networks and batches: 2000
+    updates."""
     seed, check = learned
     args = config_args(
         "td3_awr",
@@ -203,8 +207,9 @@ def test_td3_awr_beats_the_random_dataset(pendulum_random, tmp_path, learned):
 def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(
     pendulum_random, tmp_path, learned
 ):
-    """The mobrac config through the sweep runner: it finds the world model already in the results directory (a small
-    one, trained here first), passes it to the run, and the policy beats the random dataset."""
+    """The mobrac config through the sweep runner: it finds the world model already in the results
+    directory (a small one, trained here first), passes it to the run, and the policy beats the
+    random dataset."""
     results = tmp_path / "results"
     dyn = load_method("dynamics")
     model = dyn.main(
@@ -252,8 +257,9 @@ IMPLIED = {
 
 
 def standalone_values(name: str) -> dict:
-    """What a standalone run of `name` uses, in unifloral's names: its Args defaults, overridden by the fixed values of
-    configs/algorithms/<name>.yaml (its swept settings left out: their ranges are compared above)."""
+    """What a standalone run of `name` uses, in unifloral's names: its Args defaults, overridden by
+    the fixed values of configs/algorithms/<name>.yaml (its swept settings left out: their ranges
+    are compared above)."""
     method = load_method(name)
     spec = yaml.safe_load((REPO / "configs" / "algorithms" / f"{name}.yaml").read_text())[
         "parameters"
@@ -275,8 +281,9 @@ def standalone_values(name: str) -> dict:
 
 @pytest.mark.parametrize("name", PRIOR)
 def test_every_fixed_value_of_a_prior_config_is_the_standalone_files(name):
-    """Network sizes, deterministic evaluation, learning rates, batch: every setting the standalone file and the
-    unified config share has the same value in both (the equivalence test above sets the sizes itself, so it cannot)."""
+    """Network sizes, deterministic evaluation, learning rates, batch: every setting the standalone
+    file and the unified config share has the same value in both (the equivalence test above sets
+    the sizes itself, so it cannot)."""
     theirs = standalone_values(name)
     ours = {**config(name), **{k: {"value": v} for k, v in STANDALONE.get(name, {}).items()}}
     shared = [k for k in theirs if k in ours and "value" in ours[k]]
@@ -297,9 +304,12 @@ def test_every_fixed_value_of_a_prior_config_is_the_standalone_files(name):
 
 
 def actor_objective(args, state, batch, actor_params):
-    """The actor loss of a deterministic unified actor, written out: AWR weights min(A_max, exp(eta (min_n Q'_n(s, a)
-    - V(s)))) (weight 1 without AWR) times beta_BC times the squared error to the data action, minus beta_q times the
-    aggregated Q at the policy's action over the batch mean of its magnitude (a constant to the gradient)."""
+    """The actor loss of a deterministic unified actor, written out: AWR weights min(A_max, exp(eta
+    (min_n Q'_n(s, a)
+    - V(s)))) (weight 1 without AWR) times beta_BC times the squared error to the data action, minus
+      beta_q times the
+    aggregated Q at the policy's action over the batch mean of its magnitude (a constant to the
+    gradient)."""
     policy_action = state.actor.apply_fn(actor_params, batch.obs)
     error = (policy_action - batch.action) ** 2
     bc = error.mean(-1) if args.bc_mean_over_actions else error.sum(-1)
@@ -331,9 +341,10 @@ def actor_objective(args, state, batch, actor_params):
     ],
 )
 def test_the_actor_loss_and_its_gradient_are_the_formula(name, overrides, hopper_random):
-    """One update with the critics' and value's learning rate 0, so the actor step reads the initial networks; the
-    target critics are moved away from the critics, so reading one for the other shows. The logged actor loss is the
-    formula's value and Adam's first moment after one step is 0.1 x the formula's gradient."""
+    """One update with the critics' and value's learning rate 0, so the actor step reads the initial
+    networks; the target critics are moved away from the critics, so reading one for the other
+    shows. The logged actor loss is the formula's value and Adam's first moment after one step is
+    0.1 x the formula's gradient."""
     args = config_args(
         name,
         **{
@@ -392,8 +403,9 @@ def test_the_actor_loss_and_its_gradient_are_the_formula(name, overrides, hopper
 def test_stochastic_evaluation_actions_are_the_standalone_files(
     name, deterministic_eval, hopper_random
 ):
-    """make_act's stochastic branches on the standalone file's parameters and keys: SAC-N's sample and tanh(mean) are
-    its file's; IQL's mean is its file's, and its sample (which its file never draws) is Normal(tanh(mu), std)'s."""
+    """make_act's stochastic branches on the standalone file's parameters and keys: SAC-N's sample
+    and tanh(mean) are its file's; IQL's mean is its file's, and its sample (which its file never
+    draws) is Normal(tanh(mu), std)'s."""
     method = load_method(name)
     standalone = method.Args(
         hidden_dims=(16, 16),
@@ -417,8 +429,9 @@ def test_stochastic_evaluation_actions_are_the_standalone_files(
 
 
 def test_the_critics_cosine_schedule_spans_all_its_steps(pendulum_random):
-    """With 2 critic steps an update, the critics' cosine schedule runs over 2 x num_updates steps: the last update
-    still moves the critics (a schedule over num_updates would have reached 0 halfway)."""
+    """With 2 critic steps an update, the critics' cosine schedule runs over 2 x num_updates steps:
+    the last update still moves the critics (a schedule over num_updates would have reached 0
+    halfway)."""
     args = config_args(
         "iql",
         awr_temperature=3.0,
@@ -443,8 +456,8 @@ def test_the_critics_cosine_schedule_spans_all_its_steps(pendulum_random):
 
 
 def test_the_new_methods_differ_from_the_papers_rebrac_only_in_what_they_add():
-    """rebrac.yaml (the paper's ReBRAC, actor LayerNorm on) is the like-for-like baseline: TD3-AWR adds the AWR
-    switches, MoBRAC the world model, and nothing else differs."""
+    """rebrac.yaml (the paper's ReBRAC, actor LayerNorm on) is the like-for-like baseline: TD3-AWR
+    adds the AWR switches, MoBRAC the world model, and nothing else differs."""
     base = config("rebrac")
     assert base["actor_ln"] == {"value": True}
     for name, added in (

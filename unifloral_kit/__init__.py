@@ -1,7 +1,7 @@
-"""unifloral's package around the method files in algorithms/: the dataset loader (data) and the record writer
-and reader (records) the method files call; the runner (run); the sweep runner (sweep), the UCB bandit and its
-aggregates (bandit, aggregate), replay and video (replay), local Minari datasets (datasets.build) and the
-shared-block copy tool (shared_blocks).
+"""unifloral's package around the method files in algorithms/: the dataset loader (data) and the
+record writer and reader (records) the method files call; the runner (run); the sweep runner
+(sweep), the UCB bandit and its aggregates (bandit, aggregate), replay and video (replay), local
+Minari datasets (datasets.build) and the shared-block copy tool (shared_blocks).
 
 The evaluation protocol from Python (imported on first use, so that the method files, which import
 the dataset loader, do not pay for the bandit's imports):

@@ -1,15 +1,17 @@
-"""Across datasets: interquartile mean, median, mean and optimality gap at each tuning budget, performance
-profiles, and the probability that one method beats another (Agarwal et al., "Deep RL at the Edge of the
-Statistical Precipice", NeurIPS 2021), all through rliable with its stratified bootstrap.
+"""Across datasets: interquartile mean, median, mean and optimality gap at each tuning budget,
+performance profiles, and the probability that one method beats another (Agarwal et al., "Deep RL at
+the Edge of the Statistical Precipice", NeurIPS 2021), all through rliable with its stratified
+bootstrap.
 
     python -m unifloral_kit.bandit --results_dir results --aggregate_pulls 1 10 100
 
-The bandit calls this after its tuning-budget curves. The score matrix of a method at a budget of N pulls has one
-row per bandit repeat and one column per dataset: the true mean normalised score of the policy the bandit picked
-after N pulls (the curve's value at N, before averaging over repeats). The intervals therefore measure the
-uncertainty of tuning with N online evaluations among the trained policies, stratified by dataset. Methods are
-compared on the datasets all of them share, in normalised scores only: a dataset without reference scores, or one
-that some method lacks, is left out with a one-line note (raw returns are never mixed with scores).
+The bandit calls this after its tuning-budget curves. The score matrix of a method at a budget of N
+pulls has one row per bandit repeat and one column per dataset: the true mean normalised score of
+the policy the bandit picked after N pulls (the curve's value at N, before averaging over repeats).
+The intervals therefore measure the uncertainty of tuning with N online evaluations among the
+trained policies, stratified by dataset. Methods are compared on the datasets all of them share, in
+normalised scores only: a dataset without reference scores, or one that some method lacks, is left
+out with a one-line note (raw returns are never mixed with scores).
 """
 
 import contextlib
@@ -28,8 +30,9 @@ GAP_THRESHOLD = (
 
 @contextlib.contextmanager
 def seeded_bootstrap(seed: int):
-    """rliable's stratified bootstraps draw their resampling indices from NumPy's global generator (the random_state
-    they take does not reach those draws), so the seed goes there, and the caller's global state is restored."""
+    """rliable's stratified bootstraps draw their resampling indices from NumPy's global generator
+    (the random_state they take does not reach those draws), so the seed goes there, and the
+    caller's global state is restored."""
     state = np.random.get_state()
     np.random.seed(seed)
     try:
@@ -61,7 +64,8 @@ def shared_datasets(normalised: dict) -> tuple[list[str], list[str]]:
         missing = [m for m in methods if (m, d) not in normalised]
         if raw:
             notes.append(
-                f"{d}: left out of the aggregate (no reference scores for {', '.join(raw)}: raw returns)"
+                f"{d}: left out of the aggregate (no reference scores for {', '.join(raw)}: raw "
+                "returns)"
             )
         elif missing:
             notes.append(f"{d}: left out of the aggregate (no records of {', '.join(missing)})")
@@ -71,14 +75,15 @@ def shared_datasets(normalised: dict) -> tuple[list[str], list[str]]:
 
 
 def score_matrices(curves: dict, datasets: list[str], pulls: int) -> dict:
-    """method -> (repeats x datasets) scores after `pulls` pulls; `curves` maps (method, dataset) to the bandit's
-    (repeats x max_pulls) curve of true mean scores."""
+    """method -> (repeats x datasets) scores after `pulls` pulls; `curves` maps (method, dataset) to
+    the bandit's (repeats x max_pulls) curve of true mean scores."""
     methods = sorted({m for m, _ in curves})
     return {m: np.stack([curves[m, d][:, pulls - 1] for d in datasets], axis=1) for m in methods}
 
 
 def interval_estimates(matrices: dict, reps: int, confidence: float, seed: int) -> dict:
-    """method -> {metric: (estimate, ci_low, ci_high)} with rliable's stratified bootstrap (datasets as strata)."""
+    """method -> {metric: (estimate, ci_low, ci_high)} with rliable's stratified bootstrap (datasets
+    as strata)."""
     from rliable import library as rly
 
     funcs = metric_functions()
@@ -99,8 +104,9 @@ def interval_estimates(matrices: dict, reps: int, confidence: float, seed: int) 
 
 
 def improvement_estimates(matrices: dict, reps: int, confidence: float, seed: int) -> dict:
-    """(method, other) -> (P(method > other), ci_low, ci_high): the probability that a run of `method` scores more
-    than one of `other` on a dataset drawn at random (Mann-Whitney U), for every ordered pair."""
+    """(method, other) -> (P(method > other), ci_low, ci_high): the probability that a run of
+    `method` scores more than one of `other` on a dataset drawn at random (Mann-Whitney U), for
+    every ordered pair."""
     from rliable import library as rly
     from rliable import metrics
 
@@ -123,13 +129,15 @@ def improvement_estimates(matrices: dict, reps: int, confidence: float, seed: in
 
 
 def interval_widths(est: np.ndarray) -> np.ndarray:
-    """Error-bar lengths below and above each estimate (rows: estimate, low, high). A percentile interval need not
-    contain its point estimate (a median of few distinct scores, say): the bar then starts at the estimate."""
+    """Error-bar lengths below and above each estimate (rows: estimate, low, high). A percentile
+    interval need not contain its point estimate (a median of few distinct scores, say): the bar
+    then starts at the estimate."""
     return np.maximum(np.stack([est[:, 0] - est[:, 1], est[:, 2] - est[:, 0]]), 0)
 
 
 def plot_intervals(estimates: dict, out_dir: Path) -> Path:
-    """aggregate.png: one panel per metric, methods as rows, one colour per budget (estimate and interval)."""
+    """aggregate.png: one panel per metric, methods as rows, one colour per budget (estimate and
+    interval)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -169,8 +177,8 @@ def plot_intervals(estimates: dict, out_dir: Path) -> Path:
 
 
 def plot_profiles(matrices: dict, pulls: int, reps: int, seed: int, out_dir: Path) -> Path:
-    """profiles-<pulls>.png: the fraction of (repeat, dataset) scores above each threshold, with rliable's
-    bootstrap band, one curve per method."""
+    """profiles-<pulls>.png: the fraction of (repeat, dataset) scores above each threshold, with
+    rliable's bootstrap band, one curve per method."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -205,7 +213,8 @@ def plot_profiles(matrices: dict, pulls: int, reps: int, seed: int, out_dir: Pat
 
 
 def plot_improvement(improvement: dict, out_dir: Path) -> Path:
-    """improvement.png: P(method > other) with its interval, one row per ordered pair, one colour per budget."""
+    """improvement.png: P(method > other) with its interval, one row per ordered pair, one colour
+    per budget."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -248,9 +257,10 @@ def aggregate(
     seed: int = 0,
     plots: bool = True,
 ) -> dict:
-    """Write aggregate.csv and improvement.csv (and their figures, and one profile figure per budget) for the bandit's
-    curves. Returns the estimates ({pulls: {method: {metric: (est, lo, hi)}}}), the improvement probabilities, the
-    datasets used, the notes on the datasets left out, and the paths written."""
+    """Write aggregate.csv and improvement.csv (and their figures, and one profile figure per
+    budget) for the bandit's curves. Returns the estimates ({pulls: {method: {metric: (est, lo,
+    hi)}}}), the improvement probabilities, the datasets used, the notes on the datasets left out,
+    and the paths written."""
     datasets, notes = shared_datasets(normalised)
     result = {"estimates": {}, "improvement": {}, "datasets": datasets, "notes": notes, "paths": []}
     if not datasets or not pulls:

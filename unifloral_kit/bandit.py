@@ -37,7 +37,8 @@ class BanditArgs:
     repeats: int = 1000  # B: bandit runs per (algorithm, dataset)
     policies: int = 8  # K: policies subsampled per run (all of them if fewer exist)
     max_pulls: int = 200  # pulls per bandit run
-    ucb_alpha: float = 2.0  # exploration coefficient: bonus sqrt(alpha * ln(t + 1) / n) after t pulls, on the scores
+    # exploration coefficient: bonus sqrt(alpha * ln(t + 1) / n) after t pulls, on the scores
+    ucb_alpha: float = 2.0
     confidence: float = 0.95  # bootstrap confidence interval level
     bootstrap: int = 1000  # bootstrap resamples
     seed: int = 0  # seeds subsampling, pulls and bootstrap
@@ -115,7 +116,7 @@ def episode_matrix(returns) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(returns, np.ndarray) and returns.dtype != object:
         if returns.ndim != 2:
             raise ValueError(
-                f"returns must be 2-D, (policies, episodes), or one 1-D array per policy; got shape "
+                "returns must be 2-D, (policies, episodes), or one 1-D array per policy; got shape "
                 f"{returns.shape}"
             )
         rows = list(returns)
@@ -230,7 +231,8 @@ def plot_curves(rows_by_dataset, out_dir: Path):
 
 
 def plot_summary(rows_by_dataset, out_dir: Path) -> Path:
-    """The paper's main figure: one panel per dataset, one curve and band per method, log-scaled pulls, one legend."""
+    """The paper's main figure: one panel per dataset, one curve and band per method, log-scaled
+    pulls, one legend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -263,9 +265,9 @@ def plot_summary(rows_by_dataset, out_dir: Path) -> Path:
 
 
 def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100), iqm=None) -> Path:
-    """summary.md: score after 1, 10 and 100 pulls per method (rows) and dataset (columns), with its interval;
-    the best mean of each column in bold. `iqm` ({pulls: {method: (est, lo, hi)}}) adds one column per budget: the
-    interquartile mean over the datasets every method shares."""
+    """summary.md: score after 1, 10 and 100 pulls per method (rows) and dataset (columns), with its
+    interval; the best mean of each column in bold. `iqm` ({pulls: {method: (est, lo, hi)}}) adds
+    one column per budget: the interquartile mean over the datasets every method shares."""
     datasets = sorted(rows_by_dataset)
     labels = sorted({g.label for entries in rows_by_dataset.values() for g, *_ in entries})
     columns = [(d, p) for d in datasets for p in pulls if p <= len(rows_by_dataset[d][0][1])]
@@ -300,11 +302,8 @@ def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100), iqm=
         else ""
     )
     path.write_text(
-        "Score of the policy the UCB bandit picks after N pulls (mean [95% CI]); best per column in bold."
-        + note
-        + "\n\n"
-        + "\n".join(lines)
-        + "\n"
+        "Score of the policy the UCB bandit picks after N pulls (mean [95% CI]); best per "
+        "column in bold." + note + "\n\n" + "\n".join(lines) + "\n"
     )
     return path
 
@@ -343,8 +342,8 @@ def print_aggregate(agg: dict):
     if not agg["estimates"]:
         return
     print(
-        f"\nAcross {len(agg['datasets'])} dataset(s) ({', '.join(agg['datasets'])}); normalised score, "
-        f"rliable stratified bootstrap:"
+        f"\nAcross {len(agg['datasets'])} dataset(s) ({', '.join(agg['datasets'])}); normalised "
+        f"score, rliable stratified bootstrap:"
     )
     for p, by_method in agg["estimates"].items():
         for m, by_metric in by_method.items():
@@ -365,24 +364,27 @@ def run(args: BanditArgs):
         or not 0 < args.confidence < 1
     ):
         raise SystemExit(
-            "error: --repeats, --policies, --max_pulls, --bootstrap must be positive; 0 < --confidence < 1"
+            "error: --repeats, --policies, --max_pulls, --bootstrap must be positive; 0 < "
+            "--confidence < 1"
         )
     out_dir = Path(args.out_dir or Path(args.results_dir) / "bandit")
     out_dir.mkdir(parents=True, exist_ok=True)
     rows, by_dataset, table, curves_by_key, normalised = [], defaultdict(list), [], {}, {}
     groups = load_groups(args.results_dir)
     print(
-        f"[bandit] {len(groups)} group(s) under {args.results_dir} (algorithm, dataset, sweep group):"
+        f"[bandit] {len(groups)} group(s) under {args.results_dir} (algorithm, dataset, sweep "
+        "group):"
     )
     for g in groups:
         print(
-            f"  {g.label} on {g.dataset}: {len(g.counts)} policies ({g.diverged} diverged, included); "
-            f"arguments that vary: {', '.join(g.varying) or 'none'}"
+            f"  {g.label} on {g.dataset}: {len(g.counts)} policies ({g.diverged} diverged, "
+            f"included); arguments that vary: {', '.join(g.varying) or 'none'}"
         )
     for g in groups:
         if len(g.counts) < args.policies:
             print(
-                f"warning: {g.label} on {g.dataset}: only {len(g.counts)} policies (< K={args.policies}); "
+                f"warning: {g.label} on {g.dataset}: only {len(g.counts)} policies (< "
+                f"K={args.policies}); "
                 f"every bandit run uses all of them",
                 file=sys.stderr,
             )

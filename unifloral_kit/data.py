@@ -32,7 +32,8 @@ import numpy as np
 
 from unifloral_kit.eval_envs import EvalEnvs
 
-# gymnasium-robotics prints a notice about Adroit's rewards on import: shown for Adroit datasets only.
+# gymnasium-robotics prints a notice about Adroit's rewards on import: shown for Adroit datasets
+# only.
 with contextlib.redirect_stderr(io.StringIO()) as ROBOTICS_NOTICE:
     import gymnasium_robotics  # noqa: F401 (registers the robotics environments)
 
@@ -85,7 +86,8 @@ class DatasetInfo(NamedTuple):
     ref_min_score: float | None  # None: scores are reported unnormalised
     ref_max_score: float | None
     episode_returns: np.ndarray  # one per episode; transitions are stored episode after episode
-    # "sync": environments in this process; "async": one subprocess each (the runner's --eval_backend)
+    # "sync": environments in this process; "async": one subprocess each (the runner's
+    # --eval_backend)
     vector_backend: str = "sync"
 
     def make_envs(self, n: int) -> EvalEnvs:
@@ -94,7 +96,8 @@ class DatasetInfo(NamedTuple):
         return EvalEnvs(self.env_spec, n, self.action_low, self.action_high, self.vector_backend)
 
     def score(self, returns) -> np.ndarray | None:
-        """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference scores."""
+        """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference
+        scores."""
         lo, hi = self.ref_min_score, self.ref_max_score
         if lo is None or hi is None:
             return None
@@ -109,8 +112,8 @@ def dataset_error(name: str, reason: str, hint: str = "") -> SystemExit:
 
 
 def build_local(dataset_id: str, name: str) -> minari.MinariDataset:
-    """Our namespace: the builder makes it offline from saved weights (once, under a file lock), or says
-    why not."""
+    """Our namespace: the builder makes it offline from saved weights (once, under a file lock), or
+    says why not."""
     command = [sys.executable, "-m", "unifloral_kit.datasets.build", "--dataset_id", dataset_id]
     out = subprocess.run(command, cwd=REPO, stderr=subprocess.PIPE, text=True)
     if out.returncode:
@@ -121,8 +124,8 @@ def build_local(dataset_id: str, name: str) -> minari.MinariDataset:
 
 def download(dataset_id: str, name: str) -> minari.MinariDataset:
     offline = (
-        f"Offline: copy it into $MINARI_DATASETS_PATH ({minari.storage.get_dataset_path()}) or build "
-        "a stand-in: python -m unifloral_kit.datasets.build --help."
+        f"Offline: copy it into $MINARI_DATASETS_PATH ({minari.storage.get_dataset_path()}) or "
+        "build a stand-in: python -m unifloral_kit.datasets.build --help."
     )
     try:  # fail in seconds, not after minutes of retries, when there is no network
         socket.create_connection(("huggingface.co", 443), timeout=5).close()
@@ -192,7 +195,8 @@ def evaluation_env(ds: minari.MinariDataset) -> gym.Env:
 
 
 def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
-    """The dataset `name` as transitions, and what evaluating on it needs (see the module's docstring)."""
+    """The dataset `name` as transitions, and what evaluating on it needs (see the module's
+    docstring)."""
     ids = D4RL_TO_MINARI.get(name, name)
     ids = (ids,) if isinstance(ids, str) else ids
     datasets = [open_minari(i, name) for i in ids]

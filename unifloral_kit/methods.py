@@ -8,7 +8,8 @@ ALGORITHMS = Path(__file__).resolve().parents[1] / "algorithms"
 
 
 def load_method(name_or_path):
-    """`load_method("td3_bc")` or `load_method("path/to/file.py")` -> the module, with its Args, main, ..."""
+    """`load_method("td3_bc")` or `load_method("path/to/file.py")` -> the module, with its Args,
+    main, ..."""
     path = (
         Path(name_or_path)
         if str(name_or_path).endswith(".py")

@@ -86,7 +86,8 @@ def load_record(path) -> Record:
 
 
 def iter_records(results_dir) -> Iterator[Record]:
-    """Every record under `results_dir` (recursively); unreadable files are skipped with a warning."""
+    """Every record under `results_dir` (recursively); unreadable files are skipped with a
+    warning."""
     for path in sorted(Path(results_dir).rglob("*.npz")):
         try:
             yield load_record(path)
@@ -183,7 +184,8 @@ def load_results_dataframe(results_dir):
         settings = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["args"].items()}
         mean_score = meta["mean_score"] if meta["mean_score"] is not None else float("nan")
         row = {
-            **own,  # the record's own: the dataset's Minari id, where the args may hold a short name
+            # the record's own: the dataset's Minari id, where the args may hold a short name
+            **own,
             **{k: v for k, v in settings.items() if k not in own},
             "mean_return": meta["mean_return"],
             "mean_score": mean_score,

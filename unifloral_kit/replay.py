@@ -39,7 +39,8 @@ class ReplayArgs:
 
 
 def pick_gl_backend() -> str:
-    """MUJOCO_GL for offscreen rendering: the user's choice, a display's default, else EGL if it works, else OSMesa."""
+    """MUJOCO_GL for offscreen rendering: the user's choice, a display's default, else EGL if it
+    works, else OSMesa."""
     if os.environ.get("MUJOCO_GL") or os.environ.get("DISPLAY"):
         return os.environ.get("MUJOCO_GL", "glfw")
     probe = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
@@ -51,13 +52,15 @@ def pick_gl_backend() -> str:
         ):
             return backend
     raise SystemExit(
-        "error: no offscreen OpenGL renderer for MuJoCo (EGL and OSMesa both failed): install OSMesa "
+        "error: no offscreen OpenGL renderer for MuJoCo (EGL and OSMesa both failed): install "
+        "OSMesa "
         "(Debian/Ubuntu: apt-get install libosmesa6) or GPU EGL drivers, or set MUJOCO_GL yourself"
     )
 
 
 def load_policy(path):
-    """(record, method module, the run's Args, dataset info) for a record, or one line saying what is wrong."""
+    """(record, method module, the run's Args, dataset info) for a record, or one line saying what
+    is wrong."""
     try:
         rec = load_record(path)
     except ValueError as e:
@@ -74,13 +77,14 @@ def load_policy(path):
 
     method = load_method(program)
     fields = {f.name for f in dataclasses.fields(method.Args)}
-    # Records from before the runner carried its flags among the method's: they do not change a policy.
+    # Records from before the runner carried its flags among the method's: they do not change a
+    # policy.
     saved = {k: v for k, v in rec.meta["args"].items() if k not in OPTION_NAMES}
     unknown = sorted(set(saved) - fields)
     if unknown:
         raise SystemExit(
-            f"error: {path} holds arguments {unknown} that {program.name} no longer has: the record is "
-            f"from an older version of the method; check out that version to replay it"
+            f"error: {path} holds arguments {unknown} that {program.name} no longer has: the "
+            f"record is from an older version of the method; check out that version to replay it"
         )
     try:
         args = parse_method_args(method.Args, saved)
@@ -93,7 +97,8 @@ def load_policy(path):
 
 
 def frame_recorder(path: str, episodes: int, fps: int):
-    """A gymnasium wrapper class that encodes the frames of its first `episodes` episodes to `path`."""
+    """A gymnasium wrapper class that encodes the frames of its first `episodes` episodes to
+    `path`."""
     import gymnasium as gym
     import imageio.v2 as imageio
 
@@ -134,7 +139,8 @@ def frame_recorder(path: str, episodes: int, fps: int):
 def record_video(
     method, act, rec, info, path: str, episodes: int, seed: int, size, fps: int
 ) -> list[int]:
-    """Worker 0's first `episodes` episodes (same resets as in the evaluation) through the method's own evaluate."""
+    """Worker 0's first `episodes` episodes (same resets as in the evaluation) through the method's
+    own evaluate."""
     import warnings
 
     import gymnasium as gym
@@ -182,8 +188,8 @@ def replay(args: ReplayArgs) -> dict:
     )
     scores = info.score(returns)
     print(
-        f"[replay] {rec.meta['algorithm']} on {info.dataset_id} ({Path(args.record).name}), seed {seed}: "
-        f"{len(returns)} episodes, return {returns.mean():.1f} +- {returns.std():.1f}"
+        f"[replay] {rec.meta['algorithm']} on {info.dataset_id} ({Path(args.record).name}), "
+        f"seed {seed}: {len(returns)} episodes, return {returns.mean():.1f} +- {returns.std():.1f}"
         + (
             f", score {scores.mean():.1f} +- {scores.std():.1f}"
             if scores is not None
@@ -202,7 +208,8 @@ def replay(args: ReplayArgs) -> dict:
             method, act, rec, info, args.video, args.video_episodes, seed, args.video_size, args.fps
         )
         print(
-            f"[replay] video: {args.video} ({len(lengths)} episodes, {sum(n + 1 for n in lengths)} frames at {args.fps} fps)"
+            f"[replay] video: {args.video} ({len(lengths)} episodes, "
+            f"{sum(n + 1 for n in lengths)} frames at {args.fps} fps)"
         )
     return {"returns": returns, "scores": scores, "video_episode_lengths": lengths}
 

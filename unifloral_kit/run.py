@@ -1,7 +1,8 @@
 """The runner: production features around any method file, without a line of the file's own.
 
-    python -m unifloral_kit.run algorithms/td3_bc.py --num_policies 8 --resume True --dataset hopper-medium
-    python -m unifloral_kit.run algorithms/td3_bc.py --num_policies 3 --td3_alpha 1.0,2.5,4.0 --seed 0,1,2
+    python -m unifloral_kit.run algorithms/td3_bc.py --num_policies 8 --resume True --dataset
+    hopper-medium python -m unifloral_kit.run algorithms/td3_bc.py --num_policies 3 --td3_alpha
+    1.0,2.5,4.0 --seed 0,1,2
 
 It drives the file's own functions (`Args`, `create_state`, `make_train_step`, `make_act`,
 `evaluate`, `normalise`, `history_entry`, `first_nonfinite`), as `torchrun` drives a plain script,
@@ -419,7 +420,8 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
                 tag = f" policy {i}" if pack.n > 1 else ""
                 progress = f"{updates}/{args.num_updates} updates, {rate:.0f}/s, ETA {eta:.1f} min"
                 print(
-                    f"[{algorithm}]{tag} {progress} | score {score:.1f} | return {returns.mean():.1f}",
+                    f"[{algorithm}]{tag} {progress} | score {score:.1f} | return "
+                    f"{returns.mean():.1f}",
                     flush=True,
                 )
             if stop or time.time() - saved >= options.checkpoint_interval_s:
@@ -468,7 +470,8 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
         score_msg = "unnormalised" if score is None else f"{score.mean():.1f}"
         tag = f" policy {i}" if pack.n > 1 else ""
         print(
-            f"[{algorithm}]{tag} final: score {score_msg}, return {returns.mean():.1f}; record: {path}"
+            f"[{algorithm}]{tag} final: score {score_msg}, return {returns.mean():.1f}; record: "
+            f"{path}"
         )
         summary = {"final/return": float(returns.mean()), "record": str(path)}
         if score is not None:

@@ -1,6 +1,7 @@
 """The blocks every method file shares verbatim, between `# === shared: NAME ===` markers.
 
-python -m unifloral_kit.shared_blocks algorithms/bc.py   # copy bc.py's shared blocks into every other method file
+python -m unifloral_kit.shared_blocks algorithms/bc.py   # copy bc.py's shared blocks into every
+other method file
 """
 
 import re
@@ -37,8 +38,8 @@ if __name__ == "__main__":
         Path(sys.argv[1]).read_text() if Path(sys.argv[1]).is_file() else ""
     ):
         raise SystemExit(
-            "usage: python -m unifloral_kit.shared_blocks algorithms/<method>.py (a method file whose shared "
-            "blocks are copied into every other)"
+            "usage: python -m unifloral_kit.shared_blocks algorithms/<method>.py (a method file "
+            "whose shared blocks are copied into every other)"
         )
     for p in sync_from(Path(sys.argv[1])):
         print(f"updated {p}")

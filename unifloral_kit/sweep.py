@@ -1,7 +1,8 @@
 """Local sweep runner: sample P configurations from a method's config and train them, W at a time.
 
-    python -m unifloral_kit.sweep configs/algorithms/td3_bc.yaml --dataset hopper-medium --runs 20 --workers 2
-    python -m unifloral_kit.sweep configs/algorithms/bc.yaml --runs 4 --set num_updates=5000 eval_final_episodes=50
+    python -m unifloral_kit.sweep configs/algorithms/td3_bc.yaml --dataset hopper-medium --runs 20
+    --workers 2 python -m unifloral_kit.sweep configs/algorithms/bc.yaml --runs 4 --set
+    num_updates=5000 eval_final_episodes=50
 
 Each run gets values drawn uniformly, with replacement, from every `values` list, plus a
 fresh seed (drawn without replacement from the config's seed values); the draw is
@@ -60,7 +61,8 @@ class SweepArgs:
     slurm_cpus: int = 4  # CPU cores per run
     slurm_mem_gb: int = 16  # memory per run
     wait: bool | None = None  # wait for submitted jobs (default: yes for local, no for slurm)
-    dynamics_config: str = "configs/dynamics.yaml"  # model-based methods: settings of the world model trained if missing
+    # model-based methods: settings of the world model trained if missing
+    dynamics_config: str = "configs/dynamics.yaml"
     pack: int = 1  # runs per program (runner's --num_policies): only seeds, floats differ
 
 
@@ -162,7 +164,8 @@ def load_config(path: str, dataset: str | None, overrides: tuple[str, ...]):
 
 
 def sample_runs(fixed: dict, swept: dict, runs: int, sweep_seed: int) -> list[dict]:
-    """Run i depends on (sweep_seed, i) only, so a larger --runs extends a sweep instead of redrawing it."""
+    """Run i depends on (sweep_seed, i) only, so a larger --runs extends a sweep instead of
+    redrawing it."""
     seeds = np.random.default_rng(sweep_seed).permutation(swept["seed"])
     if runs > len(seeds):
         raise ConfigError(
@@ -177,7 +180,8 @@ def sample_runs(fixed: dict, swept: dict, runs: int, sweep_seed: int) -> list[di
 
 
 def run_key(algorithm: str, parsed_args: dict, keys) -> str:
-    """Identity of a run: its algorithm and the values of the sweep's parameters, as parsed by the method."""
+    """Identity of a run: its algorithm and the values of the sweep's parameters, as parsed by the
+    method."""
     subset = {k: parsed_args[k] for k in sorted(keys)}
     return hashlib.sha1(
         json.dumps([algorithm, subset], sort_keys=True, default=list).encode()
@@ -189,7 +193,8 @@ def canonical(args_obj) -> dict:
 
 
 def check_group(results_dir: Path, algorithm: str, group: str, planned: dict, swept: set):
-    """One group, one method: its records share every argument except the seed and the swept ones."""
+    """One group, one method: its records share every argument except the seed and the swept
+    ones."""
     ignore = {"seed", "results_dir", *OPTION_NAMES, *swept}
     mine = {k: v for k, v in planned.items() if k not in ignore}
     for rec in iter_records(results_dir) if results_dir.exists() else ():
@@ -205,17 +210,18 @@ def check_group(results_dir: Path, algorithm: str, group: str, planned: dict, sw
             )
             raise ConfigError(
                 f"error: {results_dir} already holds {algorithm} records of group '{group}' on "
-                f"{mine['dataset']} with other fixed arguments ({shown}); pass --group NAME for a new group"
+                f"{mine['dataset']} with other fixed arguments ({shown}); pass --group NAME for "
+                "a new group"
             )
 
 
-# Started in place of the run's process: it asks the kernel for SIGTERM when the sweep runner dies (kill -9
-# included; Linux's PR_SET_PDEATHSIG, kept across exec), then becomes `python -m unifloral_kit.run <method file> ...`.
-# A run answers SIGTERM with a checkpoint and exits, so a rerun of the sweep resumes it instead of racing an orphan
-# that would write a second record.
+# Started in place of the run's process: it asks the kernel for SIGTERM when the sweep runner dies
+# (kill -9 included; Linux's PR_SET_PDEATHSIG, kept across exec), then becomes `python -m
+# unifloral_kit.run <method file> ...`. A run answers SIGTERM with a checkpoint and exits, so a
+# rerun of the sweep resumes it instead of racing an orphan that would write a second record.
 WITH_PARENT = (
-    "import ctypes, os, signal, sys; getattr(ctypes.CDLL(None), 'prctl', lambda *a: 0)(1, signal.SIGTERM); "
-    "os.getppid() == int(sys.argv[1]) or sys.exit('the sweep runner is gone'); "
+    "import ctypes, os, signal, sys; getattr(ctypes.CDLL(None), 'prctl', lambda *a: 0)(1, "
+    "signal.SIGTERM); os.getppid() == int(sys.argv[1]) or sys.exit('the sweep runner is gone'); "
     "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])"
 )
 
@@ -245,9 +251,10 @@ def execute(program: Path, assignments: dict, results_dir: Path, log: Path) -> i
 
 
 def pack_runs(todo: list, pack: int, Args) -> list:
-    """Jobs of up to `pack` runs: (log key, the job's assignments, its runs). Runs share a job when every setting but
-    the seed and the swept floats (learning rates aside: they are built into the optimiser) is the same; those become
-    comma lists, one value per policy (the runner's --num_policies)."""
+    """Jobs of up to `pack` runs: (log key, the job's assignments, its runs). Runs share a job when
+    every setting but the seed and the swept floats (learning rates aside: they are built into the
+    optimiser) is the same; those become comma lists, one value per policy (the runner's
+    --num_policies)."""
     if pack <= 1:
         return [(key, a, [(key, a)]) for key, a in todo]
     types = {f.name: f.type for f in dataclasses.fields(Args)}
@@ -283,16 +290,19 @@ def pack_runs(todo: list, pack: int, Args) -> list:
 def submit(
     args: SweepArgs, program: Path, algorithm: str, todo: list, results_dir: Path, skipped: int
 ) -> dict:
-    """The runs as one submitit job array (SLURM, or local processes); each task runs one method file into the shared
-    results directory, which is safe: records are written atomically under unique names."""
+    """The runs as one submitit job array (SLURM, or local processes); each task runs one method
+    file into the shared results directory, which is safe: records are written atomically under
+    unique names."""
     import submitit
 
     if args.executor == "slurm" and not args.slurm_partition:
         raise ConfigError("error: --executor slurm needs --slurm_partition")
     if args.executor == "slurm" and not (shutil.which("srun") and shutil.which("sbatch")):
         raise ConfigError(
-            "error: --executor slurm needs SLURM's srun and sbatch, which this machine does not have; off a "
-            "cluster use --executor subprocess (W runs at a time here) or --executor local (submitit's local executor)"
+            "error: --executor slurm needs SLURM's srun and sbatch, which this machine does not "
+            "have; off a "
+            "cluster use --executor subprocess (W runs at a time here) or --executor local "
+            "(submitit's local executor)"
         )
     results_dir = results_dir.resolve()
     logs = [results_dir / "logs" / f"{algorithm}-{key}.log" for key, _ in todo]
@@ -315,7 +325,8 @@ def submit(
         execute, [program] * len(todo), [a for _, a in todo], [results_dir] * len(todo), logs
     )
     print(
-        f"[sweep] submitted {len(jobs)} runs to {args.executor}: job ids {', '.join(j.job_id for j in jobs)}; "
+        f"[sweep] submitted {len(jobs)} runs to {args.executor}: job ids "
+        f"{', '.join(j.job_id for j in jobs)}; "
         f"logs in {results_dir / 'logs'}; rerun this command to skip the finished ones",
         flush=True,
     )
@@ -328,7 +339,8 @@ def submit(
         except Exception as e:  # the job itself died (time limit, node failure, ...)
             ok = False
             print(
-                f"[sweep] job {job.job_id} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+                f"[sweep] job {job.job_id} failed: {type(e).__name__}: "
+                f"{str(e).splitlines()[0] if str(e) else ''}"
             )
         done += ok
         if not ok:
@@ -346,8 +358,9 @@ def submit(
 
 
 def ensure_dynamics(args: SweepArgs, dataset: str, results_dir: Path) -> str:
-    """A model-based sweep uses one world model per dataset: the newest checkpoint for it under <results_dir>/dynamics/,
-    trained first (here, before any run starts; settings from --dynamics_config) when there is none."""
+    """A model-based sweep uses one world model per dataset: the newest checkpoint for it under
+    <results_dir>/dynamics/, trained first (here, before any run starts; settings from
+    --dynamics_config) when there is none."""
     dyn = load_method("dynamics")
     with contextlib.suppress(SystemExit):
         path = dyn.newest_checkpoint(str(results_dir), dyn.resolve_dataset_id(dataset))
@@ -362,8 +375,8 @@ def ensure_dynamics(args: SweepArgs, dataset: str, results_dir: Path) -> str:
         }  # where it goes is the sweep's
     except (OSError, yaml.YAMLError, TypeError, KeyError) as e:
         raise ConfigError(
-            f"error: cannot read --dynamics_config {args.dynamics_config} ({type(e).__name__}: {e}); "
-            f"its parameters need a 'value' each"
+            f"error: cannot read --dynamics_config {args.dynamics_config} ({type(e).__name__}: "
+            f"{e}); its parameters need a 'value' each"
         )
     log = (
         results_dir / "logs" / f"dynamics-{dyn.resolve_dataset_id(dataset).replace('/', '__')}.log"
@@ -412,7 +425,8 @@ def sweep(args: SweepArgs) -> dict:
     ):
         if "dataset" not in fixed:
             raise ConfigError(
-                f"error: {args.config}: a model-based sweep needs one fixed dataset (its world model's)"
+                f"error: {args.config}: a model-based sweep needs one fixed dataset (its world "
+                "model's)"
             )
         (results_dir / "logs").mkdir(parents=True, exist_ok=True)
         fixed["dynamics"] = ensure_dynamics(args, fixed["dataset"], results_dir)
@@ -440,7 +454,8 @@ def sweep(args: SweepArgs) -> dict:
             todo.append((key, assignments))
     jobs = pack_runs(todo, args.pack, Args)
     print(
-        f"[sweep] {algorithm}: {args.runs} runs sampled, {skipped} already have records, {len(todo)} to run "
+        f"[sweep] {algorithm}: {args.runs} runs sampled, {skipped} already have records, "
+        f"{len(todo)} to run "
         f"({len(jobs)} programs, {args.workers} at a time) -> {results_dir}",
         flush=True,
     )

@@ -1,1 +1,2 @@
-"""Local Minari datasets: SAC behaviour policies (sac), the builder (build), the embedded default's weights."""
+"""Local Minari datasets: SAC behaviour policies (sac), the builder (build), the embedded default's
+weights."""

@@ -7,7 +7,8 @@ medium snapshot) and medium-expert (medium + expert) with minari's own writer, u
 namespace `unifloral-local/`, which no official Minari dataset uses.
 
     python -m unifloral_kit.datasets.build --env_id Hopper-v5 --total_steps 150000
-    python -m unifloral_kit.datasets.build --from_weights unifloral_kit/datasets/weights/hopper-v5 --levels medium
+    python -m unifloral_kit.datasets.build --from_weights unifloral_kit/datasets/weights/hopper-v5
+    --levels medium
 
 Scores of these datasets are normalised with their own reference returns (uniform-random
 policy and our expert, 100 episodes each), so they are not comparable with D4RL's.
@@ -132,7 +133,8 @@ def episode_returns(env, policy, num_episodes: int, seed: int) -> np.ndarray:
 
 
 def buffer_episodes(buffer, end: int):
-    """Split the first `end` replay-buffer transitions into episodes (the last one is cut: truncated)."""
+    """Split the first `end` replay-buffer transitions into episodes (the last one is cut:
+    truncated)."""
     stops = np.flatnonzero(buffer.terminated[:end].astype(bool) | buffer.truncated[:end])
     bounds = list(stops + 1) + ([end] if not len(stops) or stops[-1] + 1 != end else [])
     episodes, start = [], 0
@@ -242,7 +244,8 @@ def train_behaviour_policy(args: Args):
             snapshots.append({"step": step, "return": last_eval, "params": actor})
             rate = step / (time.time() - start)
             print(
-                f"[sac {args.env_id}] step {step}/{args.total_steps}  eval return {last_eval:8.1f}  "
+                f"[sac {args.env_id}] step {step}/{args.total_steps}  eval return "
+                f"{last_eval:8.1f}  "
                 f"{rate:6.0f} steps/s  ETA {(args.total_steps - step) / rate / 60:5.1f} min",
                 flush=True,
             )
@@ -278,18 +281,21 @@ def load_weights(folder: Path):
         )
     if not shapes:
         raise SystemExit(
-            f"error: behaviour-policy weights in {folder} do not match the obs/action sizes in its meta.json"
+            f"error: behaviour-policy weights in {folder} do not match the obs/action sizes in "
+            "its meta.json"
         )
     return sac, meta, params
 
 
 # ----------------------------------------------------------------------------- main
 def from_dataset_id(args: Args) -> Args:
-    """`unifloral-local/<env>/<level>-v<N>` -> the offline rebuild from the weights shipped for <env>, or a one-line reason."""
+    """`unifloral-local/<env>/<level>-v<N>` -> the offline rebuild from the weights shipped for
+    <env>, or a one-line reason."""
     match = re.fullmatch(rf"{LOCAL_NAMESPACE}/(\w+)/([\w-]+)-v(\d+)", args.dataset_id)
     if not match:
         raise SystemExit(
-            f"error: '{args.dataset_id}' is not of the form {LOCAL_NAMESPACE}/<env>/<level>-v<version>"
+            f"error: '{args.dataset_id}' is not of the form "
+            f"{LOCAL_NAMESPACE}/<env>/<level>-v<version>"
         )
     env, level, version = match.groups()
     weights = sorted(Path(args.weights_dir).glob(f"{env}-v*"))
@@ -300,8 +306,10 @@ def from_dataset_id(args: Args) -> Args:
     )
     if not weights or level == "medium-replay":
         raise SystemExit(
-            f"error: '{args.dataset_id}' is not in the local Minari root and no saved behaviour policy can "
-            f"make it; build it offline with: python -m unifloral_kit.datasets.build --env_id {env_id} --levels {level}"
+            f"error: '{args.dataset_id}' is not in the local Minari root and no saved behaviour "
+            "policy can "
+            "make it; build it offline with: python -m unifloral_kit.datasets.build --env_id "
+            f"{env_id} --levels {level}"
         )
     print(f"[build] {args.dataset_id} from {weights[-1]} (offline, no training)", flush=True)
     return dataclasses.replace(
@@ -311,8 +319,8 @@ def from_dataset_id(args: Args) -> Args:
 
 @contextlib.contextmanager
 def exclusive(dataset_id_: str):
-    """Held while one process builds a dataset id: a second process asking for it (two sweep workers on first use)
-    waits here instead of building it again or failing on the first one's copy."""
+    """Held while one process builds a dataset id: a second process asking for it (two sweep workers
+    on first use) waits here instead of building it again or failing on the first one's copy."""
     import minari
 
     root = Path(minari.storage.get_dataset_path())
@@ -346,7 +354,8 @@ def build_levels(args: Args):
         folder = Path(args.from_weights)
         if not (folder / "meta.json").exists():
             raise SystemExit(
-                f"no behaviour-policy weights at {folder} (expected meta.json, medium/expert.msgpack)"
+                f"no behaviour-policy weights at {folder} (expected meta.json, "
+                "medium/expert.msgpack)"
             )
         sac, meta, params = load_weights(folder)
         if "medium-replay" in args.levels:
@@ -395,8 +404,8 @@ def build_levels(args: Args):
         folder = weights_folder(args.weights_dir, args.env_id)
         save_weights(folder, meta, params["medium"], params["expert"])
         print(
-            f"[build] saved behaviour policies to {folder}; ref scores ({ref_min:.1f}, {ref_max:.1f}) "
-            f"in {time.time() - t0:.0f}s"
+            f"[build] saved behaviour policies to {folder}; ref scores ({ref_min:.1f}, "
+            f"{ref_max:.1f}) in {time.time() - t0:.0f}s"
         )
 
     env_id = meta["env_id"]

@@ -94,7 +94,8 @@ class SAC:
 
     @partial(jax.jit, static_argnums=0)
     def split_and_act(self, actor_params, obs, key):
-        """(the next key, a sample with its split): collection's one dispatch a step, the keys of an unjitted split."""
+        """(the next key, a sample with its split): collection's one dispatch a step, the keys of an
+        unjitted split."""
         key, k = jax.random.split(key)
         return key, sample_action(self.actor.apply, actor_params, obs, k)[0]
 
