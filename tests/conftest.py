@@ -63,6 +63,21 @@ def learned(request, record_property):
     return seed, check
 
 
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers",
+        "slow: trains past a tiny budget (every learning test, model-based training, sweeps, "
+        "resume); `-m 'not slow'` runs the rest",
+    )
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every learning test (one that asks for `learned`) is slow."""
+    for item in items:
+        if "learned" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slow)
+
+
 def pytest_xdist_auto_num_workers(config):
     """`-n auto` (pyproject.toml): one test process more than cores, since tests wait on the
     processes they start and on environment steps; at most 4 (each holds JAX and its fixture
