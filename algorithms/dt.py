@@ -283,14 +283,12 @@ def target_return(policy: ContextPolicy, info) -> float:
 def evaluate(
     act: ContextPolicy, policy: dict, info, num_episodes: int, num_workers: int, seed: int
 ):
-    """The shared evaluation's protocol (exactly `num_episodes` episodes in fixed per-worker quotas,
-    seeded resets), with a context per worker: its return-to-go starts at the target and falls by
-    each reward received, and a worker whose episode ends starts a fresh context with the next
-    one."""
-    n, target = min(num_workers, num_episodes), target_return(act, info) * act.reward_scale
-    quota = num_episodes // n + (np.arange(n) < num_episodes % n)
-    envs = info.make_envs(n)
-    obs, _ = envs.reset(seed=[seed + i for i in range(n)])
+    """The shared evaluation's protocol (info.episodes: exactly `num_episodes` episodes in fixed
+    per-worker quotas, seeded resets, only the workers that owe one stepped), with a context per
+    worker: its return-to-go starts at the target and falls by each reward received, and a worker
+    whose episode ends starts a fresh context with the next one."""
+    episodes = info.episodes(num_episodes, num_workers, seed)
+    n, target = len(episodes.obs), target_return(act, info) * act.reward_scale
     obs_mean, obs_std = policy["obs_mean"], policy["obs_std"]
     k, action_dim = act.context_len, len(info.action_low)
     ctx = Context(
@@ -300,25 +298,16 @@ def evaluate(
         np.zeros((n, k), np.int32),
         np.zeros((n, k), bool),
     )
-    obs = ((obs - obs_mean) / obs_std).astype(np.float32)
+    obs = ((episodes.obs - obs_mean) / obs_std).astype(np.float32)
     ctx = push_step(ctx, obs, np.full(n, target, np.float32), np.ones(n, bool))
-    returns, running = [[] for _ in range(n)], np.zeros(n)
-    owed = np.arange(n)  # the workers that still owe episodes: the only ones stepped
-    while len(owed):
+    while not episodes.done:
         action = np.asarray(act.predict(policy["actor"], *ctx))
         ctx.action[:, -1] = action
-        obs, reward, terminated, truncated, _ = envs.step(action, owed)
-        running += reward
-        done = terminated | truncated
-        for i in np.flatnonzero(done):
-            returns[i].append(running[i])
-            running[i] = 0.0
-        owed = np.flatnonzero([len(r) < q for r, q in zip(returns, quota)])
+        obs, reward, ended = episodes.step(action)
         obs = ((obs - obs_mean) / obs_std).astype(np.float32)
-        rtg = np.where(done, target, ctx.rtg[:, -1] - reward * act.reward_scale)
-        ctx = push_step(ctx, obs, rtg, done)
-    envs.close()
-    return np.concatenate([np.asarray(r, np.float64) for r in returns])
+        rtg = np.where(ended, target, ctx.rtg[:, -1] - reward * act.reward_scale)
+        ctx = push_step(ctx, obs, rtg, ended)
+    return episodes.close()
 
 
 # === shared: training loop ===

@@ -285,27 +285,17 @@ def make_act(args, action_dim: int):
 
 # === shared: evaluation ===
 def evaluate(act, policy: dict, info, num_episodes: int, num_workers: int, seed: int):
-    """Exactly `num_episodes` episodes in fixed per-worker quotas (no short-episode bias). The seed
-    fixes the resets and the keys that act(params, obs, key) samples with."""
-    n = min(num_workers, num_episodes)
-    quota = num_episodes // n + (np.arange(n) < num_episodes % n)
-    envs = info.make_envs(n)
-    obs, _ = envs.reset(seed=[seed + i for i in range(n)])
-    rng, returns, running, t = jax.random.PRNGKey(seed), [[] for _ in range(n)], np.zeros(n), 0
-    owed = np.arange(n)  # the workers that still owe episodes: the only ones stepped
-    while len(owed):
-        if t % 1024 == 0:  # keys for 1024 steps in one call, not one dispatch a step
-            keys = np.asarray(jax.random.split(jax.random.fold_in(rng, t), 1024))
-        obs = (obs - policy["obs_mean"]) / policy["obs_std"]
-        action = act(policy["actor"], obs, keys[t % 1024])  # every worker's: the same keys
-        obs, reward, terminated, truncated, _ = envs.step(action, owed)
-        t, running = t + 1, running + reward
-        for i in np.flatnonzero(terminated | truncated):
-            returns[i].append(running[i])
-            running[i] = 0.0
-        owed = np.flatnonzero([len(r) < q for r, q in zip(returns, quota)])
-    envs.close()
-    return np.concatenate([np.asarray(r, np.float64) for r in returns])
+    """Exactly `num_episodes` episodes in fixed per-worker quotas, only the workers that owe one
+    stepped (info.episodes); the seed fixes the resets and act(params, obs, key)'s keys."""
+    episodes = info.episodes(num_episodes, num_workers, seed)
+    rng = jax.random.PRNGKey(seed)
+    while not episodes.done:
+        if episodes.t % 1024 == 0:  # keys for 1024 steps in one call, not one dispatch a step
+            keys = np.asarray(jax.random.split(jax.random.fold_in(rng, episodes.t), 1024))
+        obs = (episodes.obs - policy["obs_mean"]) / policy["obs_std"]
+        # every worker's action, from the same keys whichever workers are stepped
+        episodes.step(act(policy["actor"], obs, keys[episodes.t % 1024]))
+    return episodes.close()
 
 
 # === end shared: evaluation ===

@@ -37,6 +37,7 @@ sys.path.insert(0, str(REPO / "tests"))
 from test_eval_envs import vector_evaluate  # noqa: E402  (the vector evaluation, as it ran)
 
 from unifloral_kit.data import DatasetInfo  # noqa: E402
+from unifloral_kit.eval_envs import Episodes  # noqa: E402
 from unifloral_kit.datasets.build import load_weights  # noqa: E402
 from unifloral_kit.methods import load_method  # noqa: E402
 
@@ -105,6 +106,9 @@ class Counting:
     def make_envs(self, n):
         self.made.append(self.info.make_envs(n))
         return self.made[-1]
+
+    def episodes(self, num_episodes, num_workers, seed):
+        return Episodes(self.make_envs, num_episodes, num_workers, seed)
 
 
 def main(opts: Options) -> None:

@@ -17,13 +17,13 @@ import sys
 import time
 from dataclasses import dataclass
 
-import gymnasium as gym
 import jax
 import jax.extend as jex
 import jax.numpy as jnp
 import numpy as np
 import tyro
 
+from unifloral_kit import eval_envs
 from unifloral_kit import run as runner
 from unifloral_kit.methods import load_method
 
@@ -88,36 +88,22 @@ def run(bench: Bench, method_argv: list[str]):
     }
     # compile for this worker count
     m.evaluate(act, policy, info, bench.eval_workers, bench.eval_workers, 0)
-    env_rates, steps, originals = (
-        {},
-        [0],
-        {c: c.step for c in (gym.vector.SyncVectorEnv, gym.vector.AsyncVectorEnv)},
-    )
+    # the steps each evaluation's environments took, read when they are closed
+    env_rates, taken, close = {}, [], eval_envs.EvalEnvs.close
 
-    def counting(cls):
-        def step(self, actions):
-            steps[0] += self.num_envs
-            return originals[cls](self, actions)
+    def counting_close(self):
+        taken.append(self.steps)
+        close(self)
 
-        return step
-
-    for cls in originals:
-        cls.step = counting(cls)
-    for backend in (
-        bench.eval_backends
-    ):  # the same seeded episodes on each backend (subprocess start-up included)
-        steps[0], t0 = 0, time.time()
-        m.evaluate(
-            act,
-            policy,
-            info._replace(vector_backend=backend),
-            bench.eval_episodes,
-            bench.eval_workers,
-            0,
-        )
-        env_rates[backend] = steps[0] / (time.time() - t0)
-    for cls, step in originals.items():
-        cls.step = step
+    eval_envs.EvalEnvs.close = counting_close
+    # the same seeded episodes on each backend (subprocess start-up included)
+    for backend in bench.eval_backends:
+        taken.clear()
+        t0 = time.time()
+        backend_info = info._replace(vector_backend=backend)
+        m.evaluate(act, policy, backend_info, bench.eval_episodes, bench.eval_workers, 0)
+        env_rates[backend] = sum(taken) / (time.time() - t0)
+    eval_envs.EvalEnvs.close = close
     env_rate = env_rates[bench.eval_backends[0]]
 
     peak_host = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB on Linux

@@ -136,12 +136,15 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
     )
     returns = dt.evaluate(policy, untrained(None), info, 6, 2, seed=3)
     assert len(returns) == 6
+    # Reward 1 a step, 0 on the step that topples the pole: a worker is stepped for its three
+    # episodes' lengths, returns + 1 (the evaluation takes no step after a worker's quota).
+    stepped = [int((returns[3 * i : 3 * i + 3] + 1).sum()) for i in range(2)]
     last_t = np.array([t[:, -1] for _, t, _, _ in seen])  # (calls, workers)
     starts = [np.flatnonzero(last_t[:, i] == 0) for i in range(2)]
     # separate episode clocks
     assert all(len(s) >= 3 for s in starts) and not np.array_equal(starts[0], starts[1])
     for c, (rtg, timestep, valid, action) in enumerate(seen):
-        for i in range(2):
+        for i in [i for i in range(2) if c <= stepped[i]]:  # the calls that acted for worker i
             t = timestep[i, -1]
             if c > 0:
                 assert t == (0 if c in starts[i] else last_t[c - 1, i] + 1)

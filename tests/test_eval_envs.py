@@ -12,7 +12,7 @@ import pytest
 
 from conftest import load_method
 from unifloral_kit.data import flatten_obs, load_dataset
-from unifloral_kit.eval_envs import EvalEnvs
+from unifloral_kit.eval_envs import Episodes, EvalEnvs
 
 bc = load_method("bc")
 
@@ -93,6 +93,9 @@ class Counting:
     def make_envs(self, n):
         self.made.append(self.info.make_envs(n))
         return self.made[-1]
+
+    def episodes(self, num_episodes, num_workers, seed):
+        return Episodes(self.make_envs, num_episodes, num_workers, seed)
 
 
 def linear_policy(stochastic: bool):

@@ -468,7 +468,8 @@ def test_mopo_packs_two_policies_each_the_run_started_alone(
         {"penalty_coef": [1.0, 5.0]},
     )
     ours = [load_record(p) for p in packed]
-    alone = load_record(mopo.main(mopo.Args(**settings, results_dir=str(tmp_path / "alone"))))
+    alone = mopo.Args(**settings, penalty_coef=1.0, results_dir=str(tmp_path / "alone"))
+    alone = load_record(mopo.main(alone))
     assert [r.meta["args"]["penalty_coef"] for r in ours] == [1.0, 5.0] and ours[1].meta["args"][
         "seed"
     ] == 1

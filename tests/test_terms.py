@@ -364,7 +364,13 @@ class TestMOPO:
             state = theirs if method is mopo else ours
             state = jax.jit(lambda s: jax.lax.scan(step, s, keys)[0])(state)
             theirs, ours = (state, ours) if method is mopo else (theirs, state)
-        assert_same(theirs._replace(model={}), ours._replace(model={}), rtol=1e-4)
+        # The model rows' next actions: unifloral stores the policy's at next_obs (its critic BC
+        # term reads them), MOPO the row's own (SAC-N's critic never reads them).
+        def without_next_action(state):
+            data = state.buffer.data._replace(next_action=jnp.zeros(()))
+            return state._replace(model={}, buffer=state.buffer._replace(data=data))
+
+        assert_same(without_next_action(theirs), without_next_action(ours), rtol=1e-4)
 
 
 def cql_samples(state, batch, key, n):

@@ -30,7 +30,7 @@ import gymnasium as gym
 import minari
 import numpy as np
 
-from unifloral_kit.eval_envs import EvalEnvs
+from unifloral_kit.eval_envs import Episodes, EvalEnvs
 
 # gymnasium-robotics prints a notice about Adroit's rewards on import: shown for Adroit datasets
 # only.
@@ -94,6 +94,11 @@ class DatasetInfo(NamedTuple):
         """n evaluation environments (unifloral_kit/eval_envs.py): stepped in this process, or
         spread over one subprocess per core with vector_backend "async"."""
         return EvalEnvs(self.env_spec, n, self.action_low, self.action_high, self.vector_backend)
+
+    def episodes(self, num_episodes: int, num_workers: int, seed: int) -> Episodes:
+        """The evaluation protocol's episodes on make_envs' environments: fixed per-worker
+        quotas, seeded resets (unifloral_kit/eval_envs.py)."""
+        return Episodes(self.make_envs, num_episodes, num_workers, seed)
 
     def score(self, returns) -> np.ndarray | None:
         """D4RL score: 100 * (return - ref_min) / (ref_max - ref_min); None without reference

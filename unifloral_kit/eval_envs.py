@@ -179,3 +179,44 @@ class EvalEnvs:
     def close(self):
         for group in self.groups:
             group.close()
+
+
+class Episodes:
+    """Exactly `num_episodes` episodes on min(num_workers, num_episodes) environments: worker i
+    resets with seed + i and runs a fixed quota of episodes (the first num_episodes % n workers
+    one more), so that short episodes are not over-represented, and only the workers that still
+    owe episodes are stepped. `t` counts the steps taken, `obs` holds every worker's newest
+    observation."""
+
+    def __init__(self, make_envs, num_episodes: int, num_workers: int, seed: int):
+        n = min(num_workers, num_episodes)
+        self.quota = num_episodes // n + (np.arange(n) < num_episodes % n)
+        self.envs = make_envs(n)
+        self.obs, _ = self.envs.reset(seed=[seed + i for i in range(n)])
+        self.returns = [[] for _ in range(n)]
+        self.running = np.zeros(n)
+        self.owed = np.arange(n)
+        self.t = 0
+
+    @property
+    def done(self) -> bool:
+        return not len(self.owed)
+
+    def step(self, action):
+        """Steps the workers that owe episodes with their rows of `action` (a row per worker);
+        returns every worker's (observation, reward, whether its episode ended)."""
+        obs, reward, terminated, truncated, _ = self.envs.step(action, self.owed)
+        ended = terminated | truncated
+        self.running += reward
+        for i in np.flatnonzero(ended):
+            self.returns[i].append(self.running[i])
+            self.running[i] = 0.0
+        self.owed = np.flatnonzero([len(r) < q for r, q in zip(self.returns, self.quota)])
+        self.obs = obs
+        self.t += 1
+        return obs, reward, ended
+
+    def close(self) -> np.ndarray:
+        """The returns, worker after worker, each worker's in the order its episodes ended."""
+        self.envs.close()
+        return np.concatenate([np.asarray(r, np.float64) for r in self.returns])
