@@ -1,6 +1,7 @@
 """Aggregates across datasets at each tuning budget (rliable): IQM, optimality gap, profiles,
 probability of improvement, and which datasets enter them."""
 
+import pytest
 import csv
 
 import gymnasium as gym
@@ -44,6 +45,7 @@ def synthetic_curves(offsets: dict, datasets=("a", "b", "c"), repeats=200, max_p
     }
 
 
+@pytest.mark.slow
 def test_a_method_better_everywhere_beats_the_other_with_probability_near_one_at_every_budget(
     tmp_path,
 ):

@@ -1,6 +1,7 @@
 """The offline dataset builder: SAC behaviour policy -> real Minari datasets, and rebuilds from
 saved weights."""
 
+import pytest
 import subprocess
 import sys
 
@@ -23,6 +24,7 @@ def returns_of(did):
     return np.array([ep.rewards.sum() for ep in minari.load_dataset(did).iterate_episodes()])
 
 
+@pytest.mark.slow
 def test_builder_writes_ref_scores_and_medium_beats_random(tmp_path, capsys):
     build(
         Args(
@@ -69,6 +71,7 @@ def test_builder_writes_ref_scores_and_medium_beats_random(tmp_path, capsys):
     assert b.storage.metadata["ref_max_score"] == meta["ref_max_score"]
 
 
+@pytest.mark.slow
 def test_embedded_default_builds_offline_and_loads():
     """The shipped Hopper-v5 behaviour policy rebuilds the default dataset with no network or
     training."""
@@ -87,6 +90,7 @@ def test_embedded_default_builds_offline_and_loads():
     assert saved["ref_min_score"] < returns.mean() < saved["ref_max_score"]
 
 
+@pytest.mark.slow
 def test_builder_cli_rejects_unknown_levels():
     out = subprocess.run(
         [sys.executable, "-m", "unifloral_kit.datasets.build", "--levels", "mediocre"],

@@ -137,6 +137,7 @@ def test_nan_in_dataset_fails_loudly(minari_root):
         kit.load_dataset("unifloral-test/invertedpendulum/nan-v0")
 
 
+@pytest.mark.slow
 def test_unrecoverable_env_names_env_and_package(pendulum_random, minari_root, tmp_path):
     import json
     from pathlib import Path

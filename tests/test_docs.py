@@ -296,6 +296,7 @@ def docs_root(tmp_path_factory):
 RUN = [c for c in COMMANDS if c.tested and c.argv[0] == "python"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", RUN, ids=str)
 def test_tested_commands_run_and_start_quietly(command, docs_root, tmp_path):
     argv = command.argv
@@ -325,6 +326,7 @@ def test_tested_commands_run_and_start_quietly(command, docs_root, tmp_path):
     assert rest == [], "start-up printed to stderr:\n" + "\n".join(rest)
 
 
+@pytest.mark.slow
 def test_the_install_puts_one_package_of_ours_on_the_path():
     """One top-level package, named so that no method file run as a script (its folder first on the
     path) shadows it."""

@@ -1,6 +1,7 @@
 """Decision Transformer: the causal mask, returns-to-go and windows, per-worker contexts, learning,
 conditioning."""
 
+import pytest
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -177,6 +178,7 @@ def test_dt_reaches_90_percent_of_the_expert(pendulum_expert, tmp_path, learned)
     np.testing.assert_array_equal(replay(ReplayArgs(record=str(rec.path)))["returns"], rec.returns)
 
 
+@pytest.mark.slow
 def test_a_higher_target_return_gives_a_higher_return(pendulum_expert_and_weak, tmp_path):
     """Conditioned on the expert's return it balances; on the weak controller's, it imitates the
     weak controller."""

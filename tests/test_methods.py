@@ -306,6 +306,7 @@ def test_no_method_file_is_longer_than_the_released_one(method):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", [*(f.stem for f in method_files()), "dynamics"])
 def test_every_method_file_loads_data_through_the_package_loader(method, pendulum_expert):
     module = load_method(method)
@@ -366,6 +367,7 @@ def test_wandb_offline_logs_a_real_run_without_network(
     assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["bc", "sac_n"])
 def test_throughput_benchmark_runs_any_method_file(method, pendulum_random, capsys):
     sys.path.insert(0, str(REPO / "benchmarks"))

@@ -52,6 +52,7 @@ def linear_system(n=4000, seed=0):
     )
 
 
+@pytest.mark.slow
 def test_dynamics_learns_a_linear_system():
     """s' = As + Ba, r = c.s + d.a: the holdout error (normalised units, where predicting the mean
     change scores 1.0) falls below 1%, and the elites predict the true change and reward in data
@@ -81,6 +82,7 @@ def test_dynamics_learns_a_linear_system():
     assert mean.shape == std.shape == (5, 500, 4) and (np.asarray(std) > 0).all()
 
 
+@pytest.mark.slow
 def test_dynamics_beats_predicting_no_change_on_hopper(hopper_random, tmp_path):
     path = dyn.main(
         dyn.Args(dataset=hopper_random, results_dir=str(tmp_path), num_epochs=30, **SMALL_MODEL)
@@ -348,6 +350,7 @@ def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random, learned)
     np.testing.assert_array_equal(again, rec.returns)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("module", [morel, combo], ids=["morel", "combo"])
 def test_morel_and_combo_run_end_to_end(module, pendulum_model, pendulum_random):
     results, _ = pendulum_model
@@ -387,6 +390,7 @@ def test_missing_checkpoint_names_the_command_that_trains_one(pendulum_random, t
     )
 
 
+@pytest.mark.slow
 def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_random, tmp_path):
     """The world model and the rollout buffer travel in the checkpoint: a run stopped by SIGTERM
     after its first checkpoint and resumed gives the record of a run never stopped (rollouts every
@@ -446,6 +450,7 @@ def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_rand
     assert resumed.meta["history"] == straight.meta["history"]
 
 
+@pytest.mark.slow
 def test_mopo_packs_two_policies_each_the_run_started_alone(
     pendulum_model, pendulum_random, tmp_path
 ):
@@ -477,6 +482,7 @@ def test_mopo_packs_two_policies_each_the_run_started_alone(
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-4 * max(np.abs(b).max(), 1e-6))
 
 
+@pytest.mark.slow
 def test_the_runner_with_one_policy_writes_mopos_record_as_the_file_does(
     pendulum_model, pendulum_random, tmp_path
 ):
@@ -512,6 +518,7 @@ def test_dynamics_config_parses_with_its_args():
     ) == (7, 5, 4, 200, 0.2)
 
 
+@pytest.mark.slow
 def test_a_model_based_sweep_trains_one_world_model_first_and_shares_it(
     pendulum_random, tmp_path, capsys
 ):
@@ -589,6 +596,7 @@ def test_bad_model_based_settings_fail_in_one_line(
 NOISE = np.array([0.1, 0.2, 0.4, 0.1])  # per output: the three state changes and the reward
 
 
+@pytest.mark.slow
 def test_dynamics_recovers_the_noise_of_a_linear_system():
     """Gaussian noise of known std on each predicted dimension: the elites' predicted std, averaged
     over fresh inputs, is within 10% of it per dimension (an NLL with the wrong sign, or without its
@@ -617,6 +625,7 @@ def test_dynamics_recovers_the_noise_of_a_linear_system():
     np.testing.assert_allclose(std, NOISE, rtol=0.1)
 
 
+@pytest.mark.slow
 def test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_holdout_error():
     data, args = (
         linear_system(3000),
@@ -849,6 +858,7 @@ def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(
     assert jax.tree.leaves(model.params)[0].shape[0] == len(header["elites"])
 
 
+@pytest.mark.slow
 def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_model, pendulum_random):
     """300 updates from the same state and keys with and without the conservative term: with it, Q
     at the model buffer's (s, a) falls relative to Q at the dataset's (s, a) (COMBO eq. 2; a sign

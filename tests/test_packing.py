@@ -83,6 +83,7 @@ def test_listed_settings_are_floats_or_the_seed_and_one_value_per_policy():
         policy_args(td3_bc.Args(), 3, {"td3_alpha": [1.0, 2.5]})
 
 
+@pytest.mark.slow
 def test_a_packed_sweep_writes_the_records_an_unpacked_one_would(sweep_config, tmp_path):
     """The fixture's BC sweep swept lr and normalize_obs, neither packable: runs share a program
     only with their equals. Rerun unpacked, the same sweep finds every run's record and skips it."""
@@ -98,6 +99,7 @@ def test_a_packed_sweep_writes_the_records_an_unpacked_one_would(sweep_config, t
     assert len(list(iter_records(results))) == 6
 
 
+@pytest.mark.slow
 def test_a_killed_pack_resumes_to_the_records_of_an_uninterrupted_one(pendulum_mixed, tmp_path):
     """The pack is killed after its first checkpoint; continued with the same arguments and listed
     values (the CLI's comma lists), both policies' records equal those of a pack never stopped."""

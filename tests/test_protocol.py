@@ -182,6 +182,7 @@ def test_grouping_reads_content_and_skips_foreign_or_truncated_files(tmp_path, c
     )
 
 
+@pytest.mark.slow
 def test_sweep_runs_resumes_and_survives_a_failing_run(sweep_config, tmp_path):
     path, cfg = sweep_config
     results = tmp_path / "results"
@@ -203,6 +204,7 @@ def test_sweep_runs_resumes_and_survives_a_failing_run(sweep_config, tmp_path):
     assert len(list(iter_records(tmp_path / "mixed"))) == mixed["done"]
 
 
+@pytest.mark.slow
 def test_sweep_rejects_bad_configs_before_running(sweep_config, tmp_path):
     path, cfg = sweep_config
     for change, message in [
@@ -268,6 +270,7 @@ def test_booleans_reach_the_cli_as_wandb_passes_them():
     assert parse_method_args(Args, {"normalize_obs": False}).normalize_obs is False
 
 
+@pytest.mark.slow
 def test_sweep_groups_records_and_never_mixes_fixed_arguments(sweep_config, tmp_path, capsys):
     path, cfg = sweep_config
     results = tmp_path / "results"
@@ -387,6 +390,7 @@ def test_summary_figure_and_table_for_two_methods_on_two_datasets(tmp_path):
     assert not any(c.startswith("**") for c in rows["bc"][:3] + rows["td3_bc"][3:6])
 
 
+@pytest.mark.slow
 def test_sweep_through_submitits_local_executor_and_rerun_submits_nothing(sweep_config, tmp_path):
     path, _ = sweep_config
     results = tmp_path / "cluster"

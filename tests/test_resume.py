@@ -49,6 +49,7 @@ def same_params(a, b):
     return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_and_finishes_bit_identically(pendulum_mixed, tmp_path):
     killed = tmp_path / "killed"
     command = [
@@ -84,6 +85,7 @@ def test_a_killed_run_resumes_and_finishes_bit_identically(pendulum_mixed, tmp_p
     assert not checkpoints(killed)  # a finished run deletes its in-progress checkpoint
 
 
+@pytest.mark.slow
 def test_sigterm_saves_a_checkpoint_and_names_the_resume_command(pendulum_mixed, tmp_path):
     command = [
         sys.executable,
@@ -116,6 +118,7 @@ def test_sigterm_saves_a_checkpoint_and_names_the_resume_command(pendulum_mixed,
     )
 
 
+@pytest.mark.slow
 def test_resume_refuses_other_arguments_and_corrupt_checkpoints(pendulum_mixed, tmp_path):
     proc = subprocess.Popen(
         [
@@ -148,6 +151,7 @@ def test_resume_refuses_other_arguments_and_corrupt_checkpoints(pendulum_mixed, 
         )
 
 
+@pytest.mark.slow
 def test_a_diverging_run_stops_and_records_its_last_finite_policy(pendulum_mixed, tmp_path, capsys):
     args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), lr=1e4, **RUN)
     rec = load_record(td3_bc.main(args))
@@ -169,6 +173,7 @@ def test_a_diverging_run_stops_and_records_its_last_finite_policy(pendulum_mixed
     assert "1 diverged" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_a_diverging_packed_policy_is_frozen_while_the_other_trains_on(pendulum_mixed, tmp_path):
     """An infinite td3_alpha makes policy 1's actor loss infinite and its Adam moments NaN at the
     first update; policy 0 (alpha 2.5) trains on and is the run started alone."""
@@ -196,6 +201,7 @@ SAME = dict(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["bc", "td3_bc", "iql", "sac_n", "dt", "unifloral"])
 def test_the_runner_with_one_policy_writes_the_record_the_file_writes(
     method, pendulum_mixed, tmp_path
@@ -235,6 +241,7 @@ SIZES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["bc", "td3_bc", "rebrac", "iql", "sac_n", "edac", "cql", "dt"])
 def test_the_same_seed_gives_the_same_numbers(method, pendulum_mixed, tmp_path):
     module = load_method(method)
@@ -263,6 +270,7 @@ def test_the_same_seed_gives_the_same_numbers(method, pendulum_mixed, tmp_path):
     assert not same_params(a.params, c.params)
 
 
+@pytest.mark.slow
 def test_sweep_rerun_after_killing_the_runner_loses_and_duplicates_nothing(sweep_config, tmp_path):
     path, _ = sweep_config
     results = tmp_path / "r"
@@ -309,6 +317,7 @@ def test_sweep_rerun_after_killing_the_runner_loses_and_duplicates_nothing(sweep
     assert len({r.meta["args"]["seed"] for r in records}) == 3 and summary["skipped"] == len(before)
 
 
+@pytest.mark.slow
 def test_the_docs_toy_method_gets_the_runner_without_a_line_of_its_own(pendulum_expert, tmp_path):
     """docs/long-runs.md's toy method (its networks and losses only), plus an Args and the shared
     blocks copied from bc.py, runs as a plain file and through the runner with two packed policies

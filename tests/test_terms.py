@@ -364,6 +364,7 @@ class TestMOPO:
             state = theirs if method is mopo else ours
             state = jax.jit(lambda s: jax.lax.scan(step, s, keys)[0])(state)
             theirs, ours = (state, ours) if method is mopo else (theirs, state)
+
         # The model rows' next actions: unifloral stores the policy's at next_obs (its critic BC
         # term reads them), MOPO the row's own (SAC-N's critic never reads them).
         def without_next_action(state):

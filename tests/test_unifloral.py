@@ -115,6 +115,7 @@ MODEL_SETTINGS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", PRIOR + NEW)
 def test_every_config_sets_every_switch_and_passes_the_sweep_runners_checks(name):
     program, Args, fixed, swept = load_config(
