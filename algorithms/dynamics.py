@@ -332,49 +332,46 @@ def train(args, data):
     y = np.concatenate([data.next_obs - data.obs, data.reward[:, None]], 1)
     perm = np.random.default_rng(args.seed).permutation(len(x))
     num_holdout = max(int(args.holdout_ratio * len(x)), 1)
-    hold, tr = perm[:num_holdout], perm[num_holdout:]
+    hold = perm[:num_holdout]
+    tr = perm[num_holdout:]
     norm = {"in_mean": x[tr].mean(0), "in_std": x[tr].std(0) + 1e-6}
     norm.update(out_mean=y[tr].mean(0), out_std=y[tr].std(0) + 1e-6)
-    nx, ny = (x - norm["in_mean"]) / norm["in_std"], (y - norm["out_mean"]) / norm["out_std"]
+    nx = (x - norm["in_mean"]) / norm["in_std"]
+    ny = (y - norm["out_mean"]) / norm["out_std"]
     member = Member(y.shape[1], args.num_layers, args.layer_size, args.activation)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.num_members)
     params = jax.vmap(member.init, in_axes=(0, None))(keys, jnp.zeros((1, x.shape[1])))
     tx = optax.adamw(args.lr, eps=1e-5, weight_decay=args.weight_decay)
     state = TrainState.create(apply_fn=None, params=params, tx=tx)
-    epoch, train_x, train_y = (
-        make_epoch(args, member, len(tr)),
-        jnp.asarray(nx[tr]),
-        jnp.asarray(ny[tr]),
-    )
+    epoch = make_epoch(args, member, len(tr))
+    train_x = jnp.asarray(nx[tr])
+    train_y = jnp.asarray(ny[tr])
     scale = norm["out_std"] if args.holdout_units == "raw" else None
     holdout_error = make_holdout_error(member, nx[hold], ny[hold], scale=scale)
-    best_params, best = params, np.asarray(holdout_error(params))
+    best_params = params
+    best = np.asarray(holdout_error(params))
     print(
         f"[dynamics] {len(tr)} training and {len(hold)} holdout transitions, {args.num_members} "
         f"members of {args.num_layers}x{args.layer_size} ({args.activation}); initial holdout "
         f"error {best.mean():.4f}"
     )
     keep = jax.jit(functools.partial(keep_better, shared=args.logvar_bounds == "shared"))
-    start, since_improved = time.time(), 0
+    start = time.time()
+    since_improved = 0
     for i in range(1, args.num_epochs + 1):
         rng = jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i)
         state, nll = epoch(state, train_x, train_y, rng)
         error = np.asarray(holdout_error(state.params))
         better = (best - error) / best > args.min_improvement
-        best_params, best = (
-            keep(better, state.params, best_params),
-            np.where(better, error, best),
-        )
+        best_params = keep(better, state.params, best_params)
+        best = np.where(better, error, best)
         since_improved = 0 if better.any() else since_improved + 1
-        rate, elites = (
-            i / (time.time() - start),
-            sorted(np.argsort(best)[: args.num_elites].tolist()),
-        )
+        rate = i / (time.time() - start)
+        elites = sorted(np.argsort(best)[: args.num_elites].tolist())
         print(
             f"[dynamics] epoch {i}/{args.num_epochs} | train nll {float(nll.mean()):8.4f} | "
-            "holdout "
-            f"error {error.mean():.4f} (best {best.mean():.4f}) | elites {elites} | {rate:.2f} "
-            f"epochs/s | ETA {(args.num_epochs - i) / rate / 60:5.1f} min at most"
+            f"holdout error {error.mean():.4f} (best {best.mean():.4f}) | elites {elites} | "
+            f"{rate:.2f} epochs/s | ETA {(args.num_epochs - i) / rate / 60:5.1f} min at most"
         )
         if since_improved >= args.patience:
             print(
@@ -382,7 +379,8 @@ def train(args, data):
                 f"{args.patience} epochs"
             )
             break
-    return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[: args.num_elites]), i
+    elites = np.sort(np.argsort(best)[: args.num_elites])
+    return jax.device_get(best_params), norm, best, elites, i
 
 
 # ---------------------------------------------------------------- checkpoint
