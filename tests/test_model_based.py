@@ -31,6 +31,15 @@ FAST = dict(
 )
 
 
+def elites_model(params, norm, elites):
+    """The trained elites of a 2x64 linear-system ensemble as a WorldModel (no dataset statistics,
+    no termination rule)."""
+    elite_params = jax.tree.map(lambda p: p[elites], params)
+    zeros = (jnp.zeros(()),) * 3
+    norm_arrays = (jnp.asarray(norm[k]) for k in norm)
+    return dyn.WorldModel(elite_params, *norm_arrays, *zeros, dyn.Member(4, 2, 64, "swish"), "")
+
+
 def linear_system(n=4000, seed=0):
     system, rng = (
         np.random.default_rng(0),
@@ -66,15 +75,7 @@ def test_dynamics_learns_a_linear_system():
     )
     params, norm, errors, elites, _ = dyn.train(args, data)
     assert errors[elites].max() < 0.01, errors
-    model = dyn.WorldModel(
-        jax.tree.map(lambda p: p[elites], params),
-        *(jnp.asarray(norm[k]) for k in norm),
-        jnp.zeros(()),
-        jnp.zeros(()),
-        jnp.zeros(()),
-        dyn.Member(4, 2, 64, "swish"),
-        "",
-    )
+    model = elites_model(params, norm, elites)
     test = linear_system(500, seed=1)
     mean, std = model.predict(test.obs, test.action)
     truth = np.concatenate([test.next_obs - test.obs, test.reward[:, None]], 1)
@@ -611,15 +612,7 @@ def test_dynamics_recovers_the_noise_of_a_linear_system():
         num_epochs=60, patience=60, **{**SMALL_MODEL, "num_layers": 2, "batch_size": 256}
     )
     params, norm, _, elites, _ = dyn.train(args, data)
-    model = dyn.WorldModel(
-        jax.tree.map(lambda p: p[elites], params),
-        *(jnp.asarray(norm[k]) for k in norm),
-        jnp.zeros(()),
-        jnp.zeros(()),
-        jnp.zeros(()),
-        dyn.Member(4, 2, 64, "swish"),
-        "",
-    )
+    model = elites_model(params, norm, elites)
     test = linear_system(2000, seed=1)
     std = np.asarray(model.predict(test.obs, test.action)[1]).mean((0, 1))
     np.testing.assert_allclose(std, NOISE, rtol=0.1)

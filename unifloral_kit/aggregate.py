@@ -135,6 +135,22 @@ def interval_widths(est: np.ndarray) -> np.ndarray:
     return np.maximum(np.stack([est[:, 0] - est[:, 1], est[:, 2] - est[:, 0]]), 0)
 
 
+def plot_budgets(ax, rows: int, budgets, estimate_of):
+    """One row of markers per budget, each with its interval: estimate_of(budget) -> (rows, 3)."""
+    for j, p in enumerate(budgets):
+        y = np.arange(rows) + (j - (len(budgets) - 1) / 2) * 0.8 / len(budgets)
+        est = np.asarray(estimate_of(p))
+        ax.errorbar(
+            est[:, 0],
+            y,
+            xerr=interval_widths(est),
+            fmt="o",
+            capsize=3,
+            color=f"C{j}",
+            label=f"{p} pull{'s' * (p > 1)}",
+        )
+
+
 def plot_intervals(estimates: dict, out_dir: Path) -> Path:
     """aggregate.png: one panel per metric, methods as rows, one colour per budget (estimate and
     interval)."""
@@ -152,18 +168,7 @@ def plot_intervals(estimates: dict, out_dir: Path) -> Path:
         squeeze=False,
     )
     for ax, name in zip(axes[0], names):
-        for j, p in enumerate(budgets):
-            y = np.arange(len(methods)) + (j - (len(budgets) - 1) / 2) * 0.8 / len(budgets)
-            est = np.array([estimates[p][m][name] for m in methods])
-            ax.errorbar(
-                est[:, 0],
-                y,
-                xerr=interval_widths(est),
-                fmt="o",
-                capsize=3,
-                color=f"C{j}",
-                label=f"{p} pull{'s' * (p > 1)}",
-            )
+        plot_budgets(ax, len(methods), budgets, lambda p: [estimates[p][m][name] for m in methods])
         ax.set_yticks(np.arange(len(methods)), methods if ax is axes[0, 0] else [""] * len(methods))
         ax.set_title(name + (" (lower is better)" if name == "optimality gap" else ""), fontsize=10)
         ax.set_xlabel("normalised score")
@@ -223,18 +228,7 @@ def plot_improvement(improvement: dict, out_dir: Path) -> Path:
     budgets = sorted(improvement)
     pairs = sorted(next(iter(improvement.values())))
     fig, ax = plt.subplots(figsize=(6, 0.8 + 0.5 * len(pairs) * len(budgets)))
-    for j, p in enumerate(budgets):
-        y = np.arange(len(pairs)) + (j - (len(budgets) - 1) / 2) * 0.8 / len(budgets)
-        est = np.array([improvement[p][pair] for pair in pairs])
-        ax.errorbar(
-            est[:, 0],
-            y,
-            xerr=interval_widths(est),
-            fmt="o",
-            capsize=3,
-            color=f"C{j}",
-            label=f"{p} pull{'s' * (p > 1)}",
-        )
+    plot_budgets(ax, len(pairs), budgets, lambda p: [improvement[p][pair] for pair in pairs])
     ax.axvline(0.5, color="grey", lw=0.8, ls="--")
     ax.set_yticks(np.arange(len(pairs)), [f"P({a} > {b})" for a, b in pairs])
     ax.set_xlim(0, 1)
