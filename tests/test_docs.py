@@ -198,7 +198,10 @@ def test_every_command_of_the_docs_names_real_programs_flags_and_files(command, 
         ):
             # pytest, or the copy tool (no options; running it would rewrite the method files): the
             # module exists
-            assert importlib.util.find_spec(argv[2]) and all((REPO / a).exists() for a in argv[3:])
+            args = argv[3:]
+            if argv[2] == "pytest":  # its own options: the marker expression after -m
+                args = [a for i, a in enumerate(args) if "-m" not in (a, args[i - 1 if i else 0])]
+            assert importlib.util.find_spec(argv[2]) and all((REPO / a).exists() for a in args)
             return
         parse_python(argv[1:], monkeypatch)
     elif argv[0] == "pip":
