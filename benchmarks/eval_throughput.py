@@ -34,10 +34,9 @@ import tyro
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
-from test_eval_envs import vector_evaluate  # noqa: E402  (the vector evaluation, as it ran)
+from test_eval_envs import Counting, vector_evaluate  # noqa: E402  (the vector evaluation)
 
 from unifloral_kit.data import DatasetInfo  # noqa: E402
-from unifloral_kit.eval_envs import Episodes  # noqa: E402
 from unifloral_kit.datasets.build import load_weights  # noqa: E402
 from unifloral_kit.methods import load_method  # noqa: E402
 
@@ -94,21 +93,6 @@ def wrapped_step(act, policy, steps: int) -> float:
         if terminated or truncated:
             env.reset()
     return steps / (time.perf_counter() - start)
-
-
-class Counting:
-    def __init__(self, info):
-        self.info, self.made = info, []
-
-    def __getattr__(self, name):
-        return getattr(self.info, name)
-
-    def make_envs(self, n):
-        self.made.append(self.info.make_envs(n))
-        return self.made[-1]
-
-    def episodes(self, num_episodes, num_workers, seed):
-        return Episodes(self.make_envs, num_episodes, num_workers, seed)
 
 
 def main(opts: Options) -> None:
