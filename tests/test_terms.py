@@ -110,6 +110,9 @@ def check_sac_actor_and_alpha(state, after, metrics, batch, key):
     )
 
 
+# The model-based first updates' small settings: 8 real and 24 model rows a batch.
+MODEL_BASED = dict(hidden_dims=(16, 16), num_critics=3, batch_size=32, rollout_batch_size=40)
+MODEL_BASED.update(rollout_length=3, real_ratio=0.25, gamma=GAMMA)
 SAC_ARGS = dict(hidden_dims=(16, 16), num_critics=3, batch_size=16, gamma=GAMMA, polyak_step=TAU)
 SAC_ARGS.update(init_entropy_coef=0.5)
 
@@ -341,16 +344,10 @@ class TestMOPO:
         args = mopo.Args(
             dataset=pendulum_random,
             dynamics=str(path),
-            hidden_dims=(16, 16),
-            num_critics=3,
-            batch_size=32,
-            rollout_batch_size=40,
+            **MODEL_BASED,
             rollout_interval=25,
-            rollout_length=3,
             model_retain_epochs=2,
-            real_ratio=0.25,
             penalty_coef=0.7,
-            gamma=GAMMA,
             num_updates=100,
         )
         unified = unifloral_args("sac_n", args)
@@ -396,14 +393,8 @@ def model_based_first_update(method, pendulum_model, pendulum_random, **override
     args = method.Args(
         dataset=pendulum_random,
         dynamics=str(path),
-        hidden_dims=(16, 16),
-        num_critics=3,
-        batch_size=32,
-        rollout_batch_size=40,
-        rollout_length=3,
-        gamma=GAMMA,
+        **MODEL_BASED,
         polyak_step=TAU,
-        real_ratio=0.25,
         init_entropy_coef=0.5,
         **overrides,
     )
