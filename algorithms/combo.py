@@ -55,12 +55,14 @@ class Args:
     rollout_interval: int = 1000  # updates between model rollouts
     rollout_batch_size: int = 50_000  # rollouts started from dataset states each time
     rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
-    model_retain_epochs: int = 5  # rollout batches the model buffer keeps (FIFO)
+    model_retain_epochs: int = 5  # rollout batches the model buffer keeps
+    rollout_buffer: Literal["fifo", "released"] = "fifo"  # released: zeros, the newest last
     real_ratio: float = 0.5  # fraction of each batch from the dataset; the rest from the model
     cql_min_q_weight: float = 0.5  # beta in eq. 2: weight of the conservative penalty
     cql_push_down: bool = True  # False: the released stop-gradient (Q only raised on real (s, a))
     cql_temperature: float = 1.0  # temperature of the logsumexp
     cql_num_samples: int = 10  # random and policy actions per model state in the logsumexp
+    cql_estimator: Literal["cql_h", "released"] = "cql_h"  # released: 1 sample each, critics mixed
 
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -161,8 +163,7 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     critic_params = critic.init(rng_critic, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim)))
     adam = optax.adam(args.lr, eps=1e-5)
     actor_adam = optax.adam(args.actor_lr, eps=1e-5)
-    rows = args.rollout_batch_size * args.rollout_length  # a slot per rollout batch
-    buffer = RolloutBuffer.create(args.model_retain_epochs, rows, obs_dim, action_dim)
+    buffer = RolloutBuffer.create(args, obs_dim, action_dim)  # a slot per rollout batch
     return State(
         TrainState.create(apply_fn=actor.apply, params=actor_params, tx=actor_adam),
         TrainState.create(apply_fn=critic.apply, params=critic_params, tx=adam),
@@ -175,9 +176,9 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
 
 def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
-    from a random elite, written over the buffer's oldest slot. A rollout stores the step into a
-    predicted terminal state and nothing after; a step whose next state or reward is not finite is
-    dropped and ends its rollout. Returns the state and the number of steps dropped."""
+    from a random elite, written over the buffer's oldest slot (released: its last). A rollout
+    stores the step into a predicted terminal state and nothing after; a step whose next state or
+    reward is not finite is dropped and ends its rollout. Returns the state and the drop count."""
 
     def model_step(carry, rng):
         obs, timestep, alive = carry
@@ -200,8 +201,8 @@ def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     steps = jax.random.split(rng_steps, args.rollout_length)
     _, (new, stored, dropped) = jax.lax.scan(model_step, carry, steps)
     new = new._replace(next_action=jnp.concatenate([new.action[1:], new.action[-1:]]))
-    slot = state.actor.step // args.rollout_interval % args.model_retain_epochs
-    return state._replace(buffer=state.buffer.write(slot, new, stored)), dropped.sum()
+    buffer = state.buffer.write(state.actor.step // args.rollout_interval, new, stored)
+    return state._replace(buffer=buffer), dropped.sum()
 
 
 def cql_actions(state: State, batch, rng, num_samples: int):
@@ -221,6 +222,14 @@ def cql_actions(state: State, batch, rng, num_samples: int):
 def conservative_penalty(q_samples, log_density, temperature: float):
     """CQL(H) eq. 4 per critic: T logsumexp((Q(s, a) - log density(a)) / T) over the samples."""
     return temperature * jax.nn.logsumexp((q_samples - log_density) / temperature, axis=1)
+
+
+def released_logsumexp(q_at_s, q_next, temperature: float):
+    """The released files' estimator, (batch,): T logsumexp over every critic's Q-values together
+    (critics mixed) for the data action, one uniform and one pi(s) action at s (q_at_s: (N, 3,
+    batch)) and one pi(s') action scored at s' (q_next: (N, batch))."""
+    q_all = jnp.concatenate([q_at_s, q_next[:, None]], 1)
+    return temperature * jax.nn.logsumexp(q_all / temperature, axis=(0, 1))
 
 
 def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
@@ -243,17 +252,23 @@ def make_train_step(args, data):
         target = batch.reward + args.gamma * (1 - batch.done) * next_q
         real = int(args.batch_size * args.real_ratio)  # the batch is [real; model]
         model = jax.tree.map(lambda x: x[real:], batch)
-        samples, log_density = cql_actions(state, model, rng_cql, args.cql_num_samples)
+        states = batch if args.cql_estimator == "released" else model  # released: every row
+        n = 1 if args.cql_estimator == "released" else args.cql_num_samples
+        samples, log_density = cql_actions(state, states, rng_cql, n)
 
         def critic_loss(params):
             q = state.critic.apply_fn(params, batch.obs, batch.action)
             # COMBO eq. 2: Q down at model states (CQL(H)'s logsumexp), up at the dataset's (s, a)
-            q_samples = state.critic.apply_fn(params, model.obs, samples)  # (N, 3n, model batch)
+            q_samples = state.critic.apply_fn(params, states.obs, samples)  # (N, 3n, rows)
             lse = conservative_penalty(q_samples, log_density, args.cql_temperature)
+            if args.cql_estimator == "released":  # the data action inside; pi(s') scored at s'
+                q_next = state.critic.apply_fn(params, batch.next_obs, samples[2])
+                q_at_s = jnp.concatenate([q[:, None], q_samples[:, :2]], 1)
+                lse = released_logsumexp(q_at_s, q_next, args.cql_temperature)
             if not args.cql_push_down:  # the released file: no gradient through the logsumexp
                 lse = jax.lax.stop_gradient(lse)
             # Means over critics and batch, as the released file: each critic's weight is beta / N.
-            penalty = args.cql_min_q_weight * (lse.mean(1) - q[:, :real].mean(1)).mean()
+            penalty = args.cql_min_q_weight * (lse.mean() - q[:, :real].mean())
             return ((q - target) ** 2).mean(1).sum() + penalty
 
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)

@@ -51,6 +51,7 @@ class Args:
     cql_min_q_weight: float = 10.0  # alpha' in eq. 4: weight of the conservative penalty
     cql_temperature: float = 1.0  # temperature of the logsumexp
     cql_num_samples: int = 10  # random and policy actions per state in the logsumexp
+    cql_estimator: Literal["cql_h", "released"] = "cql_h"  # released: 1 sample each, critics mixed
 
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -176,6 +177,14 @@ def conservative_penalty(q_samples, log_density, temperature: float):
     return temperature * jax.nn.logsumexp((q_samples - log_density) / temperature, axis=1)
 
 
+def released_logsumexp(q_at_s, q_next, temperature: float):
+    """The released files' estimator, (batch,): T logsumexp over every critic's Q-values together
+    (critics mixed) for the data action, one uniform and one pi(s) action at s (q_at_s: (N, 3,
+    batch)) and one pi(s') action scored at s' (q_next: (N, batch))."""
+    q_all = jnp.concatenate([q_at_s, q_next[:, None]], 1)
+    return temperature * jax.nn.logsumexp(q_all / temperature, axis=(0, 1))
+
+
 def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
     idx = jax.random.randint(rng, (batch_size,), 0, data.obs.shape[0])
     return jax.tree.map(lambda x: x[idx], data)
@@ -194,13 +203,17 @@ def make_train_step(args, data):
         next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, next_action).min(0)
         next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob
         target = batch.reward + args.gamma * (1 - batch.done) * next_q
-        samples, log_density = cql_actions(state, batch, rng_cql, args.cql_num_samples)
+        n = 1 if args.cql_estimator == "released" else args.cql_num_samples
+        samples, log_density = cql_actions(state, batch, rng_cql, n)
         # The data action, then the samples: one critic call scores them all.
         actions = jnp.concatenate([batch.action[None], samples])
 
         def critic_loss(params):
             q = state.critic.apply_fn(params, batch.obs, actions)  # (N, 1 + 3n, batch)
             lse = conservative_penalty(q[:, 1:], log_density, args.cql_temperature)
+            if args.cql_estimator == "released":  # the data action inside; pi(s') scored at s'
+                q_next = state.critic.apply_fn(params, batch.next_obs, samples[2])
+                lse = released_logsumexp(q[:, :3], q_next, args.cql_temperature)
             # A mean over critics and batch beside a TD error summed over critics, as the released
             # file: each critic's penalty weight is alpha' / N (1 at the table's 10 and N = 10).
             penalty = args.cql_min_q_weight * (lse - q[:, 0]).mean()

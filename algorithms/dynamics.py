@@ -44,26 +44,28 @@ class Args:
     num_elites: int = 5  # members with the lowest holdout error; the methods sample from these
     num_layers: int = 4  # hidden layers per member
     layer_size: int = 200  # hidden width
-    activation: Literal["swish", "relu"] = "swish"  # swish: MBPO/MOPO's; relu: released Unifloral's
-    logvar_bounds: Literal["shared", "member"] = (
-        "shared"  # one learned pair (released, PETS), or each's
-    )
+    activation: Literal["relu", "swish"] = "relu"  # relu: the released file's; swish: MBPO/MOPO's
+    standardise: bool = False  # standardised inputs and targets (MBPO); False: raw units (released)
+    logvar_bounds: Literal["shared", "member"] = "shared"  # one learned pair (released), or each's
     disagreement_reward: bool = False  # MOReL's disagreement with the reward column too (released)
     # --- Optimisation ---
     lr: float = 1e-3  # AdamW learning rate
     weight_decay: float = 2.5e-5  # AdamW weight decay
     batch_size: int = 256  # transitions per member per step
     logvar_bound_coef: float = 0.01  # penalty on sum(max_logvar - min_logvar): tight learned bounds
-    holdout_ratio: float = 0.2  # transitions held out to pick the elites and stop early
-    num_epochs: int = 400  # upper bound; training stops once the holdout error stops improving
-    patience: int = 5  # stop after this many epochs in which no member improved by min_improvement
+    holdout_ratio: float = 0.2  # transitions held out to pick the elites (and to stop early)
+    num_epochs: int = 400  # epochs (an upper bound with --patience)
+    patience: int = (
+        0  # 0: every epoch, the last one's weights and elites (released); N: MBPO's stop
+    )
+    member_order: Literal["shared", "own"] = "shared"  # one minibatch order (released), or each's
     min_improvement: float = 0.01  # relative improvement that counts (MBPO: 1%)
     holdout_units: Literal["raw", "standardised"] = "raw"  # holdout error for elites and stopping
 
 
 class Member(nn.Module):
-    """One member: (normalised obs, action) -> mean and log-variance of the normalised (delta obs,
-    reward), with the log-variance softly bounded by learned limits (PETS, appendix A.1)."""
+    """One member: (obs, action) -> mean and log-variance of (delta obs, reward), both in raw or
+    standardised units, the log-variance softly bounded by learned limits (PETS, appendix A.1)."""
 
     out_dim: int
     num_layers: int
@@ -94,6 +96,7 @@ class WorldModel:
     out_std: jax.Array
     mean_disagreement: jax.Array  # MOReL: the dataset's mean of max_ij |delta_i - delta_j|
     max_disagreement: jax.Array  # and its maximum (MOReL's own code)
+    cross_disagreement: jax.Array  # the released statistic: max over elites and rows (reward too)
     min_reward: jax.Array  # the dataset's smallest reward
     member: Member = struct.field(pytree_node=False)
     termination: str = struct.field(pytree_node=False)  # JSON of the rule (see termination_rule)
@@ -110,8 +113,9 @@ class WorldModel:
         return terminated(json.loads(self.termination), next_obs)
 
     def statistic(self, name: str):
-        """MOReL's threshold unit: the dataset's mean or maximum disagreement."""
-        return self.mean_disagreement if name == "mean" else self.max_disagreement
+        """MOReL's threshold unit: the dataset's mean or maximum disagreement, or the released."""
+        named = {"mean": self.mean_disagreement, "max": self.max_disagreement}
+        return named.get(name, self.cross_disagreement)
 
     @staticmethod
     def uncertainty(mean, std, penalty_type: str):
@@ -132,30 +136,38 @@ class WorldModel:
 
 
 class RolloutBuffer(NamedTuple):
-    """Model rollouts, first in first out: one slot per rollout batch, the oldest slot rewritten
-    first (the released code dropped the newest instead). A slot holds its stored transitions
-    first and zeros after them."""
+    """Model rollouts, one slot per rollout batch, each holding its stored transitions first and
+    zeros after them. fifo: the oldest slot is rewritten and only stored rows are sampled.
+    released: the released code's buffer, zeros at first, every write to the last slot
+    (`concat(old[:-n], new[:n])`), every row sampled, the zero rows too."""
 
     data: Transitions  # (slots, rows, ...)
-    sizes: jax.Array  # stored transitions per slot
+    sizes: jax.Array  # transitions per slot that sampling reads (released: every row)
+    released: jax.Array  # the released buffer (a boolean)
 
     @classmethod
-    def create(cls, slots: int, rows: int, obs_dim: int, action_dim: int):
+    def create(cls, args, obs_dim: int, action_dim: int):
+        """--model_retain_epochs slots of --rollout_batch_size x --rollout_length rows."""
+        slots, rows = args.model_retain_epochs, args.rollout_batch_size * args.rollout_length
         shapes = ((obs_dim,), (action_dim,), (), (obs_dim,), (), (action_dim,), ())  # the fields
         data = Transitions(*(jnp.zeros((slots, rows, *s)) for s in shapes))
-        return cls(data, jnp.zeros(slots, jnp.int32))
+        released = jnp.asarray(args.rollout_buffer == "released")
+        return cls(data, jnp.full(slots, jnp.where(released, rows, 0), jnp.int32), released)
 
-    def write(self, slot, new: Transitions, stored):
-        """Slot `slot` := the `stored` rows of `new` (both (steps, batch, ...)), stored ones
-        first."""
+    def write(self, batch_index, new: Transitions, stored):
+        """The `stored` rows of `new` (both (steps, batch, ...)), stored ones first, into slot
+        batch_index mod slots (released: always the last slot)."""
         first = jnp.argsort(~stored.reshape(-1), stable=True)
+        slots, rows_per_slot = self.data.obs.shape[:2]
+        slot = jnp.where(self.released, slots - 1, batch_index % slots)
 
         def rows(x):
             x = jnp.where(stored.reshape(*stored.shape, *[1] * (x.ndim - 2)), x, 0)
             return x.reshape(-1, *x.shape[2:])[first]
 
         data = jax.tree.map(lambda b, x: b.at[slot].set(rows(x)), self.data, new)
-        return RolloutBuffer(data, self.sizes.at[slot].set(stored.sum()))
+        size = jnp.where(self.released, rows_per_slot, stored.sum())
+        return RolloutBuffer(data, self.sizes.at[slot].set(size), self.released)
 
     def sample(self, batch_size: int, rng) -> Transitions:
         """Uniform over the stored transitions of every slot."""
@@ -248,16 +260,16 @@ def gaussian_nll(params, member: Member, x, y, bound_coef: float, shared: bool =
 
 
 def make_epoch(args, member: Member, num_train: int):
-    """One pass over the training split for every member, each in its own random order: one compiled
-    lax.scan. The split is an argument, not a constant compiled into the program."""
+    """One pass over the training split for every member, all in one random order (released) or each
+    in its own: one compiled lax.scan. The split is an argument, not a constant compiled in."""
     num_batches = max(num_train // args.batch_size, 1)
     size = min(num_batches * args.batch_size, num_train)
 
     @jax.jit
     def epoch(state: TrainState, train_x, train_y, rng):
-        order = jax.vmap(lambda k: jax.random.permutation(k, len(train_x))[:size])(
-            jax.random.split(rng, args.num_members)
-        )
+        keys = jax.random.split(rng, args.num_members)
+        keys = keys if args.member_order == "own" else jnp.stack([rng] * args.num_members)
+        order = jax.vmap(lambda k: jax.random.permutation(k, len(train_x))[:size])(keys)
         # (batches, members, batch)
         batches = order.reshape(args.num_members, num_batches, -1).swapaxes(0, 1)
 
@@ -296,20 +308,40 @@ def make_holdout_error(member: Member, x, y, chunk: int = 8192, scale=None):
     return lambda params: error(params, xs, ys, mask)
 
 
+def largest_distance(points, chunk: int = 256) -> float:
+    """The exact largest distance between two rows of `points` (n, d). A distance to the row
+    farthest from the centroid c is a lower bound L; a pair farther apart than L has both rows
+    beyond L - max_r |r - c| from c, so only those rows are compared pairwise."""
+    points = np.asarray(points, np.float64)
+    radius = np.linalg.norm(points - points.mean(0), axis=1)
+    lower = np.linalg.norm(points - points[radius.argmax()], axis=1).max()
+    near_edge = points[radius >= lower - radius.max()]
+    squared = (near_edge**2).sum(1)
+    for i in range(0, len(near_edge), chunk):
+        block = squared[i : i + chunk, None] + squared - 2 * near_edge[i : i + chunk] @ near_edge.T
+        lower = max(lower, np.sqrt(max(block.max(), 0.0)))
+    return float(lower)
+
+
 def dataset_statistics(model: WorldModel, data, chunk: int = 8192):
-    """(mean and maximum disagreement over the dataset, its smallest reward): MOReL's units."""
+    """MOReL's units: the mean and maximum disagreement over the dataset, the released statistic
+    (the largest distance between any elite's predicted (delta obs, reward) for one row and any
+    elite's for another, over every row; the released file's: over 500,000 rows at most) and the
+    dataset's smallest reward."""
 
     @jax.jit
-    def chunk_disagreement(model, obs, action):
-        return model.disagreement(model.predict(obs, action)[0])
+    def chunk_predictions(model, obs, action):
+        means = model.predict(obs, action)[0]
+        return model.disagreement(means), means.reshape(-1, means.shape[-1])
 
     starts = range(0, len(data.obs), chunk)
     found = [
-        chunk_disagreement(model, data.obs[i : i + chunk], data.action[i : i + chunk])
+        chunk_predictions(model, data.obs[i : i + chunk], data.action[i : i + chunk])
         for i in starts
     ]
-    found = np.concatenate([np.asarray(f) for f in found])
-    return float(found.mean()), float(found.max()), float(data.reward.min())
+    disagreement = np.concatenate([np.asarray(f[0]) for f in found])
+    cross = largest_distance(np.concatenate([np.asarray(f[1]) for f in found]))
+    return float(disagreement.mean()), float(disagreement.max()), cross, float(data.reward.min())
 
 
 def keep_better(better, new, old, shared: bool = False):
@@ -325,9 +357,10 @@ def keep_better(better, new, old, shared: bool = False):
 
 
 def train(args, data):
-    """(all members' parameters, normalisation, holdout errors, elites, epochs run), with early
-    stopping on the holdout error: each member keeps its best snapshot, and training stops when no
-    member has improved by min_improvement for `patience` epochs (MBPO)."""
+    """(all members' parameters, normalisation, holdout errors, elites, epochs run). patience 0:
+    every epoch, the last epoch's weights and elites (released). Otherwise early stopping on the
+    holdout error: each member keeps its best snapshot, and training stops when no member has
+    improved by min_improvement for `patience` epochs (MBPO)."""
     x = np.concatenate([data.obs, data.action], 1)
     y = np.concatenate([data.next_obs - data.obs, data.reward[:, None]], 1)
     perm = np.random.default_rng(args.seed).permutation(len(x))
@@ -336,6 +369,8 @@ def train(args, data):
     tr = perm[num_holdout:]
     norm = {"in_mean": x[tr].mean(0), "in_std": x[tr].std(0) + 1e-6}
     norm.update(out_mean=y[tr].mean(0), out_std=y[tr].std(0) + 1e-6)
+    if not args.standardise:  # raw units: the log-variance bounds are in the targets' own units
+        norm = {k: np.zeros_like(v) if "mean" in k else np.ones_like(v) for k, v in norm.items()}
     nx = (x - norm["in_mean"]) / norm["in_std"]
     ny = (y - norm["out_mean"]) / norm["out_std"]
     member = Member(y.shape[1], args.num_layers, args.layer_size, args.activation)
@@ -352,7 +387,8 @@ def train(args, data):
     best = np.asarray(holdout_error(params))
     print(
         f"[dynamics] {len(tr)} training and {len(hold)} holdout transitions, {args.num_members} "
-        f"members of {args.num_layers}x{args.layer_size} ({args.activation}); initial holdout "
+        f"members of {args.num_layers}x{args.layer_size} ({args.activation}, "
+        f"{'standardised' if args.standardise else 'raw'} units); initial holdout "
         f"error {best.mean():.4f}"
     )
     keep = jax.jit(functools.partial(keep_better, shared=args.logvar_bounds == "shared"))
@@ -362,7 +398,7 @@ def train(args, data):
         rng = jax.random.fold_in(jax.random.PRNGKey(args.seed + 1), i)
         state, nll = epoch(state, train_x, train_y, rng)
         error = np.asarray(holdout_error(state.params))
-        better = (best - error) / best > args.min_improvement
+        better = ((best - error) / best > args.min_improvement) | (args.patience == 0)
         best_params = keep(better, state.params, best_params)
         best = np.where(better, error, best)
         since_improved = 0 if better.any() else since_improved + 1
@@ -373,7 +409,7 @@ def train(args, data):
             f"holdout error {error.mean():.4f} (best {best.mean():.4f}) | elites {elites} | "
             f"{rate:.2f} epochs/s | ETA {(args.num_epochs - i) / rate / 60:5.1f} min at most"
         )
-        if since_improved >= args.patience:
+        if args.patience and since_improved >= args.patience:
             print(
                 f"[dynamics] stopping: no member improved by {args.min_improvement:.0%} in "
                 f"{args.patience} epochs"
@@ -466,8 +502,9 @@ def header_problem(header) -> str | None:
     if not layers_ok or member[2] not in ("swish", "relu"):
         return f"member {member!r} must be [layers, width, 'swish' or 'relu']"
     dims_ok = header["obs_dim"] > 0 and header["action_dim"] > 0
-    if not dims_ok or not is_num(header.get("max_disagreement", 0.0)):
-        return "obs_dim and action_dim must be positive and max_disagreement a number"
+    optional = [header.get(k, 0.0) for k in ("max_disagreement", "cross_disagreement")]
+    if not dims_ok or not all(map(is_num, optional)):
+        return "obs_dim and action_dim must be positive and the disagreements numbers"
     if rule_problem(header["termination"]):
         rule = header["termination"]
         return (
@@ -588,11 +625,8 @@ def load_world_model(
     shapes = [(obs_dim + action_dim,)] * 2 + [(obs_dim + 1,)] * 2
     params, norm = read_payload(path, blob, template, shapes)
     print(f"[dynamics] loaded {path}: elites {header['elites']} of {header['num_members']} members")
-    stats = [
-        header["mean_disagreement"],
-        header.get("max_disagreement", np.nan),
-        header["min_reward"],
-    ]
+    names = ("mean_disagreement", "max_disagreement", "cross_disagreement", "min_reward")
+    stats = [header.get(k, np.nan) for k in names]
     elite_params = jax.tree.map(lambda p: jnp.asarray(p[elites]), params)
     model = WorldModel(
         elite_params,
@@ -602,10 +636,10 @@ def load_world_model(
         json.dumps(header["termination"]),
         bool(header.get("disagreement_reward", False)),  # absent: written before the choice
     )
-    if "max_disagreement" not in header:  # written before the maximum was recorded: measure it now
-        print("[dynamics] the checkpoint predates the recorded maximum disagreement; measuring it")
-        max_disagreement = dataset_statistics(model, load_dataset(dataset)[0])[1]
-        model = model.replace(max_disagreement=jnp.asarray(max_disagreement, jnp.float32))
+    if not set(names) <= set(header):  # written before every statistic was recorded: measure them
+        print("[dynamics] the checkpoint predates the recorded disagreement statistics; measuring")
+        measured = dataset_statistics(model, load_dataset(dataset)[0])
+        model = model.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in zip(names, measured)})
     return model
 
 
@@ -634,7 +668,6 @@ def check_args(args):
         "layer_size",
         "batch_size",
         "num_epochs",
-        "patience",
     )
     problems = [
         f"--{k} must be positive (got {getattr(args, k)})" for k in sizes if getattr(args, k) <= 0
@@ -645,6 +678,8 @@ def check_args(args):
         )
     if args.num_elites < 2:  # one elite has no spread: MOPO's and MOReL's terms would be 0
         problems.append(f"--num_elites must be at least 2 (got {args.num_elites})")
+    if args.patience < 0:  # 0: no early stopping
+        problems.append(f"--patience must be 0 or positive (got {args.patience})")
     if not 0 < args.holdout_ratio < 1:
         problems.append(f"--holdout_ratio must be in (0, 1) (got {args.holdout_ratio})")
     if args.checkpoint and Path(args.checkpoint).exists() and not args.overwrite:
@@ -666,11 +701,12 @@ def main(args) -> Path:
     start = time.time()
     params, norm, errors, elites, epochs = train(args, data)
     member = Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation)
-    zeros = (jnp.zeros(()),) * 3  # the statistics, measured with this model next
+    zeros = (jnp.zeros(()),) * 4  # the statistics, measured with this model next
     norm_arrays = (jnp.asarray(norm[k]) for k in norm)
     elite_params = jax.tree.map(lambda p: p[elites], params)
     model = WorldModel(elite_params, *norm_arrays, *zeros, member, "", args.disagreement_reward)
-    mean_disagreement, max_disagreement, min_reward = dataset_statistics(model, data)
+    statistics = dataset_statistics(model, data)
+    names = ("mean_disagreement", "max_disagreement", "cross_disagreement", "min_reward")
     header = {
         "format": FORMAT_VERSION,
         "dataset_id": info.dataset_id,
@@ -682,9 +718,7 @@ def main(args) -> Path:
         "holdout_errors": errors.tolist(),
         "member": [args.num_layers, args.layer_size, args.activation],
         "disagreement_reward": args.disagreement_reward,
-        "mean_disagreement": mean_disagreement,
-        "max_disagreement": max_disagreement,
-        "min_reward": min_reward,
+        **dict(zip(names, statistics)),
         "epochs": epochs,
         "train_time_s": time.time() - start,
         "args": asdict(args),
@@ -695,7 +729,7 @@ def main(args) -> Path:
     write_checkpoint(path, header, {"params": params, **norm}, args.overwrite)
     print(
         f"[dynamics] {epochs} epochs in {time.time() - start:.0f} s; elites {elites.tolist()} "
-        f"(holdout error {errors[elites].mean():.4f}); mean disagreement {mean_disagreement:.4f}; "
+        f"(holdout error {errors[elites].mean():.4f}); mean disagreement {statistics[0]:.4f}; "
         f"checkpoint: {path}"
     )
     return path

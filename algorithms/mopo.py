@@ -54,7 +54,8 @@ class Args:
     rollout_interval: int = 1000  # updates between model rollouts
     rollout_batch_size: int = 50_000  # rollouts started from dataset states each time
     rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
-    model_retain_epochs: int = 5  # rollout batches the model buffer keeps (FIFO)
+    model_retain_epochs: int = 5  # rollout batches the model buffer keeps
+    rollout_buffer: Literal["fifo", "released"] = "fifo"  # released: zeros, the newest last
     real_ratio: float = 0.05  # fraction of each batch from the dataset; the rest from the model
     penalty_coef: float = 0.5  # eta: reward penalty per unit of model uncertainty
     penalty_type: Literal["max_std", "ensemble_std"] = "max_std"  # u(s, a): largest elite std
@@ -157,8 +158,7 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     actor_params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))
     critic_params = critic.init(rng_critic, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim)))
     adam = optax.adam(args.lr, eps=1e-5)
-    rows = args.rollout_batch_size * args.rollout_length  # a slot per rollout batch
-    buffer = RolloutBuffer.create(args.model_retain_epochs, rows, obs_dim, action_dim)
+    buffer = RolloutBuffer.create(args, obs_dim, action_dim)  # a slot per rollout batch
     return State(
         TrainState.create(apply_fn=actor.apply, params=actor_params, tx=adam),
         TrainState.create(apply_fn=critic.apply, params=critic_params, tx=adam),
@@ -171,9 +171,9 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
 
 def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
-    from a random elite, written over the buffer's oldest slot. A rollout stores the step into a
-    predicted terminal state and nothing after; a step whose next state or reward is not finite is
-    dropped and ends its rollout. Returns the state and the number of steps dropped."""
+    from a random elite, written over the buffer's oldest slot (released: its last). A rollout
+    stores the step into a predicted terminal state and nothing after; a step whose next state or
+    reward is not finite is dropped and ends its rollout. Returns the state and the drop count."""
 
     def model_step(carry, rng):
         obs, timestep, alive = carry
@@ -197,8 +197,8 @@ def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     steps = jax.random.split(rng_steps, args.rollout_length)
     _, (new, stored, dropped) = jax.lax.scan(model_step, carry, steps)
     new = new._replace(next_action=jnp.concatenate([new.action[1:], new.action[-1:]]))
-    slot = state.actor.step // args.rollout_interval % args.model_retain_epochs
-    return state._replace(buffer=state.buffer.write(slot, new, stored)), dropped.sum()
+    buffer = state.buffer.write(state.actor.step // args.rollout_interval, new, stored)
+    return state._replace(buffer=buffer), dropped.sum()
 
 
 def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:

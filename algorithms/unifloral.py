@@ -1,7 +1,8 @@
 """Unifloral (Jackson et al., 2025): one algorithm whose switches are the components of the prior
-methods. The defaults are ReBRAC's file; configs/unifloral/{bc,td3_bc,iql,rebrac,sac_n,edac}.yaml
-are those methods (the same losses, gradients and parameters as their files:
-tests/test_unifloral.py), and td3_awr.yaml and mobrac.yaml the paper's two new ones.
+methods. The defaults are the released unified file's (ReBRAC with actor LayerNorm, observations
+standardised); configs/unifloral/{bc,td3_bc,iql,rebrac,sac_n,edac}.yaml are those methods (the
+same losses, gradients and parameters as their files: tests/test_unifloral.py), and td3_awr.yaml
+and mobrac.yaml the paper's two new ones.
 """
 
 # === shared: imports ===
@@ -37,7 +38,7 @@ class Args:
     eval_final_episodes: int = 1000  # episodes of the final policy saved in the result record
     results_dir: str = "results"  # directory for result records (one file per run)
     group: str | None = None  # sweep group in the record (the bandit compares a group); wandb's too
-    normalize_obs: bool = False  # standardise observations with dataset mean and std
+    normalize_obs: bool = True  # standardise observations with dataset mean and std
     # --- Logging ---
     wandb: bool = False  # log to Weights & Biases
     wandb_project: str = "unifloral"  # wandb project
@@ -50,10 +51,10 @@ class Args:
     batch_size: int = 1024  # transitions per update
     gamma: float = 0.99  # discount factor
     polyak_step: float = 0.005  # target network update rate (tau)
-    # --- Model design (the defaults are ReBRAC's file) ---
+    # --- Model design (the defaults are the released unified file's) ---
     init: Literal["default", "released"] = "released"  # released: biases 0.1, uniform heads
     actor_hidden_dims: tuple[int, ...] = (256, 256, 256)  # actor layers x width
-    actor_ln: bool = False  # LayerNorm after each actor hidden layer
+    actor_ln: bool = True  # LayerNorm after each actor hidden layer
     deterministic: bool = True  # deterministic policy (TD3); False: a Gaussian (SAC, IQL)
     deterministic_eval: bool = False  # evaluate a stochastic policy's (squashed) mean, not a sample
     tanh_mean: bool = True  # Gaussian around tanh(mu(s)) (IQL); False: tanh-squashed (SAC)
@@ -67,7 +68,7 @@ class Args:
     actor_q_coef: float = 1.0  # beta_q (0: no Q term)
     aggregate_q: Literal["min", "mean", "first"] = "min"  # L_q = -min_n q_n, -mean_n q_n or -q_0
     normalize_q: bool = True  # divide the actor's Q term by mean|Q| (TD3-BC's lambda)
-    q_target_in_actor: bool = False  # L_q from the target critics (AWR always reads the targets)
+    q_target_in_actor: bool = False  # L_q from the target critics (AWR's q: --value_critic)
     actor_bc_coef: float = 1e-3  # beta_BC; L_BC = squared error (deterministic) or -log pi(a|s)
     bc_mean_over_actions: bool = False  # mean over actions (BC, TD3-BC), not sum
     use_awr: bool = False  # weight L_BC by min(A_max, exp(eta (q(s,a) - V(s)))) (IQL; a value net)
@@ -94,7 +95,8 @@ class Args:
     rollout_interval: int = 1000  # updates between model rollouts
     rollout_batch_size: int = 50_000  # rollouts started from dataset states each time
     rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
-    model_retain_epochs: int = 5  # rollout batches the model buffer keeps (FIFO)
+    model_retain_epochs: int = 5  # rollout batches the model buffer keeps
+    rollout_buffer: Literal["fifo", "released"] = "fifo"  # released: zeros, the newest last
     real_ratio: float = 0.05  # fraction of each batch from the dataset; the rest from the model
     penalty_coef: float = 0.5  # eta: reward penalty per unit of model uncertainty
     penalty_type: Literal["max_std", "ensemble_std"] = "max_std"  # u(s, a): largest elite std
@@ -346,8 +348,7 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
         alpha = EntropyCoef(args.init_entropy_coef)
         state = state._replace(alpha=train_state(alpha, alpha.init(rng), args.lr))
     if args.model_based:
-        rows = args.rollout_batch_size * args.rollout_length  # a slot per rollout batch
-        buffer = RolloutBuffer.create(args.model_retain_epochs, rows, obs_dim, action_dim)
+        buffer = RolloutBuffer.create(args, obs_dim, action_dim)  # a slot per rollout batch
         state = state._replace(model=load_for(args, obs_dim, action_dim), buffer=buffer)
     return state
 
@@ -392,9 +393,9 @@ def policy_q(args, params, obs, action):
 
 def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
-    from a random elite, written over the buffer's oldest slot. A rollout stores the step into a
-    predicted terminal state and nothing after; a step whose next state or reward is not finite is
-    dropped and ends its rollout. Returns the state and the number of steps dropped."""
+    from a random elite, written over the buffer's oldest slot (released: its last). A rollout
+    stores the step into a predicted terminal state and nothing after; a step whose next state or
+    reward is not finite is dropped and ends its rollout. Returns the state and the drop count."""
 
     def model_step(carry, rng):
         obs, timestep, alive = carry
@@ -423,8 +424,8 @@ def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     out = state.actor.apply_fn(state.actor.params, last_obs)
     last_action = jnp.clip(sample_action(args, out, rng_last)[0], -1, 1)
     new = new._replace(next_action=jnp.concatenate([new.action[1:], last_action[None]]))
-    slot = state.actor.step // args.rollout_interval % args.model_retain_epochs
-    return state._replace(buffer=state.buffer.write(slot, new, stored)), dropped.sum()
+    buffer = state.buffer.write(state.actor.step // args.rollout_interval, new, stored)
+    return state._replace(buffer=buffer), dropped.sum()
 
 
 def sample_batch(data: Transitions, batch_size: int, rng) -> Transitions:
@@ -472,17 +473,18 @@ def make_train_step(args, data):
         loss, grads = jax.value_and_grad(critic_loss)(state.critic.params)
         return state._replace(critic=state.critic.apply_gradients(grads=grads)), loss
 
-    def update_value(state: State, batch: Transitions):
+    def update_value(state: State, batch: Transitions, q_awr=None):
         # IQL's eq. 5 on the target critics (or the online ones, as the released unified file);
-        # AWR weights with the advantage q - V(s) (eq. 7).
+        # AWR weights with the advantage q - V(s) (eq. 7), V before this step (q_awr: its q).
         critic = state.critic_target if args.value_critic == "target" else state.critic.params
         q = state.critic.apply_fn(critic, batch.obs, batch.action).min(0)
 
         def value_loss(params):
-            advantage = q - state.value.apply_fn(params, batch.obs)
-            return expectile_loss(advantage, state.hyper["value_expectile"]).mean(), advantage
+            v = state.value.apply_fn(params, batch.obs)
+            return expectile_loss(q - v, state.hyper["value_expectile"]).mean(), v
 
-        (loss, advantage), grads = jax.value_and_grad(value_loss, has_aux=True)(state.value.params)
+        (loss, v), grads = jax.value_and_grad(value_loss, has_aux=True)(state.value.params)
+        advantage = (q if q_awr is None else q_awr) - v
         return state._replace(value=state.value.apply_gradients(grads=grads)), loss, advantage
 
     def update_actor(state: State, batch: Transitions, rng, advantage):
@@ -526,7 +528,7 @@ def make_train_step(args, data):
         # Each step reads the networks as the previous one left them; the value and the AWR
         # weights read the target critics.
         rng_batch, rng_critic, rng_actor, rng_rollout, rng_model = jax.random.split(rng, 5)
-        metrics, advantage = {}, None
+        metrics, advantage, q_awr = {}, None, None
         if args.model_based:
             state, metrics["rollout_nonfinite"] = jax.lax.cond(
                 state.actor.step % args.rollout_interval == 0,
@@ -540,13 +542,17 @@ def make_train_step(args, data):
             batch = jax.tree.map(lambda *x: jnp.concatenate(x), real, model)
         else:
             batch = sample_batch(data, args.batch_size, rng_batch)
+        if args.use_awr and args.value_critic == "online":  # the released order: the advantage
+            # reads the critics before their steps (the targets with --q_target_in_actor)
+            critic = state.critic_target if args.q_target_in_actor else state.critic.params
+            q_awr = state.critic.apply_fn(critic, batch.obs, batch.action).min(0)
         if uses_critic(args):
             keys = jax.random.split(rng_critic, args.critic_updates_per_step)
             keys = rng_critic[None] if args.critic_updates_per_step == 1 else keys
             state, critic_loss = jax.lax.scan(lambda s, k: update_critic(s, batch, k), state, keys)
             metrics["critic_loss"] = critic_loss.mean()
         if uses_value(args):
-            state, metrics["value_loss"], advantage = update_value(state, batch)
+            state, metrics["value_loss"], advantage = update_value(state, batch, q_awr)
         state, metrics["actor_loss"], log_prob = update_actor(state, batch, rng_actor, advantage)
         if args.entropy_loss:
             state = update_alpha(state, jax.lax.stop_gradient(log_prob))

@@ -139,7 +139,7 @@ catalogue:
   - {file: dynamics, find: "return jnp.linalg.norm(std, axis=-1).max(0)", replace: "return jnp.linalg.norm(std, axis=-1).min(0)", models: "MOPO's max-std uncertainty takes the min over elites"}
   - {file: dynamics, find: "return ~jnp.isfinite(next_obs).all(-1) | (jnp.abs(next_obs[..., 1]) > 0.2)", replace: "return ~jnp.isfinite(next_obs).all(-1) | (jnp.abs(next_obs[..., 1]) < 0.2)", models: "InvertedPendulum's termination reversed"}
   - {file: dynamics, find: "healthy = (z_lo < z) & (z < z_hi) & (a_lo < angle) & (angle < a_hi)", replace: "healthy = (z_lo < z) & (z < z_hi)", models: "Hopper/Walker's angle check left out (falls not terminal)"}
-  - {file: dynamics, find: "better = (best - error) / best > args.min_improvement", replace: "better = (error - best) / best > args.min_improvement", models: "early stopping keeps the worse snapshot"}
+  - {file: dynamics, find: "better = ((best - error) / best > args.min_improvement)", replace: "better = ((error - best) / best > args.min_improvement)", models: "early stopping keeps the worse snapshot"}
   - {file: dynamics, find: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[: args.num_elites]), i", replace: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(-best)[: args.num_elites]), i", models: "elites chosen by the largest holdout error"}
   - {file: dynamics, find: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).max((0, 1))", replace: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).mean((0, 1))", models: "MOReL's disagreement: mean pairwise distance instead of the largest"}
 

@@ -98,6 +98,9 @@ RELEASED_DIFF = {
     ("mopo", "combo"): 54,
     ("rebrac", "unifloral"): 562,
 }
+# The released CQL estimator's flag (--cql_estimator released: an Args line, a function and its
+# call) comes on top of the released pair's count in these children.
+ESTIMATOR_FLAG_LINES = {("sac_n", "cql"): 16, ("mopo", "combo"): 16}
 
 
 def diff_size(parent: str, child: str) -> int:
@@ -161,7 +164,7 @@ def pendulum_model(pendulum_random, tmp_path_factory):
     (seconds)."""
     results = tmp_path_factory.mktemp("model-based")
     dynamics = load_method("dynamics")
-    args = dict(num_epochs=60, patience=10, num_layers=3, layer_size=64, batch_size=64)
+    args = dict(num_epochs=60, num_layers=3, layer_size=64, batch_size=64)
     return results, dynamics.main(
         dynamics.Args(dataset=pendulum_random, results_dir=str(results), **args)
     )

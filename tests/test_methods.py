@@ -10,7 +10,14 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import RELEASED_DIFF, REPO, diff_size, episode_mean_return, load_method
+from conftest import (
+    ESTIMATOR_FLAG_LINES,
+    RELEASED_DIFF,
+    REPO,
+    diff_size,
+    episode_mean_return,
+    load_method,
+)
 from helpers import EVAL
 from unifloral_kit import data as kit_data
 from unifloral_kit import run as runner
@@ -341,7 +348,8 @@ def test_method_files_import_only_the_loader_and_the_record_writer_of_ours():
 
 @pytest.mark.parametrize("parent, child", sorted(RELEASED_DIFF))
 def test_a_child_method_adds_no_more_lines_than_in_the_released_code(parent, child):
-    assert diff_size(parent, child) <= RELEASED_DIFF[parent, child]
+    budget = RELEASED_DIFF[parent, child] + ESTIMATOR_FLAG_LINES.get((parent, child), 0)
+    assert diff_size(parent, child) <= budget
 
 
 def test_wandb_offline_logs_a_real_run_without_network(

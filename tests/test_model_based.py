@@ -23,6 +23,9 @@ from unifloral_kit.sweep import SweepArgs, sweep
 
 dyn, mopo, morel, combo = (load_method(m) for m in ("dynamics", "mopo", "morel", "combo"))
 SMALL_MODEL = dict(num_layers=3, layer_size=64, batch_size=64)
+# MBPO's recipe (standardised units, swish, each member its own order), which early stopping and
+# the tests of what a model learns use; the released recipe is the default (test_released.py).
+MBPO = dict(activation="swish", standardise=True, member_order="own")
 FAST = dict(
     **helpers.FAST,
     num_critics=5,
@@ -35,7 +38,7 @@ def elites_model(params, norm, elites):
     """The trained elites of a 2x64 linear-system ensemble as a WorldModel (no dataset statistics,
     no termination rule)."""
     elite_params = jax.tree.map(lambda p: p[elites], params)
-    zeros = (jnp.zeros(()),) * 3
+    zeros = (jnp.zeros(()),) * 4
     norm_arrays = (jnp.asarray(norm[k]) for k in norm)
     return dyn.WorldModel(elite_params, *norm_arrays, *zeros, dyn.Member(4, 2, 64, "swish"), "")
 
@@ -71,7 +74,7 @@ def test_dynamics_learns_a_linear_system():
         num_epochs=80,
         patience=80,
         holdout_units="standardised",
-        **{**SMALL_MODEL, "num_layers": 2, "batch_size": 128},
+        **{**SMALL_MODEL, **MBPO, "num_layers": 2, "batch_size": 128},
     )
     params, norm, errors, elites, _ = dyn.train(args, data)
     assert errors[elites].max() < 0.01, errors
@@ -609,7 +612,7 @@ def test_dynamics_recovers_the_noise_of_a_linear_system():
         reward=clean.reward + noise[:, 3].astype(np.float32),
     )
     args = dyn.Args(
-        num_epochs=60, patience=60, **{**SMALL_MODEL, "num_layers": 2, "batch_size": 256}
+        num_epochs=60, patience=60, **{**SMALL_MODEL, **MBPO, "num_layers": 2, "batch_size": 256}
     )
     params, norm, _, elites, _ = dyn.train(args, data)
     model = elites_model(params, norm, elites)
@@ -628,7 +631,7 @@ def test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_hol
             min_improvement=0.05,
             num_members=4,
             num_elites=2,
-            **{**SMALL_MODEL, "num_layers": 2},
+            **{**SMALL_MODEL, **MBPO, "num_layers": 2},
         ),
     )
     params, norm, best, elites, epochs = dyn.train(args, data)

@@ -196,6 +196,33 @@ class TestCQL:
         )
         assert max(float(jnp.abs(x).max()) for x in lr) == pytest.approx(1e-3, rel=1e-2)
 
+    def test_released_estimator_is_one_logsumexp_over_every_critic_and_sample(self):
+        """--cql_estimator released (the released cql.py): one uniform, one pi(s) and one pi(s')
+        action per state, pi(s') scored at Q(s', .), the data action inside, one logsumexp over
+        every critic's values together (critics mixed), no density correction; alpha' x the mean
+        over critics and batch of (logsumexp - Q(s, a))."""
+        cql, data = load_method("cql"), transitions()
+        args = cql.Args(
+            **SAC_ARGS, cql_estimator="released", cql_min_q_weight=3.0, cql_temperature=2.0
+        )
+        state, after, metrics, rng = first_update(cql, args, data)
+        k_batch, k_critic, _ = jax.random.split(rng, 3)
+        k_next, k_cql = jax.random.split(k_critic)
+        batch = cql.sample_batch(data, 16, k_batch)
+        target = soft_target(state, batch, k_next)
+        samples, _ = cql_samples(state, batch, k_cql, 1)  # uniform, pi(s), pi(s')
+
+        def loss(params):
+            q = state.critic.apply_fn(params, batch.obs, batch.action)  # (N, batch)
+            at_s = state.critic.apply_fn(params, batch.obs, samples[:2]).reshape(-1, 16)
+            at_next = state.critic.apply_fn(params, batch.next_obs, samples[2])
+            lse = 2.0 * jax.nn.logsumexp(jnp.concatenate([q, at_s, at_next]) / 2.0, axis=0)
+            return squared_error(state, params, batch, target) + 3.0 * (lse - q).mean()
+
+        value, grads = jax.value_and_grad(loss)(state.critic.params)
+        np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
+        assert_tree_close(gradient(after.critic), grads)
+
 
 TD3_ARGS = dict(hidden_dims=(16, 16), batch_size=16, gamma=GAMMA, polyak_step=TAU)
 TD3_ARGS.update(critic_updates_per_step=1, policy_noise=0.4, noise_clip=0.3)
@@ -463,6 +490,37 @@ class TestCOMBO:
             lse = jax.nn.logsumexp(state.critic.apply_fn(params, model.obs, samples) - density, 1)
             q_data = state.critic.apply_fn(params, batch.obs[:8], batch.action[:8])
             penalty = 2.0 / args.num_critics * (lse.mean(1) - q_data.mean(1)).sum()
+            return squared_error(state, params, batch, target) + penalty
+
+        value, grads = jax.value_and_grad(loss)(state.critic.params)
+        np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
+        assert_tree_close(gradient(after.critic), grads)
+
+    def test_released_estimator_runs_over_every_row_with_critics_mixed(
+        self, pendulum_model, pendulum_random
+    ):
+        """--cql_estimator released (the released combo.py's estimator, here with its gradient):
+        CQL's released logsumexp over every row of the [real; model] batch, beta x (its mean minus
+        the mean over critics and real rows of Q(s, a))."""
+        combo = load_method("combo")
+        args, state, after, metrics, batch, (k_critic, _) = model_based_first_update(
+            combo, pendulum_model, pendulum_random, cql_estimator="released", cql_min_q_weight=2.0
+        )
+        k_next, k_cql = jax.random.split(k_critic)
+        target = soft_target(state, batch, k_next)
+        global ACT
+        ACT = 1
+        try:
+            samples, _ = cql_samples(state, batch, k_cql, 1)
+        finally:
+            ACT = 2
+
+        def loss(params):
+            q = state.critic.apply_fn(params, batch.obs, batch.action)  # (N, 32)
+            at_s = state.critic.apply_fn(params, batch.obs, samples[:2]).reshape(-1, 32)
+            at_next = state.critic.apply_fn(params, batch.next_obs, samples[2])
+            lse = jax.nn.logsumexp(jnp.concatenate([q, at_s, at_next]), axis=0)
+            penalty = 2.0 * (lse.mean() - q[:, :8].mean())
             return squared_error(state, params, batch, target) + penalty
 
         value, grads = jax.value_and_grad(loss)(state.critic.params)

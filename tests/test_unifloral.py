@@ -218,7 +218,6 @@ def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(
             dataset=pendulum_random,
             results_dir=str(results),
             num_epochs=60,
-            patience=10,
             num_layers=3,
             layer_size=64,
             batch_size=64,
@@ -338,6 +337,9 @@ def actor_objective(args, state, batch, actor_params):
         ("td3_awr", {}),
         ("td3_awr", dict(q_target_in_actor=True, aggregate_q="mean")),
         ("td3_awr", dict(value_critic="online")),  # the released unified file's advantage
+        # ... read before the critic steps (they move here; the Q term, which reads them after
+        # their steps, is off)
+        ("td3_awr", dict(value_critic="online", lr=1e-2, actor_q_coef=0.0)),
         ("td3_bc", dict(actor_q_coef=2.5, q_target_in_actor=True)),
     ],
 )
@@ -349,8 +351,8 @@ def test_the_actor_loss_and_its_gradient_are_the_formula(name, overrides, hopper
     args = config_args(
         name,
         **{
-            **overrides,
             **dict(lr=0.0, batch_size=32, actor_hidden_dims=(16, 16), critic_hidden_dims=(16, 16)),
+            **overrides,
         },
         **(
             {}

@@ -1,0 +1,123 @@
+"""The model-based family: the released code's forms against ours, on the learning tests' budget.
+
+    python benchmarks/released_forms.py                       # every comparison, seeds 0-4
+    python benchmarks/released_forms.py --methods mopo --seeds 0 1
+
+Two comparisons, same seeds, same data (the random InvertedPendulum fixture, whose mean return is
+the learning tests' baseline), runs interleaved:
+
+- `--rollout_buffer released` against `fifo` for MOPO, MOReL, COMBO and MoBRAC, each on a world
+  model trained with the defaults (the released recipe) at the test fixture's size;
+- MOPO on that world model against one trained with MBPO's recipe (`--activation swish
+  --standardise True --member_order own --patience 10`, the fixture's settings before the
+  released recipe became the default).
+
+Prints each seed's gain over the dataset's mean return.
+"""
+
+import statistics
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+
+import conftest  # noqa: E402  (a temporary Minari root, before minari is imported)
+from helpers import EVAL, FAST, unifloral_config_args  # noqa: E402
+from unifloral_kit.methods import load_method  # noqa: E402
+from unifloral_kit.records import load_record  # noqa: E402
+
+MODEL = dict(num_epochs=60, num_layers=3, layer_size=64, batch_size=64)  # the fixture's
+MBPO = dict(activation="swish", standardise=True, member_order="own", patience=10)
+MODEL_BASED = dict(**FAST, num_critics=5, rollout_batch_size=500, rollout_interval=250)
+SETTINGS = {  # the learning tests' (test_mopo_beats_..., test_mobrac_sweeps_...; MOReL and COMBO
+    # at MOPO's budget, MOReL with a real ratio that leaves real rows in a batch of 64)
+    "mopo": dict(**MODEL_BASED, num_updates=3000),
+    "morel": dict(**MODEL_BASED, num_updates=3000, real_ratio=0.05),
+    "combo": dict(**MODEL_BASED, num_updates=3000, cql_num_samples=4),
+    "mobrac": dict(
+        **EVAL,
+        batch_size=64,
+        actor_hidden_dims=(64, 64),
+        critic_hidden_dims=(64, 64),
+        num_updates=2000,
+        rollout_batch_size=500,
+        rollout_interval=250,
+        rollout_length=5,
+        actor_bc_coef=0.1,
+        critic_bc_coef=0.01,
+        penalty_coef=1.0,
+    ),
+}
+
+
+@dataclass
+class Options:
+    methods: tuple[str, ...] = ("mopo", "morel", "combo", "mobrac")  # model-based methods
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)  # one run per seed and form
+    world_model: bool = True  # also MOPO on the released world model against MBPO's
+
+
+def run(name: str, seed: int, dataset: str, model: Path, results: str, **flags) -> float:
+    """The final policy's mean return of one run."""
+    common = dict(seed=seed, dataset=dataset, dynamics=str(model), results_dir=results)
+    if name == "mobrac":
+        module = load_method("unifloral")
+        args = unifloral_config_args("mobrac", **SETTINGS[name], **common, **flags)
+    else:
+        module = load_method(name)
+        args = module.Args(**SETTINGS[name], **common, **flags)
+    return float(load_record(module.main(args)).returns.mean())
+
+
+def table(title: str, rows: dict, baseline: float, seeds) -> None:
+    print(f"\n{title} (gain over the dataset's mean return {baseline:.1f})")
+    print(f"| method | form | gain, seeds {', '.join(map(str, seeds))} | median |")
+    print("|---|---|---|---|")
+    for (name, form), returns in rows.items():
+        gains = [r - baseline for r in returns]
+        cells = ", ".join(f"{g:.1f}" for g in gains)
+        print(f"| {name} | {form} | {cells} | {statistics.median(gains):.1f} |")
+
+
+def main(opts: Options) -> None:
+    dataset = conftest.make_fixture(
+        "unifloral-test/invertedpendulum/random-v0",
+        conftest.PENDULUM["env_id"],
+        [conftest.random_policy],
+        [3000],
+        env_kwargs=conftest.PENDULUM["env_kwargs"],
+        refs=(5.0, 200.0),
+    )
+    baseline = conftest.episode_mean_return(dataset)
+    dynamics = load_method("dynamics")
+    buffers, models = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        released = dynamics.main(dynamics.Args(dataset=dataset, results_dir=tmp, **MODEL))
+        if opts.world_model:
+            mbpo = dynamics.main(dynamics.Args(dataset=dataset, results_dir=tmp, **MODEL, **MBPO))
+        for seed in opts.seeds:
+            for name in opts.methods:
+                for form in ("fifo", "released"):  # interleaved: same seed, both buffers
+                    ret = run(name, seed, dataset, released, tmp, rollout_buffer=form)
+                    buffers.setdefault((name, form), []).append(ret)
+            if opts.world_model:
+                models.setdefault(("mopo", "released recipe"), []).append(
+                    buffers[("mopo", "fifo")][-1]
+                    if "mopo" in opts.methods
+                    else run("mopo", seed, dataset, released, tmp)
+                )
+                models.setdefault(("mopo", "MBPO recipe"), []).append(
+                    run("mopo", seed, dataset, mbpo, tmp)
+                )
+    table("Rollout buffer", buffers, baseline, opts.seeds)
+    if opts.world_model:
+        table("World model", models, baseline, opts.seeds)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Options, config=(tyro.conf.FlagConversionOff,), use_underscores=True))
