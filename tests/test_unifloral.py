@@ -339,7 +339,11 @@ def actor_objective(args, state, batch, actor_params):
         ("td3_awr", dict(value_critic="online")),  # the released unified file's advantage
         # ... read before the critic steps (they move here; the Q term, which reads them after
         # their steps, is off)
-        ("td3_awr", dict(value_critic="online", lr=1e-2, actor_q_coef=0.0)),
+        pytest.param(
+            "td3_awr",
+            dict(value_critic="online", lr=1e-2, actor_q_coef=0.0),
+            id="td3_awr-released-advantage-before-the-critic-steps",
+        ),
         ("td3_bc", dict(actor_q_coef=2.5, q_target_in_actor=True)),
     ],
 )
