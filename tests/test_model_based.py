@@ -339,8 +339,9 @@ def test_mopo_beats_the_random_dataset(pendulum_model, pendulum_random, learned)
         seed=seed, dataset=pendulum_random, num_updates=3000, results_dir=str(results), **FAST
     )
     rec = load_record(mopo.main(args))
-    # Gains over the random dataset, seeds 0-4: 23, 21, 14, 27, 21; the margin is 70% of 14.
-    check(rec.returns.mean(), episode_mean_return(pendulum_random), 9)
+    # Gains over the random dataset, seeds 0-4 (the released world model): 33, 27, 15, 29, 27;
+    # the margin is 70% of 14.6.
+    check(rec.returns.mean(), episode_mean_return(pendulum_random), 10)
     # the record alone (no world model) reproduces its evaluation
     _, info = mopo.load_dataset(pendulum_random)
     again = mopo.evaluate(

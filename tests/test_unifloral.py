@@ -247,8 +247,9 @@ def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(
     assert out["done"] == 1
     (rec,) = list(iter_records(results))
     assert rec.meta["args"]["dynamics"] == str(model) and rec.meta["args"]["model_based"] is True
-    # Gains over the random dataset, seeds 0-4: 54, 44, 64, 40, 24; the margin is 70% of 24.
-    learned[1](rec.returns.mean(), episode_mean_return(pendulum_random), 16)
+    # Gains over the random dataset, seeds 0-4 (the released world model): 43, 27, 37, 34, 30;
+    # the margin is 70% of 27.0.
+    learned[1](rec.returns.mean(), episode_mean_return(pendulum_random), 18)
 
 
 IMPLIED = {
