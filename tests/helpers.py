@@ -1,7 +1,13 @@
 """What several test files share: the small budgets, the unified configs' standalone runs, and a
 brute-force reference for EDAC's diversity term."""
 
+import contextlib
 import dataclasses
+import io
+import runpy
+import sys
+import warnings
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -73,3 +79,30 @@ def brute_force_diversity(apply_fn, params, obs, action):
     unit = [g / (jnp.linalg.norm(g, axis=-1, keepdims=True) + 1e-6) for g in grads]
     pairs = [(unit[i] * unit[j]).sum(-1) for i in range(num) for j in range(num) if i != j]
     return (sum(pairs) / (num - 1)).mean(), jnp.stack(grads)
+
+
+def run_as_main(argv: list[str], monkeypatch) -> tuple[int, str, str]:
+    """(exit code, stdout, stderr) of `python ARGV` (a script's path, or -m and a module) run in
+    this process, for a command line that its tyro parse ends (--help, a bad flag): no new process
+    that imports JAX again."""
+    module = argv[0] == "-m"
+    target, args = (argv[1], argv[2:]) if module else (argv[0], argv[1:])
+    monkeypatch.setattr(sys, "argv", [target, *args])
+    if not module:  # as python does for a script: its folder first on the path
+        monkeypatch.setattr(sys, "path", [str(Path(target).parent), *sys.path])
+    out, err = io.StringIO(), io.StringIO()
+    with (
+        contextlib.redirect_stdout(out),
+        contextlib.redirect_stderr(err),
+        warnings.catch_warnings(),
+    ):
+        # runpy: a module the tests imported already runs again as __main__
+        warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            if module:
+                runpy.run_module(target, run_name="__main__", alter_sys=True)
+            else:
+                runpy.run_path(target, run_name="__main__")
+        except SystemExit as e:
+            return e.code or 0, out.getvalue(), err.getvalue()
+    raise AssertionError(f"{argv} finished without exiting in its command-line parse")

@@ -18,7 +18,7 @@ from conftest import (
     episode_mean_return,
     load_method,
 )
-from helpers import EVAL
+from helpers import EVAL, run_as_main
 from unifloral_kit import data as kit_data
 from unifloral_kit import run as runner
 from unifloral_kit.records import load_record
@@ -158,17 +158,23 @@ def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnorm
 
 
 @pytest.mark.parametrize("method", ["bc", "td3_bc", "dt", "dynamics", "mopo", "unifloral"])
-def test_help_lists_every_field_and_bad_flags_fail(method):
+def test_help_lists_every_field_and_bad_flags_fail(method, monkeypatch):
     module = load_method(method)
     script = str(REPO / "algorithms" / f"{method}.py")
-    out = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
+    code, out, err = run_as_main([script, "--help"], monkeypatch)
+    assert code == 0, err
     for field in dataclasses.fields(module.Args):
-        assert f"--{field.name}" in out.stdout, field.name
-    bad = subprocess.run(
-        [sys.executable, script, "--no_such_flag", "1"], capture_output=True, text=True
-    )
-    assert bad.returncode != 0 and "no_such_flag" in bad.stderr
+        assert f"--{field.name}" in out, field.name
+    code, _, err = run_as_main([script, "--no_such_flag", "1"], monkeypatch)
+    assert code != 0 and "no_such_flag" in err
+
+
+@pytest.mark.slow
+def test_a_method_file_answers_help_in_a_process_of_its_own():
+    """A real `python algorithms/mopo.py --help`: the file finds dynamics.py beside it."""
+    script = str(REPO / "algorithms" / "mopo.py")
+    out = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "--rollout_buffer" in out.stdout, out.stderr
 
 
 @pytest.mark.parametrize(

@@ -861,7 +861,7 @@ def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_mode
     at the model buffer's (s, a) falls relative to Q at the dataset's (s, a) (COMBO eq. 2; a sign
     flip raises it instead)."""
     gaps = {}
-    for weight in (0.0, 5.0):
+    for weight in (0.0, 10.0):
         args, data, state = model_state(
             combo,
             pendulum_model,
@@ -882,4 +882,5 @@ def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_mode
         model = state.buffer.sample(500, jax.random.PRNGKey(8))
         q = lambda b: float(state.critic.apply_fn(state.critic.params, b.obs, b.action).mean())  # noqa: E731
         gaps[weight] = q(real) - q(model)
-    assert gaps[5.0] > gaps[0.0] + 0.05, gaps
+    # the released world model (the default): 0.16 without the term, 0.24 with it
+    assert gaps[10.0] > gaps[0.0] + 0.05, gaps

@@ -9,6 +9,7 @@ import pytest
 import yaml
 
 from conftest import REPO, load_method
+from helpers import run_as_main
 from unifloral_kit import bandit, records
 from unifloral_kit.data import DatasetInfo
 from unifloral_kit.records import iter_records
@@ -321,17 +322,14 @@ def test_sweep_groups_records_and_never_mixes_fixed_arguments(sweep_config, tmp_
     ],
     ids=["bandit", "sweep", "throughput"],
 )
-def test_scripts_take_flags_as_the_method_files_do(command, flags):
-    import subprocess
-    import sys
-
-    out = subprocess.run(
-        [sys.executable, *command, "--help"], capture_output=True, text=True, cwd=REPO
-    )
-    assert out.returncode == 0, out.stderr
+def test_scripts_take_flags_as_the_method_files_do(command, flags, monkeypatch):
+    if command[0] != "-m":
+        command = [str(REPO / command[0]), *command[1:]]
+    code, out, err = run_as_main([*command, "--help"], monkeypatch)
+    assert code == 0, err
     for flag in flags:
-        assert flag in out.stdout, flag
-    assert "--results-dir" not in out.stdout and "--no-plots" not in out.stdout
+        assert flag in out, flag
+    assert "--results-dir" not in out and "--no-plots" not in out
 
 
 def test_bandit_cli_takes_boolean_values(tmp_path):

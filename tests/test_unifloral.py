@@ -109,6 +109,7 @@ MODEL_SETTINGS = {
     "rollout_batch_size",
     "rollout_length",
     "model_retain_epochs",
+    "rollout_buffer",
     "real_ratio",
     "penalty_coef",
     "penalty_type",

@@ -59,6 +59,7 @@ parameters:
   rollout_interval: {value: 1000}
   rollout_batch_size: {value: 50000}
   model_retain_epochs: {value: 5}
+  rollout_buffer: {value: fifo}
   real_ratio: {value: 0.05}
   rollout_length:
     values: [1, 5]
