@@ -175,7 +175,8 @@ TESTS = {
         f"{DEFAULTS}[mopo]",
         f"{MB}::test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty",
         f"{MB}::test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for",
-        f"{MB}::test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions_are_dropped",
+        f"{MB}::test_rollout_rows_past_the_stored_count_are_zeros_and_"
+        "non_finite_predictions_are_dropped",
         f"{MB}::test_no_stored_transition_follows_a_predicted_terminal",
         f"{TERMS}::TestMOPO",
         f"{MB}::test_mopo_beats_the_random_dataset",
@@ -210,7 +211,8 @@ TESTS = {
         f"{MB}::test_termination_rule_agrees_with_the_environment",
         f"{MB}::test_dynamics_learns_a_linear_system",
         f"{MB}::test_dynamics_recovers_the_noise_of_a_linear_system",
-        f"{MB}::test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_holdout_error",
+        f"{MB}::test_early_stopping_keeps_each_members_best_snapshot_and_picks_elites_by_"
+        "holdout_error",
         f"{MB}::test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty",
         f"{MB}::test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise",
         f"{MB}::test_checkpoint_round_trip_and_refusals",

@@ -36,10 +36,8 @@ class Bench:
     chunks: int = 4  # timed calls after the compiling one
     eval_episodes: int = 20  # episodes for the env-steps/s figure
     eval_workers: int = 20  # parallel evaluation environments
-    eval_backends: tuple[str, ...] = (
-        "sync",
-        "async",
-    )  # evaluation backends to time (the first gives env_steps_per_s)
+    # evaluation backends to time (the first gives env_steps_per_s)
+    eval_backends: tuple[str, ...] = ("sync", "async")
     num_policies: int = 1  # N policies in one program (vmapped), as the runner packs them
 
 

@@ -5,7 +5,10 @@ fixtures use a 200-step time limit (stored in the dataset's env spec, so evaluat
 too): an expert reaches return 200, a uniform-random policy about 5.
 """
 
+import contextlib
+import fcntl
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -17,12 +20,16 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 _ROOT = tempfile.mkdtemp(prefix="unifloral-minari-")
+# What one test process builds for all of a run's processes (the world-model fixture): made by the
+# first process that imports this file, which starts the others (pytest-xdist), so they inherit it.
+SHARED = Path(os.environ.setdefault("UNIFLORAL_TEST_SHARED", tempfile.mkdtemp(prefix="unifloral-")))
 os.environ["MINARI_DATASETS_PATH"] = _ROOT  # before anything touches minari
 os.environ.setdefault("WANDB_SILENT", "true")
 # The tests compile the same small programs many times, here and in the method processes they start:
-# a session-wide on-disk cache of compiled programs (the same executable on a hit, so the same
-# numbers) saves most of that time. One per test process, unless the caller names one
-# (benchmarks/mutation.py: one per worker, across its mutants).
+# a run-wide on-disk cache of compiled programs (the same executable on a hit, so the same
+# numbers) saves most of that time. The first test process creates it and the processes
+# pytest-xdist starts inherit it; a JAX_COMPILATION_CACHE_DIR the caller names is used instead and
+# kept between runs (benchmarks/mutation.py: one per worker, across its mutants).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="unifloral-jax-cache-"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
@@ -64,6 +71,19 @@ def learned(request, record_property):
 
 
 def pytest_configure(config):
+    # The fast tier (-m "not slow") compiles many small programs and runs few steps of each: XLA's
+    # CPU backend at -O0 compiles them in about half the time. Their numbers differ from a default
+    # build's in the last bits; every check of that tier compares two runs under the same flag
+    # (method processes inherit it) or a formula with a tolerance. The learning tests' margins
+    # were measured with the default build, so a run that includes them keeps it; so do the
+    # benchmarks that import this file. An XLA_FLAGS that sets the level itself wins.
+    flags = os.environ.get("XLA_FLAGS", "")
+    fast_tier = "not slow" in (config.getoption("markexpr") or "")
+    if fast_tier and "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
+    from jax._src import xla_bridge
+
+    assert not xla_bridge._backends, "a JAX backend started before the tests' XLA flags were set"
     config.addinivalue_line(
         "markers",
         "slow: trains past a tiny budget (every learning test, model-based training, sweeps, "
@@ -158,16 +178,36 @@ def episode_mean_return(dataset_id):
     return float(np.mean([ep["rewards"].sum() for ep in _built[dataset_id]]))
 
 
+@contextlib.contextmanager
+def exclusive(lock: Path):
+    """One test process at a time inside (a lock file shared by the run's processes)."""
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
 @pytest.fixture(scope="session")
 def pendulum_model(pendulum_random, tmp_path_factory):
     """(results_dir, checkpoint): a small ensemble trained on the random InvertedPendulum fixture
-    (seconds)."""
+    (seconds), once per run: the first process to ask trains it, the others wait, and each copies
+    the file into a results directory of its own."""
+    shared = SHARED / "pendulum-model"
+    with exclusive(shared / ".lock"):
+        trained = sorted((shared / "dynamics").glob("*.dynamics"))
+        if not trained:
+            dynamics = load_method("dynamics")
+            args = dict(num_epochs=60, num_layers=3, layer_size=64, batch_size=64)
+            trained = [
+                dynamics.main(
+                    dynamics.Args(dataset=pendulum_random, results_dir=str(shared), **args)
+                )
+            ]
     results = tmp_path_factory.mktemp("model-based")
-    dynamics = load_method("dynamics")
-    args = dict(num_epochs=60, num_layers=3, layer_size=64, batch_size=64)
-    return results, dynamics.main(
-        dynamics.Args(dataset=pendulum_random, results_dir=str(results), **args)
-    )
+    (results / "dynamics").mkdir()
+    path = results / "dynamics" / trained[0].name
+    shutil.copy2(trained[0], path)
+    return results, path
 
 
 @pytest.fixture(scope="session")

@@ -44,10 +44,8 @@ def elites_model(params, norm, elites):
 
 
 def linear_system(n=4000, seed=0):
-    system, rng = (
-        np.random.default_rng(0),
-        np.random.default_rng(seed),
-    )  # one system; the seed draws its inputs
+    # one system; the seed draws its inputs
+    system, rng = np.random.default_rng(0), np.random.default_rng(seed)
     A, B = 0.9 * np.linalg.qr(system.normal(size=(3, 3)))[0], system.normal(size=(3, 2))
     obs, action = rng.normal(size=(n, 3)), rng.uniform(-1, 1, (n, 2))
     next_obs = obs @ A.T + action @ B.T
@@ -265,7 +263,10 @@ def test_model_buffer_is_a_fifo_of_the_newest_rollout_batches(pendulum_model, pe
         batches.append(stored(state, k % 3))
     for k in (2, 3, 4):  # exactly the newest three remain, each in the slot it was written to
         np.testing.assert_array_equal(stored(state, k % 3).obs, batches[k].obs)
-    rows = lambda t: np.concatenate([t.obs, t.action, t.next_obs], 1)  # noqa: E731 (a transition's identity)
+
+    def rows(t):  # a transition's identity
+        return np.concatenate([t.obs, t.action, t.next_obs], 1)
+
     kept = np.concatenate([rows(b) for b in batches[2:]])
     # the oldest batch is gone
     assert not any((kept == row).all(1).any() for row in rows(batches[0]))
@@ -760,10 +761,8 @@ def test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions
 def test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for(
     pendulum_model, pendulum_random, monkeypatch
 ):
-    sizes, model = (
-        {},
-        mopo.RolloutBuffer.sample,
-    )  # one class: the three files import it from dynamics.py
+    # one class: the three files import it from dynamics.py
+    sizes, model = {}, mopo.RolloutBuffer.sample
     for module, ratio in ((mopo, 0.25), (combo, 0.5), (morel, 0.1)):
         args, data, state = model_state(module, pendulum_model, pendulum_random, real_ratio=ratio)
         real = module.sample_batch
@@ -840,13 +839,10 @@ def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(
         assert "\n" not in str(e.value) and str(e.value).startswith("error: "), name
     import os
 
-    for file in (tmp_path / "dynamics").glob(
-        "*.dynamics"
-    ):  # the bad headers newer than the good file, the bad payloads
-        older = file == good or file.stem in (
-            "wrong-shapes",
-            "garbage",
-        )  # older (discovery reads headers, not payloads)
+    # the bad headers newer than the good file, the bad payloads older (discovery reads headers,
+    # not payloads)
+    for file in (tmp_path / "dynamics").glob("*.dynamics"):
+        older = file == good or file.stem in ("wrong-shapes", "garbage")
         os.utime(file, (1e9, 1e9) if file == good else (5e8, 5e8) if older else (2e9, 2e9))
     capsys.readouterr()
     model = dyn.load_world_model(None, str(tmp_path), pendulum_random, 4, 1)
@@ -880,7 +876,10 @@ def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_mode
         state = step(state, jax.random.PRNGKey(7))
         real = jax.tree.map(lambda x: x[:500], data)
         model = state.buffer.sample(500, jax.random.PRNGKey(8))
-        q = lambda b: float(state.critic.apply_fn(state.critic.params, b.obs, b.action).mean())  # noqa: E731
+
+        def q(b):
+            return float(state.critic.apply_fn(state.critic.params, b.obs, b.action).mean())
+
         gaps[weight] = q(real) - q(model)
     # the released world model (the default): 0.16 without the term, 0.24 with it
     assert gaps[10.0] > gaps[0.0] + 0.05, gaps

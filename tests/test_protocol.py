@@ -46,11 +46,8 @@ def test_negative_returns_never_report_an_unpulled_arm():
 
 
 def test_a_distractor_is_preferred_early_then_the_curve_recovers():
-    best, distractor, weak = (
-        [1.0] * 10,
-        [0.0, 1.8] * 5,
-        [0.2] * 10,
-    )  # distractor: lower mean, higher max
+    # distractor: lower mean, higher max
+    best, distractor, weak = [1.0] * 10, [0.0, 1.8] * 5, [0.2] * 10
     curve, _, reported = curves_for(
         [best, distractor, weak], policies=3, max_pulls=300, repeats=600
     )
@@ -68,11 +65,8 @@ def exact_released_curve(det, noisy, alpha=2.0, max_pulls=200):
     lo, hi, true_noisy = noisy[0], noisy[1], (noisy[0] + noisy[1]) / 2
     n_c, h_c = np.meshgrid(np.arange(max_pulls + 1), np.arange(max_pulls + 1), indexing="ij")
     prob = np.zeros((max_pulls + 1, max_pulls + 1))
-    prob[0, 0], prob[1, 0], prob[1, 1] = (
-        0.5,
-        0.25,
-        0.25,
-    )  # first pull: the deterministic arm or the noisy one
+    # first pull: the deterministic arm or the noisy one
+    prob[0, 0], prob[1, 0], prob[1, 1] = 0.5, 0.25, 0.25
     mean, second = np.zeros(max_pulls), np.zeros(max_pulls)
     for t in range(1, max_pulls + 1):  # t pulls done
         n_det = t - n_c

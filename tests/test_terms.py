@@ -412,10 +412,9 @@ def cql_samples(state, batch, key, n):
     return samples, jnp.concatenate([uniform_density, log_prob[:, :size], log_prob[:, size:]])
 
 
-def model_based_first_update(method, pendulum_model, pendulum_random, **overrides):
-    """As first_update, on InvertedPendulum with the fixture's world model; also the batch the
-    update read: [real; model] rows, the model rows sampled after the first rollout."""
-    global OBS, ACT
+def model_based_state(method, pendulum_model, pendulum_random, **overrides):
+    """(args, initial state, data) of a model-based method on InvertedPendulum with the fixture's
+    world model: the state first_update starts from, for the tests that need no update."""
     _, path = pendulum_model
     args = method.Args(
         dataset=pendulum_random,
@@ -426,6 +425,14 @@ def model_based_first_update(method, pendulum_model, pendulum_random, **override
         **overrides,
     )
     data = jax.device_put(method.load_dataset(pendulum_random)[0])
+    return args, method.create_state(args, 4, 1, jax.random.PRNGKey(0)), data
+
+
+def model_based_first_update(method, pendulum_model, pendulum_random, **overrides):
+    """As first_update, on InvertedPendulum with the fixture's world model; also the batch the
+    update read: [real; model] rows, the model rows sampled after the first rollout."""
+    global OBS, ACT
+    args, _, data = model_based_state(method, pendulum_model, pendulum_random, **overrides)
     OBS, ACT = 4, 1
     try:
         state, after, metrics, rng = first_update(method, args, data)
@@ -454,11 +461,10 @@ class TestMOReL:
         """The halting rule reads the elites' predicted state changes, not their rewards: rollouts
         whose reward column alone disagrees wildly are not halted."""
         morel = load_method("morel")
-        args, state, *_ = model_based_first_update(morel, pendulum_model, pendulum_random)
+        args, state, data = model_based_state(morel, pendulum_model, pendulum_random)
         wild = state._replace(
             model=state.model.replace(out_std=state.model.out_std.at[-1].mul(1e6))
         )
-        data = jax.device_put(morel.load_dataset(pendulum_random)[0])
         a, _ = morel.rollout(args, wild, data, jax.random.PRNGKey(5))
         b, _ = morel.rollout(args, state, data, jax.random.PRNGKey(5))
         assert not b.buffer.data.done[0, : int(b.buffer.sizes[0])].all()
@@ -550,11 +556,10 @@ class TestCOMBO:
     def test_rollouts_are_unpenalised(self, pendulum_model, pendulum_random):
         """COMBO's model rewards are MOPO's with no penalty (eta = 0), key for key."""
         combo, mopo = load_method("combo"), load_method("mopo")
-        c_args, c_state, *_ = model_based_first_update(combo, pendulum_model, pendulum_random)
-        m_args, m_state, *_ = model_based_first_update(
+        c_args, c_state, data = model_based_state(combo, pendulum_model, pendulum_random)
+        m_args, m_state, _ = model_based_state(
             mopo, pendulum_model, pendulum_random, penalty_coef=0.0
         )
-        data = jax.device_put(combo.load_dataset(pendulum_random)[0])
         ours, _ = combo.rollout(c_args, c_state, data, jax.random.PRNGKey(5))
         theirs, _ = mopo.rollout(
             m_args, m_state._replace(actor=c_state.actor), data, jax.random.PRNGKey(5)
