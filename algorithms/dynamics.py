@@ -55,9 +55,7 @@ class Args:
     logvar_bound_coef: float = 0.01  # penalty on sum(max_logvar - min_logvar): tight learned bounds
     holdout_ratio: float = 0.2  # transitions held out to pick the elites (and to stop early)
     num_epochs: int = 400  # epochs (an upper bound with --patience)
-    patience: int = (
-        0  # 0: every epoch, the last one's weights and elites (released); N: MBPO's stop
-    )
+    patience: int = 0  # 0: all epochs, the last one's weights and elites (released); N: MBPO's
     member_order: Literal["shared", "own"] = "shared"  # one minibatch order (released), or each's
     min_improvement: float = 0.01  # relative improvement that counts (MBPO: 1%)
     holdout_units: Literal["raw", "standardised"] = "raw"  # holdout error for elites and stopping

@@ -526,7 +526,7 @@ def make_train_step(args, data):
     def train_step(state: State, rng):
         # One update: the critic steps, the value step, one actor step, alpha, then the targets.
         # Each step reads the networks as the previous one left them; the value and the AWR
-        # weights read the target critics.
+        # weights read the target critics (online: as the released file, AWR's before their steps).
         rng_batch, rng_critic, rng_actor, rng_rollout, rng_model = jax.random.split(rng, 5)
         metrics, advantage, q_awr = {}, None, None
         if args.model_based:
