@@ -544,8 +544,8 @@ def make_train_step(args, data):
             batch = sample_batch(data, args.batch_size, rng_batch)
         if args.use_awr and args.value_critic == "online":  # the released order: the advantage
             # reads the critics before their steps (the targets with --q_target_in_actor)
-            critic = state.critic_target if args.q_target_in_actor else state.critic.params
-            q_awr = state.critic.apply_fn(critic, batch.obs, batch.action).min(0)
+            awr_critic = state.critic_target if args.q_target_in_actor else state.critic.params
+            q_awr = state.critic.apply_fn(awr_critic, batch.obs, batch.action).min(0)
         if uses_critic(args):
             keys = jax.random.split(rng_critic, args.critic_updates_per_step)
             keys = rng_critic[None] if args.critic_updates_per_step == 1 else keys

@@ -62,7 +62,7 @@ catalogue:
   - {file: edac, find: "batch.next_obs, next_action).min(0)", replace: "batch.next_obs, next_action).max(0)", models: "max over the ensemble instead of the min"}
   - {file: edac, find: "return q, pullback(jnp.ones_like(q))[0]", replace: "return q, jax.lax.stop_gradient(pullback(jnp.ones_like(q))[0])", models: "stop-gradient added to the diversity term's gradients (the term no longer trains)"}
   # --- CQL ---
-  - {file: cql, find: "args.cql_min_q_weight * (lse - q[:, 0]).mean(1).sum()", replace: "args.cql_min_q_weight * (q[:, 0] - lse).mean(1).sum()", models: "conservative term's sign flipped (OOD Q pushed up, data Q down)"}
+  - {file: cql, find: "args.cql_min_q_weight * (lse - q[:, 0]).mean()", replace: "args.cql_min_q_weight * (q[:, 0] - lse).mean()", models: "conservative term's sign flipped (OOD Q pushed up, data Q down)"}
   - {file: cql, find: "uniform_density = jnp.full((n, batch_size), action_dim * jnp.log(0.5))", replace: "uniform_density = jnp.zeros((n, batch_size))", models: "density correction left out of CQL(H) (uniform samples)"}
   - {file: cql, find: "return jax.lax.stop_gradient(actions), jax.lax.stop_gradient(log_density)", replace: "return jax.lax.stop_gradient(actions), jnp.zeros_like(log_density)", models: "density correction left out of CQL(H) (all samples)"}
   - {file: cql, find: "return temperature * jax.nn.logsumexp((q_samples - log_density) / temperature, axis=1)", replace: "return temperature * jax.nn.logsumexp((q_samples - log_density) / temperature, axis=2)", models: "logsumexp over the batch instead of the action samples"}
@@ -78,10 +78,10 @@ catalogue:
   - {file: dt, find: "states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 1]", replace: "states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 2]", models: "action predicted from its own action token (a label leak)"}
   - {file: dt, find: "states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 1]", replace: "states = nn.LayerNorm()(x).reshape(batch, k, 3, self.embed_dim)[:, :, 0]", models: "action predicted from the return token instead of the state token"}
   - {file: dt, find: "& jnp.repeat(valid, 3, 1)[:, None, None, :n]", replace: "& jnp.ones_like(jnp.repeat(valid, 3, 1))[:, None, None, :n]", models: "padding attended to"}
-  - {file: dt, find: "return (((pred - action) ** 2).mean(-1) * valid).sum() / valid.sum()", replace: "return ((pred - action) ** 2).mean()", models: "padded steps counted in the loss"}
+  - {file: dt, find: "return (error * window.valid).sum() / window.valid.sum()", replace: "return error.mean()", models: "padded steps counted in the loss"}
   - {file: dt, find: "return jnp.where(b[1], b[0], a[0] + b[0]), a[1] | b[1]", replace: "return a[0] + b[0], a[1] | b[1]", models: "returns-to-go summed across episode boundaries"}
   - {file: dt, find: "end = jnp.minimum(start + context_len - 1, ends[start])", replace: "end = start + context_len - 1", models: "a window runs past its episode's end"}
-  - {file: dt, find: "rtg = np.where(done, target, ctx.rtg[:, -1] - reward * act.reward_scale)", replace: "rtg = np.where(done, target, ctx.rtg[:, -1])", models: "return-to-go not decremented by the rewards received"}
+  - {file: dt, find: "rtg = np.where(ended, target, ctx.rtg[:, -1] - reward * act.reward_scale)", replace: "rtg = np.where(ended, target, ctx.rtg[:, -1])", models: "return-to-go not decremented by the rewards received"}
   - {file: dt, find: "shift(ctx.valid & ~new_episode[:, None], np.ones(len(obs), bool)),", replace: "shift(ctx.valid, np.ones(len(obs), bool)),", models: "a new episode's context keeps the last episode's steps"}
   - {file: dt, find: "x = x + nn.Dropout(self.dropout)(h, deterministic)", replace: "x = nn.Dropout(self.dropout)(h, deterministic)", models: "attention's residual connection dropped"}
   # --- MOPO ---
@@ -96,15 +96,15 @@ catalogue:
   - {file: mopo, find: "num_real = int(args.batch_size * args.real_ratio)", replace: "num_real = args.batch_size - int(args.batch_size * args.real_ratio)", models: "real_ratio read as the model's share"}
   - {file: mopo, find: "state.actor.step % args.rollout_interval == 0", replace: "state.actor.step % args.rollout_interval == 1", models: "first rollout only after rollout_interval updates (training starts on an empty buffer)"}
   # --- MOReL ---
-  - {file: morel, find: "unknown = state.model.disagreement(mean[..., :-1]) > threshold", replace: "unknown = state.model.disagreement(mean[..., :-1]) < threshold", models: "MOReL's halting comparison reversed"}
+  - {file: morel, find: "unknown = state.model.disagreement(mean) > threshold", replace: "unknown = state.model.disagreement(mean) < threshold", models: "MOReL's halting comparison reversed"}
   - {file: morel, find: "reward, done = jnp.where(unknown, halt_reward, sample[:, -1]), done | unknown", replace: "reward, done = jnp.where(unknown, halt_reward, sample[:, -1]), done", models: "an unknown transition does not halt its rollout"}
   - {file: morel, find: "halt_reward = state.model.min_reward + args.term_penalty_offset", replace: "halt_reward = state.model.min_reward - args.term_penalty_offset", models: "halting penalty's sign flipped (halting rewarded)"}
   - {file: morel, find: "threshold = args.threshold_coef * state.model.statistic(args.threshold_stat)", replace: "threshold = args.threshold_coef", models: "threshold not scaled by the dataset's disagreement"}
-  - {file: morel, find: "unknown = state.model.disagreement(mean[..., :-1]) > threshold", replace: "unknown = state.model.disagreement(mean) > threshold", models: "disagreement includes the reward column"}
+  - {file: dynamics, find: "delta = means if self.disagreement_reward else means[..., :-1]", replace: "delta = means", models: "disagreement includes the reward column"}
   - {file: morel, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
   # --- COMBO ---
-  - {file: combo, find: "penalty = args.cql_min_q_weight * (lse.mean(1) - q[:, :real].mean(1)).sum()", replace: "penalty = args.cql_min_q_weight * (lse.mean(1) + q[:, :real].mean(1)).sum()", models: "COMBO's data term pushes Q down instead of up"}
-  - {file: combo, find: "penalty = args.cql_min_q_weight * (lse.mean(1) - q[:, :real].mean(1)).sum()", replace: "penalty = args.cql_min_q_weight * (q[:, :real].mean(1) - lse.mean(1)).sum()", models: "conservative term's sign flipped"}
+  - {file: combo, find: "penalty = args.cql_min_q_weight * (lse.mean() - q[:, :real].mean())", replace: "penalty = args.cql_min_q_weight * (lse.mean() + q[:, :real].mean())", models: "COMBO's data term pushes Q down instead of up"}
+  - {file: combo, find: "penalty = args.cql_min_q_weight * (lse.mean() - q[:, :real].mean())", replace: "penalty = args.cql_min_q_weight * (q[:, :real].mean() - lse.mean())", models: "conservative term's sign flipped"}
   - {file: combo, find: "model = jax.tree.map(lambda x: x[real:], batch)", replace: "model = jax.tree.map(lambda x: x[:real], batch)", models: "Q pushed down at the dataset's states instead of the model's"}
   - {file: combo, find: "uniform_density = jnp.full((n, batch_size), action_dim * jnp.log(0.5))", replace: "uniform_density = jnp.zeros((n, batch_size))", models: "density correction left out of CQL(H) (uniform samples)"}
   - {file: combo, find: "reward = sample[:, -1]  # unpenalised: the critic is conservative instead", replace: "reward = sample[:, -1] - state.model.uncertainty(mean, std, 'max_std')  # unpenalised: the critic is conservative instead", models: "MOPO's penalty left in (COMBO is unpenalised)"}
@@ -125,10 +125,10 @@ catalogue:
   - {file: unifloral, find: "next_v -= h[\"critic_bc_coef\"] * ((next_action - batch.next_action) ** 2).sum(-1)", replace: "next_v += h[\"critic_bc_coef\"] * ((next_action - batch.next_action) ** 2).sum(-1)", models: "critic behaviour cloning term's sign flipped"}
   - {file: unifloral, find: "loss += h[\"actor_bc_coef\"] * weight * bc_distance(args, out, action, batch.action)", replace: "loss -= h[\"actor_bc_coef\"] * weight * bc_distance(args, out, action, batch.action)", models: "actor behaviour cloning term's sign flipped"}
   - {file: unifloral, find: "return jnp.abs(expectile - (diff < 0)) * diff**2", replace: "return jnp.abs(expectile - (diff > 0)) * diff**2", models: "expectile weight inverted"}
-  - {file: unifloral, find: "return ((q - target) ** 2).mean(1).sum() + h[\"diversity_coef\"] * ensemble_diversity(", replace: "return ((q - target) ** 2).mean(1).sum() - h[\"diversity_coef\"] * ensemble_diversity(", models: "diversity term's sign flipped"}
+  - {file: unifloral, find: "return ((q - target) ** 2).mean(1).sum() + diversity", replace: "return ((q - target) ** 2).mean(1).sum() - diversity", models: "diversity term's sign flipped"}
   - {file: unifloral, find: "reward = sample[:, -1] - state.hyper[\"penalty_coef\"] * uncertainty  # MOPO's r - eta * u", replace: "reward = sample[:, -1] + state.hyper[\"penalty_coef\"] * uncertainty  # MOPO's r - eta * u", models: "MOPO's penalty's sign flipped"}
   - {file: unifloral, find: "jax.lax.stop_gradient(1 / (jnp.abs(q).mean() + 1e-7))", replace: "(1 / (jnp.abs(q).mean() + 1e-7))", models: "stop-gradient removed from the Q normaliser"}
-  - {file: unifloral, find: "critic_target=polyak(state.critic.params, state.critic_target, step)", replace: "critic_target=state.critic_target", models: "target critics never updated"}
+  - {file: unifloral, find: "critic_target = optax.incremental_update(state.critic.params, state.critic_target, step)", replace: "critic_target = state.critic_target", models: "target critics never updated"}
   # --- dynamics (the world model) ---
   - {file: dynamics, find: "nll = (((mean - y) ** 2) * jnp.exp(-logvar) + logvar).mean((1, 2))", replace: "nll = (((mean - y) ** 2) * jnp.exp(-logvar)).mean((1, 2))", models: "Gaussian NLL without its log-variance term"}
   - {file: dynamics, find: "nll = (((mean - y) ** 2) * jnp.exp(-logvar) + logvar).mean((1, 2))", replace: "nll = (((mean - y) ** 2) * jnp.exp(logvar) + logvar).mean((1, 2))", models: "NLL multiplies by the variance instead of dividing"}
@@ -140,8 +140,8 @@ catalogue:
   - {file: dynamics, find: "return ~jnp.isfinite(next_obs).all(-1) | (jnp.abs(next_obs[..., 1]) > 0.2)", replace: "return ~jnp.isfinite(next_obs).all(-1) | (jnp.abs(next_obs[..., 1]) < 0.2)", models: "InvertedPendulum's termination reversed"}
   - {file: dynamics, find: "healthy = (z_lo < z) & (z < z_hi) & (a_lo < angle) & (angle < a_hi)", replace: "healthy = (z_lo < z) & (z < z_hi)", models: "Hopper/Walker's angle check left out (falls not terminal)"}
   - {file: dynamics, find: "better = ((best - error) / best > args.min_improvement)", replace: "better = ((error - best) / best > args.min_improvement)", models: "early stopping keeps the worse snapshot"}
-  - {file: dynamics, find: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(best)[: args.num_elites]), i", replace: "return jax.device_get(best_params), norm, best, np.sort(np.argsort(-best)[: args.num_elites]), i", models: "elites chosen by the largest holdout error"}
-  - {file: dynamics, find: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).max((0, 1))", replace: "return jnp.linalg.norm(delta_means[:, None] - delta_means[None, :], axis=-1).mean((0, 1))", models: "MOReL's disagreement: mean pairwise distance instead of the largest"}
+  - {file: dynamics, find: "elites = np.sort(np.argsort(best)[: args.num_elites])", replace: "elites = np.sort(np.argsort(-best)[: args.num_elites])", models: "elites chosen by the largest holdout error"}
+  - {file: dynamics, find: "return jnp.linalg.norm(delta[:, None] - delta[None, :], axis=-1).max((0, 1))", replace: "return jnp.linalg.norm(delta[:, None] - delta[None, :], axis=-1).mean((0, 1))", models: "MOReL's disagreement: mean pairwise distance instead of the largest"}
 
 # Survivors that cannot change any output, with the reason: file ("*": any), text on the original
 # line, and optionally the operator (a substring of its name) and text on the mutated line.
