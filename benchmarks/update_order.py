@@ -65,14 +65,7 @@ def released_order(name: str, folder: Path):
 
 
 def main(opts: Options) -> None:
-    dataset = conftest.make_fixture(
-        "unifloral-test/invertedpendulum/random-v0",
-        conftest.PENDULUM["env_id"],
-        [conftest.random_policy],
-        [3000],
-        env_kwargs=conftest.PENDULUM["env_kwargs"],
-        refs=(5.0, 200.0),
-    )
+    dataset = conftest.make_pendulum_random()
     baseline = conftest.episode_mean_return(dataset)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -257,8 +257,9 @@ def pendulum_expert_and_weak():
     )
 
 
-@pytest.fixture(scope="session")
-def pendulum_random():
+def make_pendulum_random():
+    """3,000 steps of a uniform-random policy on InvertedPendulum (mean return about 5): the
+    model-based and ensemble learning tests' dataset, and their benchmarks'."""
     return make_fixture(
         "unifloral-test/invertedpendulum/random-v0",
         PENDULUM["env_id"],
@@ -267,6 +268,11 @@ def pendulum_random():
         env_kwargs=PENDULUM["env_kwargs"],
         refs=(5.0, 200.0),
     )
+
+
+@pytest.fixture(scope="session")
+def pendulum_random():
+    return make_pendulum_random()
 
 
 @pytest.fixture(scope="session")

@@ -55,7 +55,6 @@ def test_released_buffer_rewrites_only_its_last_rows_and_samples_every_row():
     )
     share = 33 / 40
     assert abs(zero_rows.mean() - share) < 4 * np.sqrt(share * (1 - share) / 40_000)
-    assert round(244 / 256 * 0.8, 2) == 0.76  # the full buffer's share at MOPO's defaults
     fifo = dyn.RolloutBuffer.create(buffer_args("fifo"), 3, 2)
     for k, value in enumerate((1.0, 2.0, 3.0)):
         fifo = fifo.write(k, *rollout_batch(value, all_stored))

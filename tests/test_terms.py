@@ -213,10 +213,7 @@ class TestCQL:
         samples, _ = cql_samples(state, batch, k_cql, 1)  # uniform, pi(s), pi(s')
 
         def loss(params):
-            q = state.critic.apply_fn(params, batch.obs, batch.action)  # (N, batch)
-            at_s = state.critic.apply_fn(params, batch.obs, samples[:2]).reshape(-1, 16)
-            at_next = state.critic.apply_fn(params, batch.next_obs, samples[2])
-            lse = 2.0 * jax.nn.logsumexp(jnp.concatenate([q, at_s, at_next]) / 2.0, axis=0)
+            q, lse = released_logsumexp(state, params, batch, samples, 2.0)
             return squared_error(state, params, batch, target) + 3.0 * (lse - q).mean()
 
         value, grads = jax.value_and_grad(loss)(state.critic.params)
@@ -398,18 +395,30 @@ class TestMOPO:
         assert_same(without_next_action(theirs), without_next_action(ours), rtol=1e-4)
 
 
-def cql_samples(state, batch, key, n):
+def cql_samples(state, batch, key, n, action_dim=None):
     """CQL(H)'s importance samples by hand: n uniform actions (log density |A| log 0.5), then n
     from pi at s and n at s' (log density log pi); (3n, batch, |A|) and (3n, batch)."""
-    size = len(batch.obs)
+    size, act = len(batch.obs), action_dim or ACT
     k_uniform, k_pi = jax.random.split(key)
-    uniform = jax.random.uniform(k_uniform, (n, size, ACT), minval=-1, maxval=1)
+    uniform = jax.random.uniform(k_uniform, (n, size, act), minval=-1, maxval=1)
     both = jnp.concatenate([batch.obs, batch.next_obs])
     mean, log_std = state.actor.apply_fn(state.actor.params, both)
     action, log_prob = tanh_gaussian(mean, log_std, jax.random.normal(k_pi, (n, *mean.shape)))
     samples = jnp.concatenate([uniform, action[:, :size], action[:, size:]])
-    uniform_density = jnp.full((n, size), ACT * np.log(0.5))
+    uniform_density = jnp.full((n, size), act * np.log(0.5))
     return samples, jnp.concatenate([uniform_density, log_prob[:, :size], log_prob[:, size:]])
+
+
+def released_logsumexp(state, params, batch, samples, temperature):
+    """(Q(s, a), the released files' logsumexp) by hand: every critic's Q for the data action, the
+    uniform and pi(s) samples at s and the pi(s') sample at s', in one logsumexp, (N, batch) and
+    (batch,)."""
+    size = len(batch.obs)
+    q = state.critic.apply_fn(params, batch.obs, batch.action)
+    at_s = state.critic.apply_fn(params, batch.obs, samples[:2]).reshape(-1, size)
+    at_next = state.critic.apply_fn(params, batch.next_obs, samples[2])
+    every = jnp.concatenate([q, at_s, at_next]) / temperature  # (4N, batch): critics mixed
+    return q, temperature * jax.nn.logsumexp(every, axis=0)
 
 
 def model_based_state(method, pendulum_model, pendulum_random, **overrides):
@@ -485,12 +494,7 @@ class TestCOMBO:
         k_next, k_cql = jax.random.split(k_critic)
         target = soft_target(state, batch, k_next)
         model = jax.tree.map(lambda x: x[8:], batch)
-        global ACT
-        ACT = 1
-        try:
-            samples, density = cql_samples(state, model, k_cql, 3)
-        finally:
-            ACT = 2
+        samples, density = cql_samples(state, model, k_cql, 3, action_dim=1)
 
         def loss(params):
             lse = jax.nn.logsumexp(state.critic.apply_fn(params, model.obs, samples) - density, 1)
@@ -514,18 +518,10 @@ class TestCOMBO:
         )
         k_next, k_cql = jax.random.split(k_critic)
         target = soft_target(state, batch, k_next)
-        global ACT
-        ACT = 1
-        try:
-            samples, _ = cql_samples(state, batch, k_cql, 1)
-        finally:
-            ACT = 2
+        samples, _ = cql_samples(state, batch, k_cql, 1, action_dim=1)
 
         def loss(params):
-            q = state.critic.apply_fn(params, batch.obs, batch.action)  # (N, 32)
-            at_s = state.critic.apply_fn(params, batch.obs, samples[:2]).reshape(-1, 32)
-            at_next = state.critic.apply_fn(params, batch.next_obs, samples[2])
-            lse = jax.nn.logsumexp(jnp.concatenate([q, at_s, at_next]), axis=0)
+            q, lse = released_logsumexp(state, params, batch, samples, 1.0)
             penalty = 2.0 * (lse.mean() - q[:, :8].mean())
             return squared_error(state, params, batch, target) + penalty
 
