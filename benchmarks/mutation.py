@@ -1,33 +1,47 @@
-"""Mutation testing of the method files: how many wrong versions of each method the tests reject.
+"""Mutation testing: how many wrong versions of each method file and package module the tests
+reject.
 
     pip install -e ".[mutation]"
-    python benchmarks/mutation.py --kind catalogue                # every file's known mistakes
-    python benchmarks/mutation.py --kind tool --methods td3_bc iql --workers 2
-    python benchmarks/mutation.py --table_only True                    # rewrite the table from
-    saved results
+    python benchmarks/mutation.py --collect True      # which test runs which line (once, 40 min)
+    python benchmarks/mutation.py --kind catalogue    # every target's known mistakes
+    python benchmarks/mutation.py --kind tool --targets sac_n kit.bandit --workers 2
+    python benchmarks/mutation.py --table_only True   # rewrite docs/testing.md's table
 
-Two kinds of mutant, both of a method file's own code only: its lines outside the shared blocks and
-outside the experiment and logging settings of its Args (the plumbing every file repeats).
+Targets: the thirteen method files (their own lines: outside the shared blocks and outside the
+experiment and logging settings of their Args), the package modules (kit.data is
+unifloral_kit/data.py, all its lines) and the shared blocks (shared.evaluation,
+shared.training_loop: one mutant is written into every method file that holds the block, since
+they must stay identical). Two kinds of mutant:
 - catalogue: the mistakes offline RL code has shipped with, written as edits of our own lines in
-  benchmarks/mutants.yaml (file, the line's text, its mutated text, what the mistake models).
+  benchmarks/mutants.yaml (target, the line's text, its mutated text, what the mistake models).
 - tool: cosmic-ray's operators (why cosmic-ray: it mutates any file by path and exposes one mutant
-  as a function of the source, so restricting it to a file's own lines and running each mutant
-  against that file's tests is ours; mutmut 3 needs an importable package, rewrites every function
-  into a trampoline and forks a process that has JAX loaded). One natural replacement per operator
-  (+ -> -, * -> /, < -> >, == -> !=, -x -> +x, True <-> False, and <-> or, added
-  `not`, a loop that never runs, a removed decorator), not all twelve replacements of each; a
-  number becomes number + 1 (cosmic-ray's -1 as well would double the count for little).
+  as a function of the source, so restricting it to a target's own lines is ours; mutmut 3 needs
+  an importable package, rewrites every function into a trampoline and forks a process that has
+  JAX loaded). One natural replacement per operator (+ -> -, * -> /, < -> >, == -> !=, -x -> +x,
+  True <-> False, and <-> or, added `not`, a loop that never runs, a removed decorator), not all
+  twelve replacements of each; a number becomes number + 1. A target with more than --sample
+  tool mutants is sampled (seeded, stratified by operator) and its score given with a 95%
+  interval; the catalogue always runs in full.
 
-Each mutant runs the tests that concern its file (TESTS, fastest first, stopping at the first
-failure) in its own copy of the repository, `--workers` at a time. A mutant is killed when a test
-fails or errors, or when the tests run past --timeout_s. Survivors are looked up in mutants.yaml's
-`equivalent` list (mutants that cannot change any output, with the reason). Results go to
---out/<method>-<kind>.json; the table (docs/testing.md, between its markers) is built from all
-saved results.
+Which tests a mutant runs (--selection): `coverage` (the default) runs the tests that execute its
+line on the unmutated tree (--collect: coverage.py in every process of one run of the whole
+suite, each line labelled with the test running it), the fast tier first (-m "not slow", fastest
+first), then, with --learning_tests, the slow tests that execute it; each stops at the first
+failure and runs at most --budget_s of the tests' measured seconds. A line no test runs is a
+survivor at once ("no test runs this line"); a line only run while a module is imported (or in
+an evaluation's environment server) runs the target's tests in TESTS. `curated` runs TESTS
+itself. Each mutant runs in its own copy of the repository, --workers at a time; it is killed
+when a test fails or errors or its tests run past twice their measured seconds plus a minute.
+Survivors are looked up in mutants.yaml's `equivalent` list (mutants that cannot change any
+output, with the reason). Results go to --out/<target>-<kind>.json (kept in the repository: the
+table is built from them).
 """
 
+import dataclasses
 import json
+import math
 import os
+import random
 import re
 import shutil
 import subprocess
@@ -36,7 +50,6 @@ import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -45,10 +58,18 @@ import tyro
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from unifloral_kit.shared_blocks import extract_blocks  # noqa: E402
+
 CATALOGUE = Path(__file__).with_name("mutants.yaml")
+HOOKS = Path(__file__).with_name("coverage_hooks")  # sitecustomize.py and the pytest plugin
+COVERAGE = REPO / "results" / "mutation-coverage"  # the --collect run's data and its line map
 DOCS = REPO / "docs" / "testing.md"
 METHODS = ["bc", "td3_bc", "iql", "rebrac", "sac_n", "edac", "cql", "dt"]
 METHODS += ["mopo", "morel", "combo", "unifloral", "dynamics"]
+MODULES = ["kit.data", "kit.records", "kit.bandit", "kit.aggregate", "kit.run", "kit.eval_envs"]
+SHARED = ["shared.evaluation", "shared.training_loop"]
+TARGETS = METHODS + MODULES + SHARED
 
 OPERATORS = [
     f"core/ReplaceBinaryOperator_{a}_{b}"
@@ -82,7 +103,8 @@ OPERATORS += ["core/ZeroIterationForLoop", "core/RemoveDecorator", "core/Replace
 
 # The tests that concern each file, fastest first: pytest node ids, where a class or a parametrised
 # test's bare name selects all its cases. A test file missing from the copy (the state before its
-# tests were written) is left out.
+# tests were written) is left out. --selection curated runs them; with coverage, a line only run
+# while importing runs them.
 FREE, MB, TERMS = "tests/test_model_free.py", "tests/test_model_based.py", "tests/test_terms.py"
 METHODS_T, UNI, DT = "tests/test_methods.py", "tests/test_unifloral.py", "tests/test_dt.py"
 DEFAULTS = "tests/test_defaults.py::test_every_method_setting_defaults_to_the_papers"
@@ -222,34 +244,97 @@ TESTS = {
 }
 
 
+# A package module's tests, for its lines that only run while it is imported.
+TESTS |= {
+    "kit.data": ["tests/test_data.py"],
+    "kit.records": ["tests/test_protocol.py"],
+    "kit.bandit": ["tests/test_protocol.py", "tests/test_analysis.py"],
+    "kit.aggregate": ["tests/test_aggregate.py"],
+    "kit.run": ["tests/test_protocol.py"],
+    "kit.eval_envs": ["tests/test_eval_envs.py"],
+    "shared.evaluation": TESTS["bc"] + ["tests/test_eval_envs.py"],
+    "shared.training_loop": TESTS["bc"] + ["tests/test_protocol.py"],
+}
+
+
 @dataclass
 class Options:
     kind: Literal["catalogue", "tool"] = "catalogue"  # which mutants
-    methods: tuple[str, ...] = tuple(METHODS)  # method files (algorithms/<name>.py)
+    targets: tuple[str, ...] = tuple(TARGETS)  # method files, kit.<module>s and shared.<block>s
+    collect: bool = False  # record which test runs which line (the whole suite under coverage)
+    selection: Literal["coverage", "curated"] = "coverage"  # the tests a mutant runs (above)
     workers: int = 2  # mutants tested at once, each in its own copy of the repository
-    timeout_s: float = 900.0  # a mutant whose tests run longer than this counts as killed (timeout)
-    learning_tests: bool = True  # False: only the tests before the first learning test of TESTS
-    out: str = "results/mutation"  # one JSON file per (method, kind)
-    before: str = "results/mutation-before"  # the table's column of scores before the newer tests
+    budget_s: float = 300.0  # at most this many measured test seconds a mutant, per tier
+    learning_tests: bool = False  # also the slow tests that run the line (after the fast ones)
+    sample: int = 150  # tool mutants of a target tested at most (0: all)
+    seed: int = 0  # the sample's seed
+    out: str = "benchmarks/mutation-results"  # one JSON file per (target, kind)
     table_only: bool = False  # only rebuild docs/testing.md's table from the saved results
-    limit: int | None = None  # at most this many mutants per method (a quick look)
     rerun: str | None = None  # only mutants saved in this results folder whose outcome ...
     rerun_if: str = "^survived"  # ... matches this regex ("killed tests/test_terms": by that file)
 
 
 @dataclass
 class Mutant:
-    method: str
+    target: str
     kind: str
-    line: int  # 1-based line of the original file
+    line: int  # 1-based line of the mutated text (a shared block's: in the block)
     original: str  # that line, stripped
     mutated: str  # the mutated line(s), stripped
     models: str  # what it models (catalogue) or the operator (tool)
-    source: str = field(repr=False, default="")
-    outcome: str = ""  # killed, survived, timeout
-    killed_by: str = ""
+    edits: dict = field(repr=False, default_factory=dict)  # repository path -> mutated text
+    outcome: str = ""  # killed, survived, timeout (killed), error (the harness's, not a verdict)
+    killed_by: str = ""  # the first failing test, or why a survivor ran none
+    tests: str = ""  # tests run / tests that execute the line
     seconds: float = 0.0
     equivalent: str | None = None  # a survivor's reason from mutants.yaml
+
+
+def target_path(target: str) -> str:
+    """The file a method or module target mutates, relative to the repository."""
+    if target.startswith("kit."):
+        return f"unifloral_kit/{target.removeprefix('kit.')}.py"
+    return f"algorithms/{target}.py"
+
+
+def block_name(target: str) -> str:
+    return target.removeprefix("shared.").replace("_", " ")
+
+
+def block_files(target: str) -> dict[str, str]:
+    """Every method file holding the shared block: path -> text."""
+    files = {f"algorithms/{m}.py": (REPO / f"algorithms/{m}.py").read_text() for m in METHODS}
+    return {p: t for p, t in files.items() if block_name(target) in extract_blocks(t)}
+
+
+def target_text(target: str) -> str:
+    """The text a target's mutants edit: a file, or a shared block as bc.py holds it."""
+    if target.startswith("shared."):
+        return extract_blocks((REPO / "algorithms/bc.py").read_text())[block_name(target)]
+    return (REPO / target_path(target)).read_text()
+
+
+def mutable_lines(target: str, text: str) -> set[int]:
+    """A method file's own lines; every line of a module or a shared block."""
+    if target in METHODS:
+        return own_lines(text)
+    return set(range(1, len(text.splitlines()) + 1))
+
+
+def apply(target: str, mutated: str) -> dict[str, str]:
+    """The repository's files with the mutated text written in: path -> text."""
+    if not target.startswith("shared."):
+        return {target_path(target): mutated}
+    block = target_text(target)
+    return {p: t.replace(block, mutated.rstrip("\n")) for p, t in block_files(target).items()}
+
+
+def locations(target: str, line: int) -> list[tuple[str, int]]:
+    """(path, line) of a mutated line in the repository's files (a shared block's: in each)."""
+    if not target.startswith("shared."):
+        return [(target_path(target), line)]
+    block = target_text(target)
+    return [(p, t[: t.index(block)].count("\n") + line) for p, t in block_files(target).items()]
 
 
 def own_lines(source: str) -> set[int]:
@@ -266,37 +351,37 @@ def own_lines(source: str) -> set[int]:
     return own
 
 
-def catalogue_mutants(method: str) -> list[Mutant]:
-    """The catalogue's entries for `method`, each located on exactly one own line of the file."""
-    source = (REPO / "algorithms" / f"{method}.py").read_text()
-    lines, own, mutants = source.splitlines(), own_lines(source), []
+def catalogue_mutants(target: str) -> list[Mutant]:
+    """The catalogue's entries for `target`, each located on exactly one mutable line."""
+    text = target_text(target)
+    lines, own, mutants = text.splitlines(), mutable_lines(target, text), []
     for entry in yaml.safe_load(CATALOGUE.read_text())["catalogue"]:
-        if entry["file"] != method:
+        if entry["file"] != target:
             continue
         hits = [i for i, line in enumerate(lines, 1) if entry["find"] in line and i in own]
         if len(hits) != 1:
             raise SystemExit(
-                f"error: {method}: {entry['find']!r} is on {len(hits)} own lines, not 1"
+                f"error: {target}: {entry['find']!r} is on {len(hits)} own lines, not 1"
             )
         i = hits[0]
         new = lines[i - 1].replace(entry["find"], entry["replace"])
         mutated = "\n".join(lines[: i - 1] + new.split("\n") + lines[i:]) + "\n"
-        mutants.append(
-            Mutant(
-                method, "catalogue", i, lines[i - 1].strip(), new.strip(), entry["models"], mutated
-            )
-        )
+        edits = apply(target, mutated)
+        original, models = lines[i - 1].strip(), entry["models"]
+        mutants.append(Mutant(target, "catalogue", i, original, new.strip(), models, edits))
     return mutants
 
 
-def tool_mutants(method: str) -> list[Mutant]:
-    """cosmic-ray's mutants of OPERATORS on the file's own lines."""
+def tool_mutants(target: str) -> list[Mutant]:
+    """cosmic-ray's mutants of OPERATORS on the target's mutable lines."""
     from cosmic_ray.ast import Visitor, get_ast
     from cosmic_ray.mutating import mutate_code
     from cosmic_ray.plugins import get_operator
 
-    source = (REPO / "algorithms" / f"{method}.py").read_text()
-    lines, own, mutants = source.splitlines(), own_lines(source), []
+    source = target_text(target)
+    if target.startswith("shared."):
+        source += "\n"  # the block as bc.py holds it ends without its line break
+    lines, own, mutants = source.splitlines(), mutable_lines(target, source), []
 
     class Positions(Visitor):  # the line of each of the operator's occurrences, in walk order
         def __init__(self, operator):
@@ -318,35 +403,186 @@ def tool_mutants(method: str) -> list[Mutant]:
             new = mutated.splitlines()
             changed = [b for a, b in zip(lines, new) if a != b] or ["(lines removed)"]
             label = name.removeprefix("core/")
+            changed = " / ".join(c.strip() for c in changed)
+            edits = apply(target, mutated)
             mutants.append(
-                Mutant(
-                    method,
-                    "tool",
-                    line,
-                    lines[line - 1].strip(),
-                    " / ".join(c.strip() for c in changed),
-                    label,
-                    mutated,
-                )
+                Mutant(target, "tool", line, lines[line - 1].strip(), changed, label, edits)
             )
     return mutants
+
+
+def stratified_sample(mutants: list[Mutant], n: int, seed: int) -> list[Mutant]:
+    """n of the mutants, each operator's share of them proportional to its share of all (largest
+    remainders), drawn with `seed`; all of them when there are at most n."""
+    if n <= 0 or len(mutants) <= n:
+        return mutants
+    groups: dict[str, list[Mutant]] = {}
+    for m in mutants:
+        groups.setdefault(m.models, []).append(m)
+    exact = {op: n * len(g) / len(mutants) for op, g in groups.items()}
+    quota = {op: math.floor(x) for op, x in exact.items()}
+    for op in sorted(exact, key=lambda op: quota[op] - exact[op])[: n - sum(quota.values())]:
+        quota[op] += 1
+    rng, chosen = random.Random(seed), set()
+    for op, group in groups.items():
+        chosen |= {id(m) for m in rng.sample(group, quota[op])}
+    return [m for m in mutants if id(m) in chosen]
 
 
 def equivalent_reason(mutant: Mutant) -> str | None:
     """The reason mutants.yaml gives for a survivor that cannot change any output."""
     for entry in yaml.safe_load(CATALOGUE.read_text()).get("equivalent", []):
-        if entry["file"] in (mutant.method, "*") and entry["line"] in mutant.original:
+        if entry["file"] in (mutant.target, "*") and entry["line"] in mutant.original:
             if entry.get("operator", mutant.models) in mutant.models:
                 if entry.get("mutated", mutant.mutated) in mutant.mutated:
                     return entry["reason"]
     return None
 
 
-def test_selection(method: str, learning: bool, work: Path) -> list[str]:
-    tests = [t for t in TESTS[method] if (work / t.split("::")[0]).exists()]
+def collect(workers: int) -> None:
+    """Run the whole suite once under coverage (every process, each line labelled with its test)
+    and write COVERAGE/lines.json: path -> line -> indices of the tests that run it (-1: only
+    while a module is imported or in an environment server), with each test's seconds and tier."""
+    import coverage
+
+    shutil.rmtree(COVERAGE, ignore_errors=True)
+    COVERAGE.mkdir(parents=True)
+    rc = COVERAGE / "rc"
+    include = f"    {REPO}/algorithms/*\n    {REPO}/unifloral_kit/*"
+    data = COVERAGE / ".coverage"
+    rc.write_text(
+        f"[run]\ndata_file = {data}\ninclude =\n{include}\n"
+        "concurrency = thread,multiprocessing\nparallel = True\n"
+    )
+    env = {**os.environ, "UNIFLORAL_COVERAGE": str(rc), "PYTHONPATH": f"{HOOKS}:{REPO}"}
+    for tier in ("not slow", "slow"):
+        t0 = time.time()
+        cmd = [sys.executable, "-m", "pytest", "tests", "-q", "-m", tier, "-n", str(workers)]
+        cmd += ["-p", "test_contexts", "-p", "no:cacheprovider", "--tb=line"]
+        out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
+        print(out.stdout.strip().splitlines()[-1], f"({tier}, {time.time() - t0:.0f} s)")
+        if out.returncode != 0:
+            raise SystemExit(f"error: the unmutated suite fails ({tier}):\n{out.stdout[-3000:]}")
+    cov = coverage.Coverage(config_file=str(rc))
+    cov.combine()
+    measured = cov.get_data()
+    seconds, slow = {}, {}
+    for row in map(json.loads, Path(f"{rc}.tests.jsonl").read_text().splitlines()):
+        seconds[(row["test"], row["when"])] = row["seconds"]
+        slow[row["test"]] = row["slow"]
+    tests = sorted(slow)
+    index = {t: i for i, t in enumerate(tests)}
+    lines = {}
+    for path in measured.measured_files():
+        contexts = measured.contexts_by_lineno(path)
+        lines[str(Path(path).relative_to(REPO))] = {
+            line: sorted({index.get(c, -1) for c in names}) for line, names in contexts.items()
+        }
+    durations = [sum(v for (t, _), v in seconds.items() if t == test) for test in tests]
+    tiers = [slow[t] for t in tests]
+    table = {"tests": tests, "seconds": durations, "slow": tiers, "lines": lines}
+    (COVERAGE / "lines.json").write_text(json.dumps(table))
+    print(f"[mutation] {len(tests)} tests, {len(lines)} files -> {COVERAGE / 'lines.json'}")
+
+
+@dataclass
+class Plan:
+    """The tests one mutant runs: the fast tier's, then the slow tier's, each fastest first."""
+
+    fast: list[str]
+    slow: list[str]
+    estimate: tuple[float, float]  # their measured seconds
+    covering: int  # tests that execute the mutated line
+    note: str = ""  # why no test runs
+
+
+def within_budget(tests: list[tuple[float, str]], budget_s: float) -> list[tuple[float, str]]:
+    """The fastest tests whose seconds add up to at most budget_s (at least one)."""
+    tests, kept, total = sorted(tests), [], 0.0
+    for seconds, test in tests:
+        if kept and total + seconds > budget_s:
+            break
+        kept.append((seconds, test))
+        total += seconds
+    return kept
+
+
+def curated(target: str, work: Path, learning: bool) -> list[str]:
+    """TESTS[target] present in the copy, without the learning tests unless asked for."""
+    tests = [t for t in TESTS[target] if (work / t.split("::")[0]).exists()]
     if not learning:
         tests = [t for t in tests if not re.search(r"beats|reaches|run_end_to_end|sweeps", t)]
     return tests
+
+
+def plan(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> Plan:
+    if cover is None:  # --selection curated: one run of TESTS, in its own order
+        return Plan([], curated(mutant.target, work, opts.learning_tests), (0.0, 0.0), 0)
+    found = set()
+    for path, line in locations(mutant.target, mutant.line):
+        found |= set(cover["lines"].get(path, {}).get(str(line), []))
+    if not found:
+        return Plan([], [], (0.0, 0.0), 0, "no test runs this line")
+    named = sorted(i for i in found if i >= 0)
+    if not named:  # run while importing: the target's own tests
+        names = curated(mutant.target, work, opts.learning_tests)
+        known = {t: i for i, t in enumerate(cover["tests"])}
+        named = [i for i, t in enumerate(cover["tests"]) if any(t.startswith(n) for n in names)]
+        named = named or [known[n] for n in names if n in known]
+    tiers = {False: [], True: []}
+    for i in named:
+        tiers[cover["slow"][i]].append((cover["seconds"][i], cover["tests"][i]))
+    fast = within_budget(tiers[False], opts.budget_s)
+    slow = within_budget(tiers[True], opts.budget_s) if opts.learning_tests else []
+    estimate = (sum(s for s, _ in fast), sum(s for s, _ in slow))
+    note = "" if fast or slow else "only slow tests run this line (not run: --learning_tests)"
+    return Plan([t for _, t in fast], [t for _, t in slow], estimate, len(named), note)
+
+
+def run_tests(work: Path, tests: list[str], fast: bool, timeout_s: float) -> tuple[str, str]:
+    """(outcome, first failing test) of pytest on `tests` in the copy `work`."""
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "--tb=no", "-n", "0"]
+    cmd += ["-p", "no:cacheprovider"] + (["-m", "not slow"] if fast else [])
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONDONTWRITEBYTECODE": "1"}
+    env["PYTHONPATH"] = str(work)  # the copy's package, not the installed one
+    env["JAX_COMPILATION_CACHE_DIR"] = str(work / ".jax-cache")  # what a mutant leaves unchanged
+    try:
+        out = subprocess.run(
+            cmd + tests, cwd=work, capture_output=True, text=True, timeout=timeout_s, env=env
+        )
+    except subprocess.TimeoutExpired:
+        return "timeout", ""
+    if out.returncode == 0:
+        return "survived", ""
+    if out.returncode not in (1, 2):  # 2: a test module no longer imports (a kill)
+        return "error", f"pytest exit {out.returncode}: {out.stdout.strip()[-300:]}"
+    failed = re.search(r"^(?:FAILED|ERROR) (\S+)", out.stdout, re.M)
+    return "killed", failed.group(1) if failed else f"pytest exit {out.returncode}"
+
+
+def test_mutant(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> None:
+    """Write the mutant into the copy, run its plan, restore the copy."""
+    t0, p = time.time(), plan(mutant, cover, opts, work)
+    mutant.tests = f"{len(p.fast) + len(p.slow)}/{p.covering}"
+    if p.note:
+        mutant.outcome, mutant.killed_by = "survived", p.note
+        return
+    originals = {path: (work / path).read_text() for path in mutant.edits}
+    for path, text in mutant.edits.items():
+        (work / path).write_text(text)
+    try:
+        mutant.outcome = "survived"
+        for tests, fast, estimate in (
+            (p.fast, True, p.estimate[0]),
+            (p.slow, False, p.estimate[1]),
+        ):
+            if tests and mutant.outcome == "survived":
+                timeout = 2 * estimate + 60 if cover else 900
+                mutant.outcome, mutant.killed_by = run_tests(work, tests, fast, timeout)
+    finally:
+        for path, text in originals.items():
+            (work / path).write_text(text)
+        mutant.seconds = round(time.time() - t0, 1)
 
 
 def make_workdir(root: Path, index: int) -> Path:
@@ -359,191 +595,241 @@ def make_workdir(root: Path, index: int) -> Path:
     return work
 
 
-def run_tests(work: Path, tests: list[str], timeout_s: float) -> tuple[str, str]:
-    """(outcome, first failing test) of pytest on `tests` in the copy `work`."""
-    cmd = [
-        sys.executable,
-        "-m",
-        "pytest",
-        "-x",
-        "-q",
-        "--tb=no",
-        "-n",
-        "0",
-        "-p",
-        "no:cacheprovider",
-    ]
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONDONTWRITEBYTECODE": "1"}
-    env["JAX_COMPILATION_CACHE_DIR"] = str(work / ".jax-cache")  # what a mutant leaves unchanged
-    try:
-        out = subprocess.run(
-            cmd + tests, cwd=work, capture_output=True, text=True, timeout=timeout_s, env=env
-        )
-    except subprocess.TimeoutExpired:
-        return "timeout", ""
-    if out.returncode == 0:
-        return "survived", ""
-    failed = re.search(r"^(?:FAILED|ERROR) (\S+)", out.stdout, re.M)
-    return "killed", failed.group(1) if failed else f"pytest exit {out.returncode}"
-
-
 def test_mutants(mutants: list[Mutant], opts: Options) -> None:
-    """Run every mutant's tests, `opts.workers` copies of the repository at a time."""
+    """Every mutant's tests, `opts.workers` copies of the repository at a time, after each
+    target's unmutated tests pass in a copy (its three fastest with coverage, all in curated)."""
+    cover = None
+    if opts.selection == "coverage":
+        if not (COVERAGE / "lines.json").exists():
+            raise SystemExit("error: no coverage map: run `benchmarks/mutation.py --collect True`")
+        cover = json.loads((COVERAGE / "lines.json").read_text())
     root = Path(tempfile.mkdtemp(prefix="unifloral-mutation-"))
     free = [make_workdir(root, i) for i in range(opts.workers)]
     lock, done, start = threading.Lock(), [0], time.time()
-    files = {m.method: (REPO / "algorithms" / f"{m.method}.py").read_text() for m in mutants}
-    baselines = [
-        Mutant(method, "none", 0, "", "", "unmutated", source) for method, source in files.items()
-    ]
 
     def one(mutant: Mutant):
         with lock:
             work = free.pop()
-        target = work / "algorithms" / f"{mutant.method}.py"
-        original, t0 = target.read_text(), time.time()
-        target.write_text(mutant.source)
         try:
-            tests = test_selection(mutant.method, opts.learning_tests, work)
-            mutant.outcome, mutant.killed_by = run_tests(work, tests, opts.timeout_s)
+            test_mutant(mutant, cover, opts, work)
         finally:
-            target.write_text(original)
-            mutant.seconds = round(time.time() - t0, 1)
             with lock:
                 free.append(work)
-                if mutant.kind != "none":
-                    done[0] += 1
-                    rate = done[0] / (time.time() - start)
-                    eta = (len(mutants) - done[0]) / rate / 60
-                    print(
-                        f"[mutation] {done[0]}/{len(mutants)} {mutant.method}:{mutant.line} "
-                        f"{mutant.outcome} {mutant.killed_by} ({mutant.seconds:.0f} s) | ETA "
-                        f"{eta:.0f} min",
-                        flush=True,
-                    )
+                done[0] += 1
+                rate = done[0] / (time.time() - start)
+                eta = (len(mutants) - done[0]) / rate / 60
+                print(
+                    f"[mutation] {done[0]}/{len(mutants)} {mutant.target}:{mutant.line} "
+                    f"{mutant.models} {mutant.outcome} {mutant.killed_by} [{mutant.tests}] "
+                    f"({mutant.seconds:.0f} s) | ETA {eta:.0f} min",
+                    flush=True,
+                )
+
+    def baseline(target: str):  # the unmutated copy must pass the tests the target's mutants run
+        with lock:
+            work = free.pop()
+        try:
+            tests = baseline_tests(target, [m for m in mutants if m.target == target], cover, work)
+            outcome, failed = run_tests(work, tests, cover is not None, 900)
+        finally:
+            with lock:
+                free.append(work)
+        if outcome != "survived":
+            raise SystemExit(f"error: {target}'s tests fail without a mutant ({outcome}: {failed})")
 
     with ThreadPoolExecutor(opts.workers) as pool:
-        list(pool.map(one, baselines))  # an unmutated file must pass its tests
-        for b in baselines:
-            if b.outcome != "survived":
-                raise SystemExit(
-                    f"error: {b.method}'s tests fail without a mutant ({b.outcome}: {b.killed_by})"
-                )
-        print(f"[mutation] every file passes its tests unmutated ({time.time() - start:.0f} s)")
+        list(pool.map(baseline, dict.fromkeys(m.target for m in mutants)))
+        print(f"[mutation] every target passes its tests unmutated ({time.time() - start:.0f} s)")
         start = time.time()
         list(pool.map(one, mutants))
     shutil.rmtree(root, ignore_errors=True)
+    for m in mutants:
+        if m.outcome == "error":
+            print(f"[mutation] harness error on {m.target}:{m.line} ({m.killed_by})")
 
 
-def save(mutants: list[Mutant], path: Path, merge: bool) -> list[dict]:
+def baseline_tests(target: str, mutants: list[Mutant], cover: dict | None, work: Path) -> list:
+    """The three fastest fast-tier tests that run any of the mutated lines (curated: TESTS)."""
+    if cover is None:
+        return curated(target, work, learning=False)
+    found = {
+        i
+        for m in mutants
+        for path, at in locations(target, m.line)
+        for i in cover["lines"].get(path, {}).get(str(at), [])
+        if i >= 0 and not cover["slow"][i]
+    }
+    return [cover["tests"][i] for i in sorted(found, key=lambda i: cover["seconds"][i])[:3]]
+
+
+def save(mutants: list[Mutant], path: Path, population: int, merge: bool) -> dict:
     """Write the mutants' results; with `merge` (a rerun), they replace the same mutants' rows."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    rows = [{k: v for k, v in asdict(m).items() if k != "source"} for m in mutants]
+    rows = [{k: v for k, v in asdict(m).items() if k != "edits"} for m in mutants]
     key = lambda r: (r["line"], r["mutated"])  # noqa: E731
     new = {key(r): r for r in rows}
-    old = json.loads(path.read_text()) if merge and path.exists() else []
+    old = json.loads(path.read_text())["rows"] if merge and path.exists() else []
     merged = [new.pop(key(r), r) for r in old] + list(new.values())
-    path.write_text(json.dumps(merged, indent=1))
-    return merged
+    saved = {"population": population, "rows": merged}
+    path.write_text(json.dumps(saved, indent=1) + "\n")
+    return saved
 
 
-def score_line(rows: list[dict]) -> str:
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a proportion k / n (95% at z = 1.96)."""
+    p, d = k / n, 1 + z * z / n
+    centre, half = (
+        (p + z * z / (2 * n)) / d,
+        z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d,
+    )
+    return centre - half, centre + half
+
+
+def counts(rows: list[dict]) -> tuple[int, int, int]:
     killed = sum(r["outcome"] in ("killed", "timeout") for r in rows)
     equivalent = sum(r["outcome"] == "survived" and bool(r.get("equivalent")) for r in rows)
-    share = 100 * (killed + equivalent) / max(len(rows), 1)
-    return f"{killed}/{len(rows)} killed, {equivalent} equivalent ({share:.0f}%)"
+    return killed, equivalent, len(rows) - killed - equivalent
 
 
-def reasons(rows: list[dict]) -> list[dict]:
-    """Each survivor's reason from mutants.yaml as it stands (a reason added after a run counts)."""
-    fields = {f.name for f in dataclasses.fields(Mutant)}
+def catalogue_cell(saved: dict | None) -> str:
+    if saved is None:
+        return "not run"
+    killed, equivalent, _ = counts(saved["rows"])
+    return f"{killed}/{len(saved['rows'])} killed" + (
+        f", {equivalent} equivalent" * (equivalent > 0)
+    )
+
+
+def tool_cells(saved: dict | None) -> list[str]:
+    """tested / all, killed, equivalent, survived, the score (its 95% interval when sampled)."""
+    if saved is None:
+        return ["not run"] * 5
+    rows, population = saved["rows"], saved["population"]
+    killed, equivalent, survived = counts(rows)
+    share = (killed + equivalent) / max(len(rows), 1)
+    score = f"{100 * share:.0f}%"
+    if len(rows) < population:
+        low, high = wilson(killed + equivalent, len(rows))
+        score += f" ({100 * low:.0f}-{100 * high:.0f}%, sampled)"
+    return [f"{len(rows)}/{population}", str(killed), str(equivalent), str(survived), score]
+
+
+def killers(rows: list[dict]) -> str:
+    """The test files that killed the mutants, most kills first."""
+    files: dict[str, int] = {}
     for r in rows:
-        survivor = Mutant(**{k: v for k, v in r.items() if k in fields})
-        r["equivalent"] = equivalent_reason(survivor) if r["outcome"] == "survived" else None
-    return rows
+        if r["outcome"] == "killed" and r["killed_by"].startswith("tests/"):
+            name = r["killed_by"].split("::")[0].removeprefix("tests/")
+            files[name] = files.get(name, 0) + 1
+    ranked = sorted(files.items(), key=lambda kv: -kv[1])
+    return ", ".join(f"{name} {n}" for name, n in ranked[:3]) or "-"
 
 
-def table(out: Path, before: Path) -> str:
-    """Per method: catalogue and tool scores; then every catalogue entry and every survivor."""
-    results = {p.stem: reasons(json.loads(p.read_text())) for p in sorted(out.glob("*.json"))}
-    earlier = {p.stem: reasons(json.loads(p.read_text())) for p in sorted(before.glob("*.json"))}
+def load(out: Path) -> dict:
+    """target-kind -> saved results, each survivor's reason from mutants.yaml as it stands."""
+    fields = {f.name for f in dataclasses.fields(Mutant)}
+    results = {}
+    for p in sorted(out.glob("*.json")):
+        saved = json.loads(p.read_text())
+        for r in saved["rows"]:
+            survivor = Mutant(**{k: v for k, v in r.items() if k in fields})
+            r["equivalent"] = equivalent_reason(survivor) if r["outcome"] == "survived" else None
+        results[p.stem] = saved
+    return results
+
+
+def table(out: Path) -> str:
+    """Per target: catalogue and tool scores; then every catalogue entry and every survivor."""
+    results = load(out)
     lines = [
-        "| file | catalogue, before | catalogue | tool |",
-        "|---|---|---|---|",
+        "| target | catalogue | tool: tested/all | killed | equivalent | survived | score | "
+        "killed by (test file: kills) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for method in METHODS:
-        cells = [
-            score_line(r[f"{method}-{k}"]) if f"{method}-{k}" in r else "not run"
-            for r, k in ((earlier, "catalogue"), (results, "catalogue"), (results, "tool"))
-        ]
-        lines.append(f"| {method} | {' | '.join(cells)} |")
+    for target in TARGETS:
+        catalogue, tool = results.get(f"{target}-catalogue"), results.get(f"{target}-tool")
+        rows = (catalogue or {"rows": []})["rows"] + (tool or {"rows": []})["rows"]
+        cells = [catalogue_cell(catalogue), *tool_cells(tool), killers(rows)]
+        lines.append(f"| {target} | {' | '.join(cells)} |")
     lines += ["", "Catalogue (each mutant and the test that kills it):", ""]
-    lines += ["| file:line | mutated line | models | killed by |", "|---|---|---|---|"]
-    for method in METHODS:
-        for r in results.get(f"{method}-catalogue", []):
+    lines += ["| target:line | mutated line | models | killed by |", "|---|---|---|---|"]
+    for target in TARGETS:
+        for r in results.get(f"{target}-catalogue", {"rows": []})["rows"]:
             verdict = r["killed_by"] or r["outcome"]
             if r["outcome"] == "survived":
                 verdict = (
                     f"equivalent: {r['equivalent']}" if r.get("equivalent") else "**survived**"
                 )
             mutated = r["mutated"].replace("|", "\\|")
-            lines.append(f"| {method}:{r['line']} | `{mutated}` | {r['models']} | {verdict} |")
-    survivors = [
-        (method, r)
-        for method in METHODS
-        for r in results.get(f"{method}-tool", [])
-        if r["outcome"] == "survived"
-    ]
+            lines.append(f"| {target}:{r['line']} | `{mutated}` | {r['models']} | {verdict} |")
     lines += [
         "",
         "Tool survivors (each with the reason it cannot change an output, or unexplained):",
         "",
     ]
-    lines += ["| file:line | operator | mutated line | reason |", "|---|---|---|---|"]
-    for method, r in survivors:
-        mutated = r["mutated"].replace("|", "\\|")
-        reason = r.get("equivalent") or "**unexplained**"
-        lines.append(f"| {method}:{r['line']} | {r['models']} | `{mutated}` | {reason} |")
+    lines += ["| target:line | operator | mutated line | reason |", "|---|---|---|---|"]
+    for target in TARGETS:
+        for r in results.get(f"{target}-tool", {"rows": []})["rows"]:
+            if r["outcome"] != "survived":
+                continue
+            mutated = r["mutated"].replace("|", "\\|")
+            reason = r.get("equivalent") or f"**unexplained** {r['killed_by']}".strip()
+            lines.append(f"| {target}:{r['line']} | {r['models']} | `{mutated}` | {reason} |")
     return "\n".join(lines)
 
 
-def write_table(out: Path, before: Path) -> None:
+def write_table(out: Path) -> None:
     """Replace the table between docs/testing.md's markers with the saved results' table."""
     begin, end = "<!-- mutation table: begin -->", "<!-- mutation table: end -->"
     text = DOCS.read_text()
     head, rest = text.split(begin)
-    DOCS.write_text(f"{head}{begin}\n{table(out, before)}\n{end}{rest.split(end)[1]}")
+    DOCS.write_text(f"{head}{begin}\n{table(out)}\n{end}{rest.split(end)[1]}")
+
+
+def chosen_mutants(opts: Options) -> dict[str, tuple[list[Mutant], int]]:
+    """target -> (its mutants to test, how many it has): the sample, or a rerun's."""
+    make = catalogue_mutants if opts.kind == "catalogue" else tool_mutants
+    chosen = {}
+    for target in opts.targets:
+        every = make(target)
+        mutants = stratified_sample(every, opts.sample, opts.seed) if opts.kind == "tool" else every
+        if opts.rerun:  # e.g. the learning tests on what the fast tests left
+            path = REPO / opts.rerun / f"{target}-{opts.kind}.json"
+            rows = json.loads(path.read_text())["rows"] if path.exists() else []
+            keep = {
+                (r["line"], r["mutated"])
+                for r in rows
+                if re.search(opts.rerun_if, f"{r['outcome']} {r['killed_by']}")
+            }
+            mutants = [m for m in every if (m.line, m.mutated) in keep]
+        chosen[target] = (mutants, len(every))
+    return chosen
 
 
 def main(opts: Options) -> None:
     out = REPO / opts.out
+    if opts.collect:
+        return collect(opts.workers + 1)
     if not opts.table_only:
-        for method in opts.methods:
-            if method not in TESTS:
-                raise SystemExit(f"error: unknown method {method!r}; one of {', '.join(METHODS)}")
-        make = catalogue_mutants if opts.kind == "catalogue" else tool_mutants
-        mutants = [m for method in opts.methods for m in make(method)[: opts.limit]]
-        if opts.rerun:  # e.g. the learning tests on what the fast tests left
-            rows = [
-                r
-                for p in (REPO / opts.rerun).glob(f"*-{opts.kind}.json")
-                for r in json.loads(p.read_text())
-            ]
-            keep = {
-                (r["method"], r["line"], r["mutated"])
-                for r in rows
-                if re.search(opts.rerun_if, f"{r['outcome']} {r['killed_by']}")
-            }
-            mutants = [m for m in mutants if (m.method, m.line, m.mutated) in keep]
-        print(f"[mutation] {len(mutants)} {opts.kind} mutants of {', '.join(opts.methods)}")
+        for target in opts.targets:
+            if target not in TESTS:
+                raise SystemExit(f"error: unknown target {target!r}; one of {', '.join(TARGETS)}")
+        chosen = chosen_mutants(opts)
+        mutants = [m for ms, _ in chosen.values() for m in ms]
+        print(f"[mutation] {len(mutants)} {opts.kind} mutants of {', '.join(opts.targets)}")
         test_mutants(mutants, opts)
         for m in mutants:
             m.equivalent = equivalent_reason(m) if m.outcome == "survived" else None
-        for method in opts.methods:
-            path = out / f"{method}-{opts.kind}.json"
-            rows = save([m for m in mutants if m.method == method], path, merge=bool(opts.rerun))
-            print(f"[mutation] {method} {opts.kind}: {score_line(rows)}")
-    write_table(out, REPO / opts.before)
+        for target, (ms, population) in chosen.items():
+            path = out / f"{target}-{opts.kind}.json"
+            saved = save(ms, path, population, merge=bool(opts.rerun))
+            killed, equivalent, survived = counts(saved["rows"])
+            seconds = sum(m.seconds for m in ms) / max(len(ms), 1)
+            print(
+                f"[mutation] {target} {opts.kind}: {killed} killed, {equivalent} equivalent, "
+                f"{survived} survived of {len(saved['rows'])} ({seconds:.1f} s a mutant)"
+            )
+    write_table(out)
     print(f"[mutation] table written to {DOCS.relative_to(REPO)}")
 
 
