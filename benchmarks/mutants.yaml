@@ -1,6 +1,7 @@
 # Mutation testing's catalogue (benchmarks/mutation.py): the mistakes offline RL code has shipped
-# with, as edits of our own lines. Each entry: file (algorithms/<file>.py), find (text on exactly
-# one of the file's own lines), replace (what that text becomes), models (the mistake).
+# with, as edits of our own lines. Each entry: file (a target of benchmarks/mutation.py: a method
+# file's name, kit.<module> or shared.<block>), find (text on exactly one of its mutable lines),
+# replace (what that text becomes), models (the mistake).
 catalogue:
   # --- BC ---
   - {file: bc, find: "return ((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()", replace: "return -((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()", models: "behaviour cloning term's sign flipped"}
@@ -142,6 +143,47 @@ catalogue:
   - {file: dynamics, find: "better = ((best - error) / best > args.min_improvement)", replace: "better = ((error - best) / best > args.min_improvement)", models: "early stopping keeps the worse snapshot"}
   - {file: dynamics, find: "elites = np.sort(np.argsort(best)[: args.num_elites])", replace: "elites = np.sort(np.argsort(-best)[: args.num_elites])", models: "elites chosen by the largest holdout error"}
   - {file: dynamics, find: "return jnp.linalg.norm(delta[:, None] - delta[None, :], axis=-1).max((0, 1))", replace: "return jnp.linalg.norm(delta[:, None] - delta[None, :], axis=-1).mean((0, 1))", models: "MOReL's disagreement: mean pairwise distance instead of the largest"}
+
+  # --- The package (unifloral_kit/) and the shared blocks (written into every method file) ---
+  - {file: kit.data, find: "obs[:-1], action, ep.rewards, obs[1:], ep.terminations, next_action", replace: "obs[:-1], action, ep.rewards, obs[1:], ep.terminations | ep.truncations, next_action", models: "a time-limit truncation stored as a terminal (no bootstrap at the time limit)"}
+  - {file: kit.data, find: "obs[:-1], action, ep.rewards, obs[1:], ep.terminations, next_action", replace: "obs[:-1], action, ep.rewards, obs[:-1], ep.terminations, next_action", models: "next observation is the current one (transitions misaligned by a step)"}
+  - {file: kit.data, find: "next_action = np.concatenate([action[1:], action[-1:]])", replace: "next_action = np.concatenate([action[1:], action[:1]])", models: "an episode's last next_action wraps to its first action (across the episode boundary)"}
+  - {file: kit.data, find: "action = np.clip(2 * (action - low) / (high - low) - 1, -1, 1)", replace: "action = np.clip(action, -1, 1)", models: "dataset actions not rescaled from the action space's bounds to [-1, 1]"}
+  - {file: kit.data, find: "action = np.clip(2 * (action - low) / (high - low) - 1, -1, 1)", replace: "action = np.clip((action - low) / (high - low), -1, 1)", models: "actions rescaled to [0, 1] instead of [-1, 1]"}
+  - {file: kit.data, find: "parts = [episodes_to_transitions(ds, space.low, space.high) for ds in datasets]", replace: "parts = [episodes_to_transitions(ds, space.low, space.high) for ds in datasets[:1]]", models: "a concatenated dataset (medium-expert) keeps only its first part"}
+  - {file: kit.data, find: "return 100 * (np.asarray(returns) - lo) / (hi - lo)", replace: "return 100 * np.asarray(returns) / hi", models: "normalised score without the random policy's reference"}
+  - {file: kit.data, find: "return np.concatenate([flatten_obs(obs[k]) for k in sorted(obs)], axis=-1)", replace: "return np.concatenate([flatten_obs(obs[k]) for k in obs], axis=-1)", models: "dict observations flattened in storage order, not the environment's sorted order"}
+  - {file: kit.eval_envs, find: "ended = terminated | truncated", replace: "ended = terminated", models: "a time-limit truncation does not end the evaluation episode (returns summed across episodes)"}
+  - {file: kit.eval_envs, find: "self.obs, _ = self.envs.reset(seed=[seed + i for i in range(n)])", replace: "self.obs, _ = self.envs.reset(seed=[seed for i in range(n)])", models: "every evaluation worker reset with the same seed (the same episode n times)"}
+  - {file: kit.eval_envs, find: "env_action = self.low + (action + 1) * (self.high - self.low) / 2", replace: "env_action = action", models: "policy actions in [-1, 1] not rescaled to the environment's bounds"}
+  - {file: kit.eval_envs, find: "self.running[i] = 0.0", replace: "self.running[i] = self.running[i]", models: "episodic return not reset between a worker's episodes"}
+  - {file: kit.eval_envs, find: "self.quota = num_episodes // n + (np.arange(n) < num_episodes % n)", replace: "self.quota = num_episodes // n + (np.arange(n) <= num_episodes % n)", models: "one episode too many in the quotas (more than num_episodes returns)"}
+  - {file: kit.eval_envs, find: "if terminated or truncated:", replace: "if truncated:", models: "a terminated environment not reset (steps past its end)"}
+  - {file: kit.eval_envs, find: "action = np.clip(np.nan_to_num(np.asarray(action)), -1, 1)", replace: "action = np.asarray(action)", models: "actions not clipped to [-1, 1] before rescaling"}
+  - {file: kit.bandit, find: "ucb = sums / pulls + np.sqrt(alpha * np.log(t + 1) / pulls)", replace: "ucb = sums / pulls - np.sqrt(alpha * np.log(t + 1) / pulls)", models: "UCB's confidence bonus subtracted (pessimism instead of optimism)"}
+  - {file: kit.bandit, find: "ucb = sums / pulls + np.sqrt(alpha * np.log(t + 1) / pulls)", replace: "ucb = sums / pulls", models: "no confidence bonus (greedy after one round)"}
+  - {file: kit.bandit, find: "best = np.argmax(empirical, axis=1)", replace: "best = np.argmax(pulls, axis=1)", models: "the most pulled arm reported instead of the empirically best"}
+  - {file: kit.bandit, find: "pulled[:, t], reported[:, t] = policy, arms[rows, best]", replace: "pulled[:, t], reported[:, t] = policy, policy", models: "the last pulled arm reported"}
+  - {file: kit.bandit, find: "empirical = np.where(pulls > 0, sums / np.maximum(pulls, 1), -np.inf)", replace: "empirical = sums / np.maximum(pulls, 1)", models: "an arm never pulled read as mean 0 (the released script's defect)"}
+  - {file: kit.bandit, find: "curve[:, t] = true_means[reported[:, t]]", replace: "curve[:, t] = empirical[rows, best]", models: "the curve reports the empirical mean of the chosen arm, not its true mean"}
+  - {file: kit.bandit, find: "episode = (rng.random(repeats) * counts[policy]).astype(int)", replace: "episode = (rng.random(repeats) * episodes.shape[1]).astype(int)", models: "a policy with fewer episodes pulls the zero padding"}
+  - {file: kit.bandit, find: "true_means = np.array([row[:n].mean() for row, n in zip(episodes, counts)])", replace: "true_means = np.array([row.mean() for row, n in zip(episodes, counts)])", models: "true means averaged over the zero padding"}
+  - {file: kit.records, find: "\"mean_return\": float(np.mean(returns)),", replace: "\"mean_return\": float(np.max(returns)),", models: "the record's mean return is its best episode"}
+  - {file: kit.records, find: "\"returns\": np.asarray(returns),", replace: "\"returns\": np.asarray(returns)[:1],", models: "the record keeps one episode's return"}
+  - {file: kit.aggregate, find: "return {m: np.stack([curves[m, d][:, pulls - 1] for d in datasets], axis=1) for m in methods}", replace: "return {m: np.stack([curves[m, d][:, pulls] for d in datasets], axis=1) for m in methods}", models: "scores read one pull late (off by one in the budget)"}
+  - {file: kit.aggregate, find: "np.random.seed(seed)", replace: "np.random.seed(0)", models: "the aggregate's bootstrap ignores its seed"}
+  - {file: kit.run, find: "first, histories, elapsed = meta[\"chunk\"] + 1, meta[\"history\"], meta[\"elapsed_s\"]", replace: "first, histories, elapsed = meta[\"chunk\"], meta[\"history\"], meta[\"elapsed_s\"]", models: "a resumed run repeats its last checkpointed chunk"}
+  - {file: kit.run, find: "first, histories, elapsed = meta[\"chunk\"] + 1, meta[\"history\"], meta[\"elapsed_s\"]", replace: "first, histories, elapsed = meta[\"chunk\"] + 1, [[] for _ in runs], meta[\"elapsed_s\"]", models: "a resumed run loses the history before its checkpoint"}
+  - {file: kit.run, find: "state, meta = load_checkpoint(path, run_id, same, state)", replace: "_, meta = load_checkpoint(path, run_id, same, state)", models: "a resumed run restarts from fresh networks"}
+  - {file: kit.run, find: "rngs = jax.vmap(jax.random.fold_in, (0, None))(rng_train, chunk)", replace: "rngs = jax.vmap(jax.random.fold_in, (0, None))(rng_train, 0)", models: "every chunk trained with the same keys"}
+  - {file: kit.run, find: "module.evaluation_seed(a.seed),", replace: "module.evaluation_seed(a.seed, num_chunks),", models: "the final evaluation reuses the last chunk's evaluation seed"}
+  - {file: shared.evaluation, find: "obs = (episodes.obs - policy[\"obs_mean\"]) / policy[\"obs_std\"]", replace: "obs = episodes.obs", models: "evaluation observations not normalised as in training"}
+  - {file: shared.evaluation, find: "episodes.step(act(policy[\"actor\"], obs, keys[episodes.t % 1024]))", replace: "episodes.step(act(policy[\"actor\"], obs, keys[0]))", models: "one key for every evaluation step (the same action noise each step)"}
+  - {file: shared.training_loop, find: "data = data._replace(obs=(data.obs - mean) / std, next_obs=(data.next_obs - mean) / std)", replace: "data = data._replace(obs=(data.obs - mean) / std)", models: "next observations not normalised (targets computed at raw next states)"}
+  - {file: shared.training_loop, find: "std = data.obs.std(0) + 1e-3 if normalize_obs else np.ones(dim, np.float32)", replace: "std = data.obs.std(0) + 1e-3 if normalize_obs else np.zeros(dim, np.float32)", models: "unnormalised runs divide by a zero std"}
+  - {file: shared.training_loop, find: "return seed * 100_003 + chunk", replace: "return seed * 100_003", models: "every evaluation of a run uses the same seed"}
+  - {file: shared.training_loop, find: "policy[\"actor\"] = state.actor.params", replace: "policy[\"actor\"] = policy[\"actor\"]", models: "evaluations and the record keep the initial policy"}
+  - {file: shared.training_loop, find: "diverged = (chunk - 1) * args.eval_interval + bad + 1", replace: "diverged = chunk * args.eval_interval + bad + 1", models: "the divergence update counted a chunk late"}
 
 # Survivors that cannot change any output, with the reason: file ("*": any), text on the original
 # line, and optionally the operator (a substring of its name) and text on the mutated line.

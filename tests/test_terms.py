@@ -225,10 +225,12 @@ TD3_ARGS = dict(hidden_dims=(16, 16), batch_size=16, gamma=GAMMA, polyak_step=TA
 TD3_ARGS.update(critic_updates_per_step=1, policy_noise=0.4, noise_clip=0.3)
 
 
-def td3_target(state, batch, key, critic_bc=0.0):
+def td3_target(state, batch, key, critic_bc=0.0, noise=(0.4, 0.3)):
     """TD3's eqs. 14-15: r + gamma (1 - d) min_i Q'_i(s', a'), a' = clip(pi'(s') + clip(eps, -c, c),
-    -1, 1) (ReBRAC: minus beta_2 ||a' - a'_data||^2 inside)."""
-    noise = jnp.clip(0.4 * jax.random.normal(key, batch.action.shape), -0.3, 0.3)
+    -1, 1), eps ~ N(0, sigma^2), (sigma, c) = noise (ReBRAC: minus beta_2 ||a' - a'_data||^2
+    inside)."""
+    sigma, c = noise
+    noise = jnp.clip(sigma * jax.random.normal(key, batch.action.shape), -c, c)
     action = jnp.clip(state.actor.apply_fn(state.actor_target, batch.next_obs) + noise, -1, 1)
     q = state.critic.apply_fn(state.critic_target, batch.next_obs, action).min(0)
     q -= critic_bc * ((action - batch.next_action) ** 2).sum(-1)
@@ -239,7 +241,8 @@ def check_td3_critic(method, args, data, critic_bc=0.0):
     state, after, metrics, rng = first_update(method, args, data, ("actor_target", "critic_target"))
     k_batch, k_noise = jax.random.split(rng)
     batch = method.sample_batch(data, 16, k_batch)
-    target = td3_target(state, batch, jax.random.split(k_noise, 1)[0], critic_bc)
+    noise = (args.policy_noise, args.noise_clip)
+    target = td3_target(state, batch, jax.random.split(k_noise, 1)[0], critic_bc, noise)
     loss, grads = jax.value_and_grad(squared_error, 1)(state, state.critic.params, batch, target)
     np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
     assert_tree_close(gradient(after.critic), grads)
@@ -280,6 +283,23 @@ class TestReBRAC:
             q = after.critic.apply_fn(after.critic.params, batch.obs, action).min(0)
             lmbda = jax.lax.stop_gradient(1 / jnp.abs(q).mean())
             return (0.3 * ((action - batch.action) ** 2).sum(-1) - lmbda * q).mean()
+
+        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+        np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
+        assert_tree_close(gradient(after.actor), grads)
+
+    def test_noisy_target_actions_are_clipped_and_q_can_stay_unnormalised(self):
+        """Noise large enough that pi'(s') + eps leaves [-1, 1] on both sides (the target's clip
+        at -1 and at 1 both bind), and --normalize_q False: the actor's Q term has weight 1."""
+        rebrac, data = load_method("rebrac"), transitions()
+        noisy = {**TD3_ARGS, "policy_noise": 3.0, "noise_clip": 2.0}
+        args = rebrac.Args(**noisy, actor_bc_coef=0.3, critic_bc_coef=0.6, normalize_q=False)
+        state, after, metrics, batch = check_td3_critic(rebrac, args, data, critic_bc=0.6)
+
+        def actor_loss(params):
+            action = state.actor.apply_fn(params, batch.obs)
+            q = after.critic.apply_fn(after.critic.params, batch.obs, action).min(0)
+            return (0.3 * ((action - batch.action) ** 2).sum(-1) - q).mean()
 
         loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
         np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
