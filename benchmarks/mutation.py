@@ -264,7 +264,7 @@ class Options:
     collect: bool = False  # record which test runs which line (the whole suite under coverage)
     selection: Literal["coverage", "curated"] = "coverage"  # the tests a mutant runs (above)
     workers: int = 2  # mutants tested at once, each in its own copy of the repository
-    budget_s: float = 300.0  # at most this many measured test seconds a mutant, per tier
+    budget_s: float = 120.0  # at most this many measured test seconds a mutant, per tier
     learning_tests: bool = False  # also the slow tests that run the line (after the fast ones)
     sample: int = 150  # tool mutants of a target tested at most (0: all)
     seed: int = 0  # the sample's seed
@@ -443,7 +443,6 @@ def collect(workers: int) -> None:
     """Run the whole suite once under coverage (every process, each line labelled with its test)
     and write COVERAGE/lines.json: path -> line -> indices of the tests that run it (-1: only
     while a module is imported or in an environment server), with each test's seconds and tier."""
-    import coverage
 
     shutil.rmtree(COVERAGE, ignore_errors=True)
     COVERAGE.mkdir(parents=True)
@@ -453,6 +452,8 @@ def collect(workers: int) -> None:
     rc.write_text(
         f"[run]\ndata_file = {data}\ninclude =\n{include}\n"
         "concurrency = thread,multiprocessing\nparallel = True\n"
+        # a process that imports none of the measured files must start as quietly as without
+        "disable_warnings = no-data-collected,module-not-measured,module-not-imported\n"
     )
     env = {**os.environ, "UNIFLORAL_COVERAGE": str(rc), "PYTHONPATH": f"{HOOKS}:{REPO}"}
     for tier in ("not slow", "slow"):
@@ -463,6 +464,13 @@ def collect(workers: int) -> None:
         print(out.stdout.strip().splitlines()[-1], f"({tier}, {time.time() - t0:.0f} s)")
         if out.returncode != 0:
             raise SystemExit(f"error: the unmutated suite fails ({tier}):\n{out.stdout[-3000:]}")
+    line_map(rc)
+
+
+def line_map(rc: Path) -> None:
+    """COVERAGE/lines.json from the coverage run's data files and test log."""
+    import coverage
+
     cov = coverage.Coverage(config_file=str(rc))
     cov.combine()
     measured = cov.get_data()
