@@ -262,6 +262,7 @@ class Options:
     kind: Literal["catalogue", "tool"] = "catalogue"  # which mutants
     targets: tuple[str, ...] = tuple(TARGETS)  # method files, kit.<module>s and shared.<block>s
     collect: bool = False  # record which test runs which line (the whole suite under coverage)
+    collect_tests: tuple[str, ...] = ()  # with --collect: only these tests, added to the map
     selection: Literal["coverage", "curated"] = "coverage"  # the tests a mutant runs (above)
     workers: int = 2  # mutants tested at once, each in its own copy of the repository
     budget_s: float = 120.0  # at most this many measured test seconds a mutant, per tier
@@ -439,36 +440,37 @@ def equivalent_reason(mutant: Mutant) -> str | None:
     return None
 
 
-def collect(workers: int) -> None:
+def collect(workers: int, only: tuple[str, ...] = ()) -> None:
     """Run the whole suite once under coverage (every process, each line labelled with its test)
     and write COVERAGE/lines.json: path -> line -> indices of the tests that run it (-1: only
-    while a module is imported or in an environment server), with each test's seconds and tier."""
-
-    shutil.rmtree(COVERAGE, ignore_errors=True)
-    COVERAGE.mkdir(parents=True)
-    rc = COVERAGE / "rc"
+    while a module is imported or in an environment server), with each test's seconds and tier.
+    With `only`, run those tests (new ones) and add them to the existing map."""
+    folder = COVERAGE / f"added-{int(time.time())}" if only else COVERAGE
+    if not only:
+        shutil.rmtree(COVERAGE, ignore_errors=True)
+    folder.mkdir(parents=True)
+    rc = folder / "rc"
     include = f"    {REPO}/algorithms/*\n    {REPO}/unifloral_kit/*"
-    data = COVERAGE / ".coverage"
     rc.write_text(
-        f"[run]\ndata_file = {data}\ninclude =\n{include}\n"
+        f"[run]\ndata_file = {folder / '.coverage'}\ninclude =\n{include}\n"
         "concurrency = thread,multiprocessing\nparallel = True\n"
         # a process that imports none of the measured files must start as quietly as without
         "disable_warnings = no-data-collected,module-not-measured,module-not-imported\n"
     )
     env = {**os.environ, "UNIFLORAL_COVERAGE": str(rc), "PYTHONPATH": f"{HOOKS}:{REPO}"}
-    for tier in ("not slow", "slow"):
+    for tier in ("not slow", "slow") if not only else ("",):
         t0 = time.time()
-        cmd = [sys.executable, "-m", "pytest", "tests", "-q", "-m", tier, "-n", str(workers)]
-        cmd += ["-p", "test_contexts", "-p", "no:cacheprovider", "--tb=line"]
+        cmd = [sys.executable, "-m", "pytest", *(only or ["tests", "-m", tier]), "-q"]
+        cmd += ["-n", str(workers), "-p", "test_contexts", "-p", "no:cacheprovider", "--tb=line"]
         out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
-        print(out.stdout.strip().splitlines()[-1], f"({tier}, {time.time() - t0:.0f} s)")
+        print(out.stdout.strip().splitlines()[-1], f"({tier or 'added'}, {time.time() - t0:.0f} s)")
         if out.returncode != 0:
             raise SystemExit(f"error: the unmutated suite fails ({tier}):\n{out.stdout[-3000:]}")
-    line_map(rc)
+    line_map(rc, COVERAGE / "lines.json" if only else None)
 
 
-def line_map(rc: Path) -> None:
-    """COVERAGE/lines.json from the coverage run's data files and test log."""
+def line_map(rc: Path, merge: Path | None = None) -> None:
+    """COVERAGE/lines.json from the coverage run's data files and test log (added to `merge`)."""
     import coverage
 
     cov = coverage.Coverage(config_file=str(rc))
@@ -489,8 +491,28 @@ def line_map(rc: Path) -> None:
     durations = [sum(v for (t, _), v in seconds.items() if t == test) for test in tests]
     tiers = [slow[t] for t in tests]
     table = {"tests": tests, "seconds": durations, "slow": tiers, "lines": lines}
+    if merge is not None:
+        table = merged_map(json.loads(merge.read_text()), table)
     (COVERAGE / "lines.json").write_text(json.dumps(table))
     print(f"[mutation] {len(tests)} tests, {len(lines)} files -> {COVERAGE / 'lines.json'}")
+
+
+def merged_map(old: dict, new: dict) -> dict:
+    """`old` with `new`'s tests added (a test in both: `new`'s seconds) and their lines."""
+    index = {t: i for i, t in enumerate(old["tests"])}
+    for i, test in enumerate(new["tests"]):
+        if test not in index:
+            index[test] = len(old["tests"])
+            old["tests"].append(test)
+            old["seconds"].append(0.0)
+            old["slow"].append(new["slow"][i])
+        old["seconds"][index[test]] = new["seconds"][i]
+    for path, lines in new["lines"].items():
+        known = old["lines"].setdefault(path, {})
+        for line, ids in lines.items():
+            found = {index[new["tests"][i]] if i >= 0 else -1 for i in ids}
+            known[line] = sorted(set(known.get(line, [])) | found)
+    return old
 
 
 @dataclass
@@ -817,7 +839,7 @@ def chosen_mutants(opts: Options) -> dict[str, tuple[list[Mutant], int]]:
 def main(opts: Options) -> None:
     out = REPO / opts.out
     if opts.collect:
-        return collect(opts.workers + 1)
+        return collect(opts.workers + 1, opts.collect_tests)
     if not opts.table_only:
         for target in opts.targets:
             if target not in TESTS:

@@ -196,3 +196,19 @@ def test_malformed_local_id_is_a_clear_error():
         SystemExit, match="is not of the form unifloral-local/<env>/<level>-v<version>"
     ):
         kit.load_dataset("unifloral-local/hopper-medium-v0")
+
+
+def test_a_concatenated_dataset_holds_every_part_in_order(
+    pendulum_expert, pendulum_mixed, monkeypatch
+):
+    """D4RL's medium-expert is two Minari datasets end to end: every transition and every
+    episode's return of the first, then of the second; evaluation uses the first's environment."""
+    monkeypatch.setitem(kit.D4RL_TO_MINARI, "pendulum-both", (pendulum_expert, pendulum_mixed))
+    both, info = kit.load_dataset("pendulum-both")
+    parts = [kit.load_dataset(name) for name in (pendulum_expert, pendulum_mixed)]
+    for field, x in zip(both._fields, both):
+        np.testing.assert_array_equal(x, np.concatenate([getattr(p[0], field) for p in parts]))
+    np.testing.assert_array_equal(
+        info.episode_returns, np.concatenate([p[1].episode_returns for p in parts])
+    )
+    assert info.dataset_id == f"{pendulum_expert}+{pendulum_mixed}"

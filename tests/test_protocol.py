@@ -45,6 +45,32 @@ def test_negative_returns_never_report_an_unpulled_arm():
     ).all()  # deterministic arms: the best pulled so far only improves
 
 
+def test_the_optimistic_bonus_recovers_an_arm_whose_first_pull_was_unlucky():
+    """The better arm (mean 0.7) returns 0 on its first pull in 30% of runs, below the steady
+    arm's 0.5: without UCB's bonus, or with it subtracted, those runs never pull it again (60-73%
+    of runs report it after 300 pulls); with it, every run does."""
+    steady, better = [0.5] * 10, [1.0] * 7 + [0.0] * 3
+    _, _, reported = curves_for([steady, better], policies=2, max_pulls=300, repeats=400)
+    assert (reported[:, -1] == 1).mean() > 0.95
+
+
+def test_a_policy_with_fewer_episodes_is_pulled_and_averaged_over_its_own():
+    """Ragged returns (2 episodes beside 10): the score matrix's zero padding is never pulled and
+    never enters a true mean, so once both are pulled the curve is the 2-episode policy's 10."""
+    returns = bandit.episode_matrix([np.array([10.0, 10.0]), np.full(10, 8.0)])
+    curves, _, _, _ = bandit.tuning_curves(
+        returns,
+        policies=2,
+        max_pulls=20,
+        alpha=2.0,
+        repeats=50,
+        resamples=10,
+        confidence=0.95,
+        seed=0,
+    )
+    assert (curves[:, 2:] == 10.0).all()
+
+
 def test_a_distractor_is_preferred_early_then_the_curve_recovers():
     # distractor: lower mean, higher max
     best, distractor, weak = [1.0] * 10, [0.0, 1.8] * 5, [0.2] * 10
