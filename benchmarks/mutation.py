@@ -494,7 +494,7 @@ def line_map(rc: Path, merge: Path | None = None) -> None:
     if merge is not None:
         table = merged_map(json.loads(merge.read_text()), table)
     (COVERAGE / "lines.json").write_text(json.dumps(table))
-    print(f"[mutation] {len(tests)} tests, {len(lines)} files -> {COVERAGE / 'lines.json'}")
+    print(f"[mutation] {len(table['tests'])} tests in {COVERAGE / 'lines.json'}")
 
 
 def merged_map(old: dict, new: dict) -> dict:

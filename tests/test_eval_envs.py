@@ -151,3 +151,17 @@ def test_only_the_counted_episodes_steps_are_taken(method, pendulum_random):
     returns = module.evaluate(module.make_act(args, 1), policy, counting, 13, 5, 3)
     lengths = returns + (returns < 200)
     assert len(returns) == 13 and counting.made[0].steps == lengths.sum()
+
+
+def test_actions_are_clipped_to_the_unit_box_and_non_finite_ones_become_zero():
+    """Pendulum-v1 (torque bounds +-2) steps a NaN torque into NaN states: here a NaN action
+    steps as 0 and an action of 5 as 1 (the bound), from copies reset alike."""
+    spec = gym.spec("Pendulum-v1")
+    envs = EvalEnvs(spec, 4, np.array([-2.0], np.float32), np.array([2.0], np.float32))
+    envs.reset(seed=[7, 7, 7, 7])
+    obs, *_ = envs.step(np.array([[5.0], [1.0], [np.nan], [0.0]]))
+    envs.close()
+    assert np.isfinite(obs).all()
+    np.testing.assert_array_equal(obs[0], obs[1])
+    np.testing.assert_array_equal(obs[2], obs[3])
+    assert not np.array_equal(obs[0], obs[3])

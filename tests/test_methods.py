@@ -429,3 +429,28 @@ def test_the_copy_tool_spreads_one_files_shared_blocks_and_refuses_a_file_withou
     assert out.returncode == 1 and out.stderr.startswith(
         "usage: python -m unifloral_kit.shared_blocks"
     )
+
+
+def test_observation_normalisation_uses_the_datasets_statistics_for_both_observations():
+    """The shared `normalise`: obs and next_obs standardised by the dataset's observation mean and
+    std + 1e-3 (both, so a target's next state is in the units the networks read), or left as they
+    are with statistics 0 and 1."""
+    rng = np.random.default_rng(0)
+    obs, next_obs = rng.normal(3, 2, (2, 50, 4)).astype(np.float32)
+    zeros = np.zeros((50, 1))
+    raw = kit_data.Transitions(obs, zeros, zeros[:, 0], next_obs, zeros[:, 0], zeros, np.arange(50))
+    data, mean, std = td3_bc.normalise(raw, True)
+    np.testing.assert_allclose(mean, obs.mean(0))
+    np.testing.assert_allclose(std, obs.std(0) + 1e-3)
+    np.testing.assert_allclose(data.obs, (obs - mean) / std, rtol=1e-6)
+    np.testing.assert_allclose(data.next_obs, (next_obs - mean) / std, rtol=1e-6)
+    data, mean, std = td3_bc.normalise(raw, False)
+    assert (mean == 0).all() and (std == 1).all()
+    np.testing.assert_array_equal(np.asarray(data.next_obs), next_obs)
+
+
+def test_each_evaluation_of_a_run_and_of_every_seed_resets_from_its_own_seed():
+    """The final evaluation (chunk 0) and the one after each chunk draw different episodes, and no
+    two runs' seeds share one (for up to 100 002 chunks)."""
+    seeds = [td3_bc.evaluation_seed(seed, chunk) for seed in range(5) for chunk in range(200)]
+    assert len(set(seeds)) == len(seeds)

@@ -162,6 +162,8 @@ def test_a_diverging_run_stops_and_records_its_last_finite_policy(pendulum_mixed
         and "diverged at update" in out
     )
     assert np.isfinite(rec.returns).all() and len(rec.returns) == 6
+    # the chunks before the diverging one each left an evaluation: the update is in the next chunk
+    assert (rec.meta["diverged_at"] - 1) // args.eval_interval == len(rec.meta["history"])
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(rec.params))
     groups = bandit.load_groups(tmp_path)
     assert groups[0].diverged == 1
