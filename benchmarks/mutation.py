@@ -474,7 +474,10 @@ def line_map(rc: Path, merge: Path | None = None) -> None:
     import coverage
 
     cov = coverage.Coverage(config_file=str(rc))
-    cov.combine()
+    if list(rc.parent.glob(".coverage.*")):  # one file per process: combined into one, once
+        cov.combine()
+    else:
+        cov.load()
     measured = cov.get_data()
     seconds, slow = {}, {}
     for row in map(json.loads, Path(f"{rc}.tests.jsonl").read_text().splitlines()):
@@ -509,9 +512,9 @@ def merged_map(old: dict, new: dict) -> dict:
         old["seconds"][index[test]] = new["seconds"][i]
     for path, lines in new["lines"].items():
         known = old["lines"].setdefault(path, {})
-        for line, ids in lines.items():
+        for line, ids in lines.items():  # JSON's keys are strings, a new map's are numbers
             found = {index[new["tests"][i]] if i >= 0 else -1 for i in ids}
-            known[line] = sorted(set(known.get(line, [])) | found)
+            known[str(line)] = sorted(set(known.get(str(line), [])) | found)
     return old
 
 

@@ -71,3 +71,13 @@ def test_a_mutant_runs_the_tests_that_run_its_line_fastest_first_within_the_budg
     assert plan(12).note == "no test runs this line"
     opts.learning_tests = False
     assert plan(11).fast == [] and plan(11).note  # import-time only: bc's TESTS, none in the map
+
+
+def test_tests_added_to_the_map_join_the_lines_they_run():
+    """A map read from JSON (string line keys) gains a new map's tests (number keys) on the same
+    lines, not a second entry for the line."""
+    old = {"tests": ["t::a"], "seconds": [1.0], "slow": [False], "lines": {"f.py": {"3": [0]}}}
+    new = {"tests": ["t::b"], "seconds": [2.0], "slow": [True], "lines": {"f.py": {3: [0, -1]}}}
+    merged = mutation.merged_map(old, new)
+    assert merged["tests"] == ["t::a", "t::b"] and merged["slow"] == [False, True]
+    assert merged["lines"] == {"f.py": {"3": [-1, 0, 1]}}
