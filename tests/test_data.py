@@ -1,6 +1,7 @@
 """The dataset loader every method file calls (unifloral_kit.data.load_dataset)."""
 
 import time
+from types import SimpleNamespace
 
 import gymnasium as gym
 import minari
@@ -212,3 +213,37 @@ def test_a_concatenated_dataset_holds_every_part_in_order(
         info.episode_returns, np.concatenate([p[1].episode_returns for p in parts])
     )
     assert info.dataset_id == f"{pendulum_expert}+{pendulum_mixed}"
+
+
+def test_an_episode_becomes_aligned_rescaled_transitions_by_hand():
+    """One episode of 3 steps with 3-dim actions in a box [low, high] (one action outside it):
+    (o_t, a_t, r_t, o_t+1, terminal_t, a_t+1 or a_t at the end, t), actions mapped to [-1, 1] by
+    2 (a - low) / (high - low) - 1 and clipped; mismatched lengths are one clear error."""
+    low, high = np.array([-2.0, 0.0, -1.0]), np.array([2.0, 4.0, 3.0])
+    obs = np.arange(8, dtype=np.float32).reshape(4, 2)
+    actions = np.array([[0.0, 1.0, 3.0], [2.0, 4.0, -1.0], [-6.0, 9.0, 1.0]], np.float32)
+    ep = SimpleNamespace(
+        id=0,
+        observations=obs,
+        actions=actions,
+        rewards=np.array([1.0, 2.0, 3.0], np.float32),
+        terminations=np.array([False, False, True]),
+    )
+    t = kit.episode_transitions("toy", ep, low, high)
+    scaled = np.array([[0.0, -0.5, 1.0], [1.0, 1.0, -1.0], [-1.0, 1.0, 0.0]])
+    np.testing.assert_array_equal(t.obs, obs[:3])
+    np.testing.assert_array_equal(t.next_obs, obs[1:])
+    np.testing.assert_allclose(t.action, scaled, atol=1e-6)
+    np.testing.assert_allclose(t.next_action, scaled[[1, 2, 2]], atol=1e-6)
+    np.testing.assert_array_equal(t.reward, ep.rewards)
+    np.testing.assert_array_equal(t.done, ep.terminations)
+    np.testing.assert_array_equal(t.timestep, [0, 1, 2])
+    for broken in (dict(observations=obs[:3]), dict(terminations=ep.terminations[:2])):
+        with pytest.raises(SystemExit, match="episode 0: mismatched lengths"):
+            kit.episode_transitions("toy", SimpleNamespace(**{**vars(ep), **broken}), low, high)
+
+
+def test_a_score_needs_both_reference_scores():
+    info = kit.DatasetInfo("x", None, None, None, 5.0, None, np.zeros(1))
+    assert info.score(np.array([1.0])) is None
+    assert info._replace(ref_min_score=None, ref_max_score=5.0).score(np.array([1.0])) is None
