@@ -196,3 +196,12 @@ equivalent:
   - {file: iql, line: "log_prob = (-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the terms are (batch, |A|): summing axis 1 is summing axis -1"}
   - {file: rebrac, line: "** 2).sum(", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the squared action errors are (batch, |A|): summing axis 1 is summing axis -1"}
   - {file: rebrac, line: "-1", operator: USub_UAdd, mutated: "+1", reason: "the axis of the critic BC term's .sum(-1) over (batch, |A|) errors: axis 1 is axis -1"}
+  # --- The package ---
+  - {file: kit.data, line: "for k in sorted(obs)], axis=-1)", operator: USub_UAdd, reason: "the flattened parts are (batch, dim): axis 1 is axis -1"}
+  - {file: kit.data, line: "REPO = Path(__file__).resolve().parents[1]", operator: NumberReplacer, reason: "only the local builder's working directory: it runs as `python -m` of the installed package, which any working directory imports"}
+  - {file: kit.data, line: "socket.create_connection((\"huggingface.co\", 443), timeout=5)", operator: NumberReplacer, reason: "untestable offline: with no network every port and timeout fails the same way, and the tests must not need a network"}
+  - {file: kit.eval_envs, line: "return np.asarray(obs, np.float32).reshape(-1)", operator: NumberReplacer, reason: "NumPy reads any negative size as the one it infers"}
+  - {file: kit.eval_envs, line: "os.cpu_count() or 1", operator: NumberReplacer, reason: "only the number of threads or environment groups: the copies are independent, so the grouping never changes a number"}
+  - {file: kit.eval_envs, line: "self.process.join(timeout=10)", operator: NumberReplacer, reason: "how long a closing environment server is waited for; it answers at once"}
+  - {file: kit.eval_envs, line: "bounds = np.linspace(0, n, min(n, os.cpu_count() or 1) + 1).astype(int)", operator: NumberReplacer, reason: "only how many groups the copies are split into: the copies are independent, so the grouping never changes a number"}
+  - {file: kit.data, line: "return np.asarray(obs, np.float32).reshape(len(obs), -1)", operator: NumberReplacer, reason: "NumPy reads any negative size as the one it infers"}

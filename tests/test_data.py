@@ -84,6 +84,9 @@ def test_unknown_name_suggests_close_ones():
     with pytest.raises(SystemExit) as e:
         kit.load_dataset("hoper-medium")
     assert "Did you mean" in str(e.value) and "hopper-medium" in str(e.value)
+    # the three closest of five close names, closest first
+    suggested = str(e.value).split("Did you mean: ")[1].split("?")[0]
+    assert suggested == "hopper-medium, hopper-medium-replay, hopper-medium-expert"
 
 
 def test_dict_observations_flatten_in_the_same_order_as_the_live_env(dict_obs_dataset):
