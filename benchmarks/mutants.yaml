@@ -205,3 +205,4 @@ equivalent:
   - {file: kit.eval_envs, line: "self.process.join(timeout=10)", operator: NumberReplacer, reason: "how long a closing environment server is waited for; it answers at once"}
   - {file: kit.eval_envs, line: "bounds = np.linspace(0, n, min(n, os.cpu_count() or 1) + 1).astype(int)", operator: NumberReplacer, reason: "only how many groups the copies are split into: the copies are independent, so the grouping never changes a number"}
   - {file: kit.data, line: "return np.asarray(obs, np.float32).reshape(len(obs), -1)", operator: NumberReplacer, reason: "NumPy reads any negative size as the one it infers"}
+  - {file: kit.data, line: "action = np.asarray(ep.actions, np.float32).reshape(n, -1)", operator: NumberReplacer, reason: "NumPy reads any negative size as the one it infers"}

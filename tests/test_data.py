@@ -87,6 +87,15 @@ def test_unknown_name_suggests_close_ones():
     # the three closest of five close names, closest first
     suggested = str(e.value).split("Did you mean: ")[1].split("?")[0]
     assert suggested == "hopper-medium, hopper-medium-replay, hopper-medium-expert"
+    with pytest.raises(SystemExit) as e:
+        kit.load_dataset("qqqqqq")
+    assert "Did you mean" not in str(e.value)  # no close name: no empty suggestion
+
+
+def test_the_robotics_notice_is_shown_for_adroit_datasets_only(pendulum_random, capsys):
+    assert "AdroitHand" in kit.ROBOTICS_NOTICE.getvalue()  # gymnasium-robotics prints one
+    kit.load_dataset(pendulum_random)
+    assert "AdroitHand" not in capsys.readouterr().err
 
 
 def test_dict_observations_flatten_in_the_same_order_as_the_live_env(dict_obs_dataset):
