@@ -38,6 +38,7 @@ table is built from them).
 """
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -548,6 +549,28 @@ def curated(target: str, work: Path, learning: bool) -> list[str]:
     return tests
 
 
+@functools.cache
+def import_time_lines(source: str) -> frozenset[int]:
+    """Lines that run while a module is imported: its top-level statements, class bodies, and the
+    decorators, signatures and defaults of its functions (not their bodies)."""
+    import ast
+
+    lines: set[int] = set()
+
+    def visit(body):
+        for node in body:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                first = min([node.lineno, *(d.lineno for d in node.decorator_list)])
+                lines.update(range(first, node.body[0].lineno))
+                if isinstance(node, ast.ClassDef):
+                    visit(node.body)
+            else:
+                lines.update(range(node.lineno, node.end_lineno + 1))
+
+    visit(ast.parse(source).body)
+    return frozenset(lines)
+
+
 def plan(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> Plan:
     if cover is None:  # --selection curated: one run of TESTS, in its own order
         return Plan([], curated(mutant.target, work, opts.learning_tests), (0.0, 0.0), 0)
@@ -557,11 +580,13 @@ def plan(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> Plan:
     if not found:
         return Plan([], [], (0.0, 0.0), 0, "no test runs this line")
     named = sorted(i for i in found if i >= 0)
-    if not named:  # run while importing: the target's own tests
+    if not named or mutant.line in import_time_lines(target_text(mutant.target)):
+        # run while importing: coverage names whichever test imported first, so the target's own
+        # tests (TESTS) run too
         names = curated(mutant.target, work, opts.learning_tests)
         known = {t: i for i, t in enumerate(cover["tests"])}
-        named = [i for i, t in enumerate(cover["tests"]) if any(t.startswith(n) for n in names)]
-        named = named or [known[n] for n in names if n in known]
+        own = [i for i, t in enumerate(cover["tests"]) if any(t.startswith(n) for n in names)]
+        named = sorted(set(named) | set(own or [known[n] for n in names if n in known]))
     tiers = {False: [], True: []}
     for i in named:
         tiers[cover["slow"][i]].append((cover["seconds"][i], cover["tests"][i]))

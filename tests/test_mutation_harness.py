@@ -53,24 +53,32 @@ def test_a_shared_block_mutant_is_written_into_every_file_that_holds_the_block()
 
 
 def test_a_mutant_runs_the_tests_that_run_its_line_fastest_first_within_the_budget():
+    """Fast tier first, fastest first, within --budget_s; the slow tier with --learning_tests; a
+    line run at import (here an import) also runs the target's own tests (TESTS)."""
+    bc_lines = (REPO / "algorithms/bc.py").read_text().splitlines()
+    body = 1 + next(i for i, line in enumerate(bc_lines) if "return State(state.actor" in line)
+    imported = 1 + bc_lines.index("import jax")
+    defaults = mutation.TESTS["bc"][0]
     cover = {
         "tests": ["tests/test_a.py::slowest", "tests/test_a.py::fast", "tests/test_b.py::learn"],
         "seconds": [100.0, 2.0, 50.0],
         "slow": [False, False, True],
-        "lines": {"algorithms/bc.py": {"10": [0, 1, 2], "11": [-1]}},
+        "lines": {"algorithms/bc.py": {str(body): [0, 1, 2], str(imported): [0], "1": [-1]}},
     }
+    cover["tests"].append(defaults)
+    cover["seconds"].append(1.0)
+    cover["slow"].append(False)
     opts = mutation.Options(budget_s=60.0)
 
     def plan(line):
         return mutation.plan(mutation.Mutant("bc", "tool", line, "", "", ""), cover, opts, REPO)
 
-    first = plan(10)
+    first = plan(body)
     assert first.fast == ["tests/test_a.py::fast"] and first.slow == [] and first.covering == 3
+    assert plan(imported).fast == [defaults]  # the import's test (100 s) is over the budget
     opts.learning_tests = True
-    assert plan(10).slow == ["tests/test_b.py::learn"]
-    assert plan(12).note == "no test runs this line"
-    opts.learning_tests = False
-    assert plan(11).fast == [] and plan(11).note  # import-time only: bc's TESTS, none in the map
+    assert plan(body).slow == ["tests/test_b.py::learn"]
+    assert plan(body + 1000).note == "no test runs this line"
 
 
 def test_tests_added_to_the_map_join_the_lines_they_run():
