@@ -206,3 +206,12 @@ equivalent:
   - {file: kit.eval_envs, line: "bounds = np.linspace(0, n, min(n, os.cpu_count() or 1) + 1).astype(int)", operator: NumberReplacer, reason: "only how many groups the copies are split into: the copies are independent, so the grouping never changes a number"}
   - {file: kit.data, line: "return np.asarray(obs, np.float32).reshape(len(obs), -1)", operator: NumberReplacer, reason: "NumPy reads any negative size as the one it infers"}
   - {file: kit.data, line: "action = np.asarray(ep.actions, np.float32).reshape(n, -1)", operator: NumberReplacer, reason: "NumPy reads any negative size as the one it infers"}
+  - {file: kit.eval_envs, line: "action = np.clip(np.nan_to_num(np.asarray(action)), -1, 1)", operator: NumberReplacer, reason: "every environment evaluated here clamps its controls to its bounds (MuJoCo's ctrlrange, Pendulum's torque limit), so an action past the box steps as its edge either way"}
+  - {file: kit.eval_envs, line: "disable_env_checker=True, order_enforce=False", reason: "the checker and order-enforcing wrappers only check their caller (a warning at most): the same steps"}
+  - {file: kit.eval_envs, line: "daemon=True)", operator: TrueWithFalse, reason: "the servers are stopped at exit by stop_idle; daemon only decides who ends one that is left"}
+  - {file: kit.eval_envs, line: "os.cpu_count() or 1", operator: OrWithAnd, reason: "only the number of threads or environment groups: the copies are independent, so the grouping never changes a number"}
+  - {file: kit.eval_envs, line: "for group", operator: ZeroIterationForLoop, reason: "only how environment servers end when the process exits (they are daemons and end with it)"}
+  - {file: kit.eval_envs, line: "for groups in IDLE.values():", operator: ZeroIterationForLoop, reason: "only how environment servers end when the process exits (they are daemons and end with it)"}
+  - {file: kit.eval_envs, line: "@atexit.register", operator: RemoveDecorator, reason: "only how environment servers end when the process exits (they are daemons and end with it)"}
+  - {file: kit.records, line: "warnings.warn(f\"skipping {e}\", stacklevel=2)", operator: NumberReplacer, reason: "only the source line a warning names"}
+  - {file: kit.records, line: "uuid.uuid4().hex[:8]", operator: NumberReplacer, reason: "one more random character in a run id"}

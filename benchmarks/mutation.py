@@ -760,7 +760,7 @@ def catalogue_cell(saved: dict | None) -> str:
 
 def tool_cells(saved: dict | None) -> list[str]:
     """tested / all, killed, equivalent, survived, the score (its 95% interval when sampled)."""
-    if saved is None:
+    if saved is None or not saved["rows"]:
         return ["not run"] * 5
     rows, population = saved["rows"], saved["population"]
     killed, equivalent, survived = counts(rows)

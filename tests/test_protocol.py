@@ -1,8 +1,10 @@
 """The evaluation protocol: configs, the sweep runner, UCB tuning-budget curves and their CIs."""
 
+import json
 import shutil
 from pathlib import Path
 
+import flax
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -171,6 +173,25 @@ def write_record(bc, tmp_path, algorithm, dataset, returns):
         None,
         1.0,
     )
+
+
+def test_a_record_whose_episodes_disagree_with_its_meta_is_refused(tmp_path):
+    """Scores present and meta normalised, but one episode fewer than meta says: refused."""
+    path = write_record(load_method("bc"), tmp_path, "bc", "ns/env/level-v0", [1.0, 2.0])
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays["meta"]))
+    arrays["meta"] = np.asarray(json.dumps({**meta, "num_episodes": 3}))
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(ValueError, match="inconsistent"):
+        records.load_record(tmp_path / "bad.npz")
+
+
+def test_flax_frozen_parameters_flatten_like_plain_dicts():
+    frozen = flax.core.FrozenDict({"actor": {"Dense_0": {"kernel": np.ones((2, 3))}}})
+    flat = records.flatten(frozen)
+    assert list(flat) == ["actor/Dense_0/kernel"]
+    assert records.unflatten(flat)["actor"]["Dense_0"]["kernel"].shape == (2, 3)
 
 
 def test_grouping_reads_content_and_skips_foreign_or_truncated_files(tmp_path, capsys):
