@@ -165,3 +165,24 @@ def test_actions_are_clipped_to_the_unit_box_and_non_finite_ones_become_zero():
     np.testing.assert_array_equal(obs[0], obs[1])
     np.testing.assert_array_equal(obs[2], obs[3])
     assert not np.array_equal(obs[0], obs[3])
+
+
+def test_every_evaluation_step_past_the_first_1024_gets_its_own_key(pendulum_random):
+    """The shared `evaluate` splits 1024 keys at a time: step t gets key t % 1024 of the split of
+    fold_in(PRNGKey(seed), t - t % 1024). Six episodes of a balancing policy at the 200-step limit
+    on one worker take 1200 steps, into the second split."""
+    from conftest import PENDULUM_GAINS
+
+    _, info = load_dataset(pendulum_random)
+    seen = []
+
+    def act(params, obs, key):  # the linear controller, in the policy's [-1, 1] units
+        seen.append(np.asarray(key))
+        return np.clip((obs @ PENDULUM_GAINS)[:, None] / 3.0, -1, 1)
+
+    policy = {"actor": None, "obs_mean": np.zeros(4), "obs_std": np.ones(4)}
+    returns = load_method("bc").evaluate(act, policy, info, 6, 1, seed=3)
+    np.testing.assert_array_equal(returns, np.full(6, 200.0))
+    rng = jax.random.PRNGKey(3)
+    splits = [np.asarray(jax.random.split(jax.random.fold_in(rng, t), 1024)) for t in (0, 1024)]
+    np.testing.assert_array_equal(np.stack(seen), np.concatenate(splits)[:1200])
