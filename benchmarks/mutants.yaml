@@ -216,3 +216,4 @@ equivalent:
   - {file: kit.records, line: "warnings.warn(f\"skipping {e}\", stacklevel=2)", operator: NumberReplacer, reason: "only the source line a warning names"}
   - {file: kit.records, line: "uuid.uuid4().hex[:8]", operator: NumberReplacer, reason: "one more random character in a run id"}
   - {file: shared.evaluation, line: "keys = np.asarray(jax.random.split(jax.random.fold_in(rng, episodes.t), 1024))", operator: NumberReplacer, reason: "JAX's partitionable threefry (its default) gives key i of a split the same whatever the split's size, so the 1024 keys used are the same"}
+  - {file: shared.training_loop, line: "@jax.jit", operator: RemoveDecorator, reason: "only whether the chunk is compiled as one program: the same operations run op by op (slower)"}

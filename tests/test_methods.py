@@ -4,6 +4,7 @@ import dataclasses
 import re
 import subprocess
 import sys
+import time
 
 import gymnasium as gym
 import jax
@@ -124,7 +125,9 @@ def test_record_round_trip_reproduces_the_evaluation(pendulum_expert, tmp_path):
         results_dir=str(tmp_path),
         seed=5,
     )
+    t0 = time.time()
     rec = load_record(bc.main(args))
+    assert 0 < rec.meta["wall_time_s"] <= time.time() - t0  # the run's own seconds
     assert rec.meta["algorithm"] == "bc" and rec.meta["dataset"] == pendulum_expert
     assert rec.meta["args"] == dataclasses.asdict(args) | {"hidden_dims": [32]}
     assert rec.meta["normalised"] and len(rec.returns) == len(rec.scores) == 9
@@ -454,3 +457,18 @@ def test_each_evaluation_of_a_run_and_of_every_seed_resets_from_its_own_seed():
     two runs' seeds share one (for up to 100 002 chunks)."""
     seeds = [td3_bc.evaluation_seed(seed, chunk) for seed in range(5) for chunk in range(200)]
     assert len(set(seeds)) == len(seeds)
+
+
+def test_the_first_non_finite_update_of_a_chunk_is_found_in_any_metric():
+    """The shared `first_nonfinite`: the first update (row) whose metrics hold a NaN or inf in any
+    entry (per-critic metrics are rows of several), the chunk's last when only the state is not
+    finite, None when everything is."""
+    finite = {"loss": np.ones(5), "q": np.ones((5, 3))}
+    assert td3_bc.first_nonfinite(finite, True) is None
+    assert td3_bc.first_nonfinite(finite, False) == 4
+    q = np.ones((5, 3))
+    q[3, 1] = np.inf
+    assert td3_bc.first_nonfinite({**finite, "q": q}, True) == 3
+    loss = np.ones(5)
+    loss[[2, 4]] = np.nan
+    assert td3_bc.first_nonfinite({"loss": loss, "q": q}, True) == 2
