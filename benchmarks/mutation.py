@@ -796,6 +796,12 @@ def load(out: Path) -> dict:
     return results
 
 
+def cell(code: str) -> str:
+    """A line of code for a table cell: its pipes escaped, and `](` spaced so that no link
+    checker reads a call like `f[0](x)` as a link."""
+    return code.replace("|", "\\|").replace("](", "] (")
+
+
 def table(out: Path) -> str:
     """Per target: catalogue and tool scores; then every catalogue entry and every survivor."""
     results = load(out)
@@ -818,7 +824,7 @@ def table(out: Path) -> str:
                 verdict = (
                     f"equivalent: {r['equivalent']}" if r.get("equivalent") else "**survived**"
                 )
-            mutated = r["mutated"].replace("|", "\\|")
+            mutated = cell(r["mutated"])
             lines.append(f"| {target}:{r['line']} | `{mutated}` | {r['models']} | {verdict} |")
     lines += [
         "",
@@ -830,7 +836,7 @@ def table(out: Path) -> str:
         for r in results.get(f"{target}-tool", {"rows": []})["rows"]:
             if r["outcome"] != "survived":
                 continue
-            mutated = r["mutated"].replace("|", "\\|")
+            mutated = cell(r["mutated"])
             reason = r.get("equivalent") or f"**unexplained** {r['killed_by']}".strip()
             lines.append(f"| {target}:{r['line']} | {r['models']} | `{mutated}` | {reason} |")
     return "\n".join(lines)
