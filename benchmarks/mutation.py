@@ -724,7 +724,7 @@ def save(mutants: list[Mutant], path: Path, population: int, merge: bool) -> dic
     """Write the mutants' results; with `merge` (a rerun), they replace the same mutants' rows."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = [{k: v for k, v in asdict(m).items() if k != "edits"} for m in mutants]
-    key = lambda r: (r["line"], r["mutated"])  # noqa: E731
+    key = lambda r: (r["line"], r["mutated"], r["models"])  # noqa: E731
     new = {key(r): r for r in rows}
     old = json.loads(path.read_text())["rows"] if merge and path.exists() else []
     merged = [new.pop(key(r), r) for r in old] + list(new.values())
@@ -861,11 +861,11 @@ def chosen_mutants(opts: Options) -> dict[str, tuple[list[Mutant], int]]:
             path = REPO / opts.rerun / f"{target}-{opts.kind}.json"
             rows = json.loads(path.read_text())["rows"] if path.exists() else []
             keep = {
-                (r["line"], r["mutated"])
+                (r["line"], r["mutated"], r["models"])
                 for r in rows
                 if re.search(opts.rerun_if, f"{r['outcome']} {r['killed_by']}")
             }
-            mutants = [m for m in every if (m.line, m.mutated) in keep]
+            mutants = [m for m in every if (m.line, m.mutated, m.models) in keep]
         chosen[target] = (mutants, len(every))
     return chosen
 
