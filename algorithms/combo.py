@@ -57,6 +57,8 @@ class Args:
     rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
     model_retain_epochs: int = 5  # rollout batches the model buffer keeps
     rollout_buffer: Literal["fifo", "released"] = "fifo"  # released: zeros, the newest last
+    rollout_past_terminal: bool = False  # True (released): step on from terminal states, store all
+    rollout_nonfinite: Literal["drop", "store"] = "drop"  # store (released): non-finite steps too
     real_ratio: float = 0.5  # fraction of each batch from the dataset; the rest from the model
     cql_min_q_weight: float = 0.5  # beta in eq. 2: weight of the conservative penalty
     cql_push_down: bool = True  # False: the released stop-gradient (Q only raised on real (s, a))
@@ -177,8 +179,10 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
 def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
     from a random elite, written over the buffer's oldest slot (released: its last). A rollout
-    stores the step into a predicted terminal state and nothing after; a step whose next state or
-    reward is not finite is dropped and ends its rollout. Returns the state and the drop count."""
+    stores the step into a predicted terminal state and nothing after (--rollout_past_terminal
+    True, released: it steps on and stores every step); a step whose next state or reward is not
+    finite is dropped and ends its rollout (--rollout_nonfinite store, released: it is stored).
+    Returns the state and the count of non-finite steps."""
 
     def model_step(carry, rng):
         obs, timestep, alive = carry
@@ -190,10 +194,12 @@ def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
         next_obs = obs + sample[:, :-1]
         done = state.model.terminated(next_obs)
         reward = sample[:, -1]  # unpenalised: the critic is conservative instead
-        kept = alive & jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)
+        finite = jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)
+        kept = alive & (finite | (args.rollout_nonfinite == "store"))
         new = Transitions(obs, action, reward, next_obs, done.astype(jnp.float32), action, timestep)
         next_obs = jnp.where(kept[:, None], next_obs, obs)  # an ended rollout stays where it ended
-        return (next_obs, timestep + 1, kept & ~done), (new, kept, alive & ~kept)
+        on = kept & (~done | args.rollout_past_terminal)
+        return (next_obs, timestep + 1, on), (new, kept, alive & ~finite)
 
     rng_start, rng_steps = jax.random.split(rng)
     start = jax.random.randint(rng_start, (args.rollout_batch_size,), 0, len(data.obs))
@@ -255,16 +261,18 @@ def make_train_step(args, data):
         states = batch if args.cql_estimator == "released" else model  # released: every row
         n = 1 if args.cql_estimator == "released" else args.cql_num_samples
         samples, log_density = cql_actions(state, states, rng_cql, n)
+        at_s = samples[:2] if args.cql_estimator == "released" else samples  # pi(s'): at s'
 
         def critic_loss(params):
             q = state.critic.apply_fn(params, batch.obs, batch.action)
             # COMBO eq. 2: Q down at model states (CQL(H)'s logsumexp), up at the dataset's (s, a)
-            q_samples = state.critic.apply_fn(params, states.obs, samples)  # (N, 3n, rows)
-            lse = conservative_penalty(q_samples, log_density, args.cql_temperature)
+            q_samples = state.critic.apply_fn(params, states.obs, at_s)  # (N, 3n, rows); released 2
             if args.cql_estimator == "released":  # the data action inside; pi(s') scored at s'
                 q_next = state.critic.apply_fn(params, batch.next_obs, samples[2])
-                q_at_s = jnp.concatenate([q[:, None], q_samples[:, :2]], 1)
+                q_at_s = jnp.concatenate([q[:, None], q_samples], 1)
                 lse = released_logsumexp(q_at_s, q_next, args.cql_temperature)
+            else:
+                lse = conservative_penalty(q_samples, log_density, args.cql_temperature)
             if not args.cql_push_down:  # the released file: no gradient through the logsumexp
                 lse = jax.lax.stop_gradient(lse)
             # Means over critics and batch, as the released file: each critic's weight is beta / N.

@@ -205,15 +205,17 @@ def make_train_step(args, data):
         target = batch.reward + args.gamma * (1 - batch.done) * next_q
         n = 1 if args.cql_estimator == "released" else args.cql_num_samples
         samples, log_density = cql_actions(state, batch, rng_cql, n)
-        # The data action, then the samples: one critic call scores them all.
-        actions = jnp.concatenate([batch.action[None], samples])
+        # The data action, then the samples scored at s (released: pi(s') is scored at s' alone).
+        at_s = samples[:2] if args.cql_estimator == "released" else samples
+        actions = jnp.concatenate([batch.action[None], at_s])
 
         def critic_loss(params):
-            q = state.critic.apply_fn(params, batch.obs, actions)  # (N, 1 + 3n, batch)
-            lse = conservative_penalty(q[:, 1:], log_density, args.cql_temperature)
+            q = state.critic.apply_fn(params, batch.obs, actions)  # (N, 1 + 3n, batch); released 3
             if args.cql_estimator == "released":  # the data action inside; pi(s') scored at s'
                 q_next = state.critic.apply_fn(params, batch.next_obs, samples[2])
-                lse = released_logsumexp(q[:, :3], q_next, args.cql_temperature)
+                lse = released_logsumexp(q, q_next, args.cql_temperature)
+            else:
+                lse = conservative_penalty(q[:, 1:], log_density, args.cql_temperature)
             # A mean over critics and batch beside a TD error summed over critics, as the released
             # file: each critic's penalty weight is alpha' / N (1 at the table's 10 and N = 10).
             penalty = args.cql_min_q_weight * (lse - q[:, 0]).mean()

@@ -26,6 +26,7 @@ from flax.training.train_state import TrainState
 
 from unifloral_kit.data import D4RL_TO_MINARI, Transitions, load_dataset
 
+NORM = ("in_mean", "in_std", "out_mean", "out_std")  # the payload's normalisation arrays
 FORMAT_VERSION = 1  # of the checkpoint file; a reader refuses newer ones
 # first line of every checkpoint; then one JSON header line; then the msgpack payload
 MAGIC = b"unifloral-dynamics\n"
@@ -47,7 +48,8 @@ class Args:
     activation: Literal["relu", "swish"] = "relu"  # relu: the released file's; swish: MBPO/MOPO's
     standardise: bool = False  # standardised inputs and targets (MBPO); False: raw units (released)
     logvar_bounds: Literal["shared", "member"] = "shared"  # one learned pair (released), or each's
-    disagreement_reward: bool = False  # MOReL's disagreement with the reward column too (released)
+    disagreement_reward: bool = True  # MOReL's disagreement with the reward column (released)
+    termination: Literal["env", "released"] = "env"  # released: termination_fns.py's, by name
     # --- Optimisation ---
     lr: float = 1e-3  # AdamW learning rate
     weight_decay: float = 2.5e-5  # AdamW weight decay
@@ -177,24 +179,44 @@ class RolloutBuffer(NamedTuple):
 
 # The world model predicts no termination: a rollout ends where the environment's own health check
 # would end it. Each rule mirrors gymnasium v5's check, with the ranges of the environment instance.
-RULES = {
-    "Hopper-v5": "hopper",
-    "Walker2d-v5": "walker2d",
-    "Ant-v5": "ant",
-    "HalfCheetah-v5": "never",
-    "InvertedPendulum-v5": "inverted_pendulum",
-}
-RULE_FIELDS = {  # each rule's parameters
-    "never": (),
-    "inverted_pendulum": (),
-    "ant": ("z_index", "z_range"),
-    "hopper": ("z_index", "z_range", "angle_range", "state_range"),
-    "walker2d": ("z_index", "z_range", "angle_range", "state_range"),
+RULES = {"Hopper-v5": "hopper", "Walker2d-v5": "walker2d", "Ant-v5": "ant"}
+RULES |= {"HalfCheetah-v5": "never", "InvertedPendulum-v5": "inverted_pendulum"}
+BODY = ("z_index", "z_range", "angle_range", "state_range")  # each rule's parameters
+RULE_FIELDS = {"never": (), "inverted_pendulum": (), "ant": BODY[:2]}
+RULE_FIELDS |= {"hopper": BODY, "walker2d": BODY}
+
+
+# `--termination released`: the released termination_fns.py's rules, as parameters of ours (z at 0,
+# the angle at 1), each chosen by the first name in its order that the dataset id contains
+# ("antmaze" takes Ant's). None: a rule not kept here (Humanoid's, Maze2d's, Pen's).
+INF, NEVER, CHEETAH = float("inf"), {"name": "never"}, [-100.0, 100.0]
+RELEASED = {
+    "halfcheetahvel": NEVER,
+    "halfcheetah": dict(name="walker2d", z_range=CHEETAH, angle_range=CHEETAH, state_range=CHEETAH),
+    # `abs` of a boolean: only the upper bound of next_obs[1:] is checked
+    "hopper": dict(
+        name="hopper", z_range=[0.7, INF], angle_range=[-0.2, 0.2], state_range=[-INF, 100]
+    ),
+    **dict.fromkeys(["antangle", "ant"], dict(name="ant", z_range=[0.2, 1.0])),
+    "walker2d": dict(name="walker2d", z_range=[0.8, 2.0], angle_range=[-1, 1], state_range=CHEETAH),
+    **dict.fromkeys(["point2denv", "point2dwallenv", "pendulum"], NEVER),
+    **dict.fromkeys(["humanoid", "maze2d", "pen"], None),
+    **dict.fromkeys(["door", "relocate", "kitchen"], NEVER),
 }
 
 
-def termination_rule(env_spec) -> dict:
-    """The rule for this exact environment id, as JSON-able parameters; others are refused."""
+def termination_rule(env_spec, released_for: str | None = None) -> dict:
+    """The rule for this exact environment id, as JSON-able parameters; others are refused. With
+    released_for (a dataset id): the released file's rule for that name."""
+    if released_for is not None:
+        match = next((name for name in RELEASED if name in released_for.lower()), None)
+        if RELEASED.get(match) is None:
+            kept = ", ".join(k for k, v in RELEASED.items() if v)
+            raise SystemExit(
+                f"error: --termination released has no rule for '{released_for}' "
+                f"(termination_fns.py's rule for it: {match}); the rules kept: {kept}"
+            )
+        return {**RELEASED[match], "z_index": 0, "released": match, "env_id": env_spec.id}
     if env_spec.id not in RULES:
         raise SystemExit(
             f"error: no termination rule for environment '{env_spec.id}' (the world model does not "
@@ -321,24 +343,23 @@ def largest_distance(points, chunk: int = 256) -> float:
     return float(lower)
 
 
-def dataset_statistics(model: WorldModel, data, chunk: int = 8192):
+def released_rows(num_rows: int, seed: int):
+    """The rows of the released statistic: a random floor(N / 500) x 500 of them, 500,000 at most
+    (the released file's batches of 500, at most 1,000), drawn with `seed`."""
+    return np.random.default_rng(seed).permutation(num_rows)[: min(num_rows // 500, 1000) * 500]
+
+
+def dataset_statistics(model: WorldModel, data, seed: int = 0, chunk: int = 8192):
     """MOReL's units: the mean and maximum disagreement over the dataset, the released statistic
     (the largest distance between any elite's predicted (delta obs, reward) for one row and any
-    elite's for another, over every row; the released file's: over 500,000 rows at most) and the
+    elite's for another, over released_rows; 0 with none, as the released file) and the
     dataset's smallest reward."""
-
-    @jax.jit
-    def chunk_predictions(model, obs, action):
-        means = model.predict(obs, action)[0]
-        return model.disagreement(means), means.reshape(-1, means.shape[-1])
-
+    predict = jax.jit(lambda model, obs, action: model.predict(obs, action)[0])
     starts = range(0, len(data.obs), chunk)
-    found = [
-        chunk_predictions(model, data.obs[i : i + chunk], data.action[i : i + chunk])
-        for i in starts
-    ]
-    disagreement = np.concatenate([np.asarray(f[0]) for f in found])
-    cross = largest_distance(np.concatenate([np.asarray(f[1]) for f in found]))
+    means = [predict(model, data.obs[i : i + chunk], data.action[i : i + chunk]) for i in starts]
+    disagreement = np.concatenate([np.asarray(model.disagreement(m)) for m in means])
+    rows = np.concatenate([np.asarray(m) for m in means], 1)[:, released_rows(len(data.obs), seed)]
+    cross = largest_distance(rows.reshape(-1, rows.shape[-1])) if rows.size else 0.0
     return float(disagreement.mean()), float(disagreement.max()), cross, float(data.reward.min())
 
 
@@ -428,11 +449,8 @@ def write_checkpoint(path: Path, header: dict, payload: dict, overwrite: bool):
     """MAGIC, one JSON header line, then the msgpack payload; written to a temporary file first, and
     never over an existing file unless overwrite."""
     blob = serialization.msgpack_serialize(payload)
-    header = {
-        **header,
-        "payload_bytes": len(blob),
-        "payload_sha256": hashlib.sha256(blob).hexdigest(),
-    }
+    digest = hashlib.sha256(blob).hexdigest()
+    header = {**header, "payload_bytes": len(blob), "payload_sha256": digest}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     with open(tmp, "wb") as f:
@@ -532,11 +550,8 @@ def read_header(path: Path, check_payload: bool = True) -> tuple[dict, bytes]:
             f"error: {path} is not a unifloral dynamics checkpoint (train one with python "
             "algorithms/dynamics.py)"
         ) from None
-    if (
-        isinstance(header, dict)
-        and is_int(header.get("format"))
-        and header["format"] > FORMAT_VERSION
-    ):
+    version = header.get("format") if isinstance(header, dict) else None
+    if is_int(version) and version > FORMAT_VERSION:
         raise SystemExit(
             f"error: {path} has checkpoint format {header['format']}, newer than this code's "
             f"{FORMAT_VERSION}; update unifloral or retrain it"
@@ -583,12 +598,8 @@ def read_payload(path: Path, blob: bytes, template, shapes: list):
     try:
         payload = serialization.msgpack_restore(blob)
         params = serialization.from_state_dict(template, payload["params"])
-        norm = [
-            np.asarray(payload[k], np.float32) for k in ("in_mean", "in_std", "out_mean", "out_std")
-        ]
-        same = [p.shape for p in jax.tree.leaves(params)] == [
-            p.shape for p in jax.tree.leaves(template)
-        ]
+        norm = [np.asarray(payload[k], np.float32) for k in NORM]
+        same = jax.tree.map(np.shape, params) == jax.tree.map(np.shape, template)
         if not same or [x.shape for x in norm] != shapes:
             raise ValueError("arrays of other shapes than the header's")
     except Exception as e:  # msgpack garbage, missing arrays, or arrays of other shapes
@@ -659,14 +670,7 @@ def load_for(args, obs_dim: int, action_dim: int) -> WorldModel:
 
 
 def check_args(args):
-    sizes = (
-        "num_members",
-        "num_elites",
-        "num_layers",
-        "layer_size",
-        "batch_size",
-        "num_epochs",
-    )
+    sizes = ("num_members", "num_elites", "num_layers", "layer_size", "batch_size", "num_epochs")
     problems = [
         f"--{k} must be positive (got {getattr(args, k)})" for k in sizes if getattr(args, k) <= 0
     ]
@@ -691,11 +695,9 @@ def check_args(args):
 def main(args) -> Path:
     check_args(args)
     data, info = load_dataset(args.dataset)
-    rule = termination_rule(info.env_spec)  # refuses an environment without one before training
-    print(
-        f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions, termination rule "
-        f"'{rule['name']}'"
-    )
+    released_for = info.dataset_id if args.termination == "released" else None
+    rule = termination_rule(info.env_spec, released_for)  # refuses a dataset without one, at once
+    print(f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions, termination {rule}")
     start = time.time()
     params, norm, errors, elites, epochs = train(args, data)
     member = Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation)
@@ -703,7 +705,7 @@ def main(args) -> Path:
     norm_arrays = (jnp.asarray(norm[k]) for k in norm)
     elite_params = jax.tree.map(lambda p: p[elites], params)
     model = WorldModel(elite_params, *norm_arrays, *zeros, member, "", args.disagreement_reward)
-    statistics = dataset_statistics(model, data)
+    statistics = dataset_statistics(model, data, args.seed)
     names = ("mean_disagreement", "max_disagreement", "cross_disagreement", "min_reward")
     header = {
         "format": FORMAT_VERSION,

@@ -56,6 +56,8 @@ class Args:
     rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
     model_retain_epochs: int = 5  # rollout batches the model buffer keeps
     rollout_buffer: Literal["fifo", "released"] = "fifo"  # released: zeros, the newest last
+    rollout_past_terminal: bool = False  # True (released): step on from terminal states, store all
+    rollout_nonfinite: Literal["drop", "store"] = "drop"  # store (released): non-finite steps too
     real_ratio: float = 0.05  # fraction of each batch from the dataset; the rest from the model
     penalty_coef: float = 0.5  # eta: reward penalty per unit of model uncertainty
     penalty_type: Literal["max_std", "ensemble_std"] = "max_std"  # u(s, a): largest elite std
@@ -172,8 +174,10 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
 def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
     from a random elite, written over the buffer's oldest slot (released: its last). A rollout
-    stores the step into a predicted terminal state and nothing after; a step whose next state or
-    reward is not finite is dropped and ends its rollout. Returns the state and the drop count."""
+    stores the step into a predicted terminal state and nothing after (--rollout_past_terminal
+    True, released: it steps on and stores every step); a step whose next state or reward is not
+    finite is dropped and ends its rollout (--rollout_nonfinite store, released: it is stored).
+    Returns the state and the count of non-finite steps."""
 
     def model_step(carry, rng):
         obs, timestep, alive = carry
@@ -186,10 +190,12 @@ def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
         done = state.model.terminated(next_obs)
         penalty = args.penalty_coef * state.model.uncertainty(mean, std, args.penalty_type)
         reward = sample[:, -1] - penalty  # MOPO's penalised reward r - eta * u(s, a)
-        kept = alive & jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)
+        finite = jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)
+        kept = alive & (finite | (args.rollout_nonfinite == "store"))
         new = Transitions(obs, action, reward, next_obs, done.astype(jnp.float32), action, timestep)
         next_obs = jnp.where(kept[:, None], next_obs, obs)  # an ended rollout stays where it ended
-        return (next_obs, timestep + 1, kept & ~done), (new, kept, alive & ~kept)
+        on = kept & (~done | args.rollout_past_terminal)
+        return (next_obs, timestep + 1, on), (new, kept, alive & ~finite)
 
     rng_start, rng_steps = jax.random.split(rng)
     start = jax.random.randint(rng_start, (args.rollout_batch_size,), 0, len(data.obs))

@@ -97,6 +97,11 @@ class Args:
     rollout_length: int = 5  # model steps per rollout (or until a predicted terminal state)
     model_retain_epochs: int = 5  # rollout batches the model buffer keeps
     rollout_buffer: Literal["fifo", "released"] = "fifo"  # released: zeros, the newest last
+    rollout_past_terminal: bool = False  # True (released): step on from terminal states, store all
+    rollout_nonfinite: Literal["drop", "store"] = "drop"  # store (released): non-finite steps too
+    rollout_clip: bool = (
+        True  # rollout actions clipped to [-1, 1] (False, released: the raw sample)
+    )
     real_ratio: float = 0.05  # fraction of each batch from the dataset; the rest from the model
     penalty_coef: float = 0.5  # eta: reward penalty per unit of model uncertainty
     penalty_type: Literal["max_std", "ensemble_std"] = "max_std"  # u(s, a): largest elite std
@@ -394,14 +399,19 @@ def policy_q(args, params, obs, action):
 def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     """MOPO's algorithm 2: rollouts of the policy in the world model from dataset states, each step
     from a random elite, written over the buffer's oldest slot (released: its last). A rollout
-    stores the step into a predicted terminal state and nothing after; a step whose next state or
-    reward is not finite is dropped and ends its rollout. Returns the state and the drop count."""
+    stores the step into a predicted terminal state and nothing after (--rollout_past_terminal
+    True, released: it steps on and stores every step); a step whose next state or reward is not
+    finite is dropped and ends its rollout (--rollout_nonfinite store, released: it is stored).
+    Returns the state and the count of non-finite steps."""
+
+    def policy_action(obs, rng):
+        action = sample_action(args, state.actor.apply_fn(state.actor.params, obs), rng)[0]
+        return jnp.clip(action, -1, 1) if args.rollout_clip else action
 
     def model_step(carry, rng):
         obs, timestep, alive = carry
         rng_action, rng_elite, rng_noise = jax.random.split(rng, 3)
-        out = state.actor.apply_fn(state.actor.params, obs)
-        action = jnp.clip(sample_action(args, out, rng_action)[0], -1, 1)
+        action = policy_action(obs, rng_action)
         mean, std = state.model.predict(obs, action)  # (elites, batch, obs_dim + 1): change, reward
         elite = jax.random.randint(rng_elite, (len(obs),), 0, len(mean)), jnp.arange(len(obs))
         sample = mean[elite] + std[elite] * jax.random.normal(rng_noise, mean.shape[1:])
@@ -409,10 +419,12 @@ def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
         done = state.model.terminated(next_obs)
         uncertainty = state.model.uncertainty(mean, std, args.penalty_type)
         reward = sample[:, -1] - state.hyper["penalty_coef"] * uncertainty  # MOPO's r - eta * u
-        kept = alive & jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)
+        finite = jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)
+        kept = alive & (finite | (args.rollout_nonfinite == "store"))
         new = Transitions(obs, action, reward, next_obs, done.astype(jnp.float32), action, timestep)
         next_obs = jnp.where(kept[:, None], next_obs, obs)  # an ended rollout stays where it ended
-        return (next_obs, timestep + 1, kept & ~done), (new, kept, alive & ~kept)
+        on = kept & (~done | args.rollout_past_terminal)
+        return (next_obs, timestep + 1, on), (new, kept, alive & ~finite)
 
     rng_start, rng_steps, rng_last = jax.random.split(rng, 3)
     start = jax.random.randint(rng_start, (args.rollout_batch_size,), 0, len(data.obs))
@@ -421,8 +433,7 @@ def rollout(args, state: State, data, rng) -> tuple[State, jax.Array]:
     (last_obs, _, _), (new, stored, dropped) = jax.lax.scan(model_step, carry, steps)
     # a' of a stored step is the policy's action at its next_obs (the critic's BC term reads it):
     # the next step's action, and for the last step one more policy call.
-    out = state.actor.apply_fn(state.actor.params, last_obs)
-    last_action = jnp.clip(sample_action(args, out, rng_last)[0], -1, 1)
+    last_action = policy_action(last_obs, rng_last)
     new = new._replace(next_action=jnp.concatenate([new.action[1:], last_action[None]]))
     buffer = state.buffer.write(state.actor.step // args.rollout_interval, new, stored)
     return state._replace(buffer=buffer), dropped.sum()

@@ -90,7 +90,7 @@ catalogue:
   - {file: mopo, find: "reward = sample[:, -1] - penalty  # MOPO's penalised reward r - eta * u(s, a)", replace: "reward = sample[:, -1]  # MOPO's penalised reward r - eta * u(s, a)", models: "MOPO's penalty left out"}
   - {file: mopo, find: "next_obs = obs + sample[:, :-1]", replace: "next_obs = sample[:, :-1]", models: "model's predicted change read as the next state"}
   - {file: mopo, find: "sample = mean[elite] + std[elite] * jax.random.normal(rng_noise, mean.shape[1:])", replace: "sample = mean[elite]", models: "model samples without its predicted noise (mean only)"}
-  - {file: mopo, find: "return (next_obs, timestep + 1, kept & ~done), (new, kept, alive & ~kept)", replace: "return (next_obs, timestep + 1, kept), (new, kept, alive & ~kept)", models: "a rollout goes on past a predicted terminal state"}
+  - {file: mopo, find: "on = kept & (~done | args.rollout_past_terminal)", replace: "on = kept", models: "a rollout goes on past a predicted terminal state"}
   - {file: mopo, find: "new = Transitions(obs, action, reward, next_obs, done.astype(jnp.float32), action, timestep)", replace: "new = Transitions(obs, action, reward, next_obs, jnp.zeros_like(reward), action, timestep)", models: "predicted terminals stored as not done (done mask dropped from model transitions)"}
   - {file: mopo, find: "target = batch.reward + args.gamma * (1 - batch.done) * next_q", replace: "target = batch.reward + args.gamma * next_q", models: "done mask dropped from the bootstrapped target"}
   - {file: mopo, find: "next_q -= state.alpha.apply_fn(state.alpha.params) * next_log_prob", replace: "next_q += state.alpha.apply_fn(state.alpha.params) * next_log_prob", models: "entropy term's sign flipped in the target"}

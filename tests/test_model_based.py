@@ -296,7 +296,8 @@ def test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise
     pendulum_model, pendulum_random
 ):
     _, data, state = model_state(morel, pendulum_model, pendulum_random)
-    model = state.model
+    assert state.model.disagreement_reward  # the world model's default: the released form
+    model = state.model.replace(disagreement_reward=False)  # MOReL's paper: the state change
     obs, action = data.obs[:100], data.action[:100]
     assert (np.asarray(model.disagreement(model.predict(obs, action)[0])) > 0).all()
     clones = model.replace(
@@ -313,10 +314,10 @@ def test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise
     np.testing.assert_allclose(
         model.disagreement(model.predict(obs[:1], action[:1])[0])[0], by_hand, rtol=1e-5
     )
-    # --disagreement_reward True (the released file's): the reward column counts too
+    # --disagreement_reward True (the default, the released file's): the reward column counts too
     means = np.asarray(model.predict(obs[:1], action[:1])[0][:, 0])
     with_reward = max(np.linalg.norm(m1 - m2) for m1 in means for m2 in means)
-    released = model.replace(disagreement_reward=True)
+    released = state.model
     got = released.disagreement(released.predict(obs[:1], action[:1])[0])[0]
     np.testing.assert_allclose(got, with_reward, rtol=1e-5)
     assert with_reward > by_hand

@@ -3,7 +3,10 @@
 fails if the released form is computed differently (`pytest -k released` finds them, beside the
 CQL and COMBO estimators' in test_terms.py)."""
 
+import json
 from types import SimpleNamespace
+
+import gymnasium as gym
 
 import jax
 import jax.numpy as jnp
@@ -69,6 +72,18 @@ def test_released_rollout_buffer_is_one_flag_on_every_model_based_file(
 ):
     """--rollout_buffer released reaches the buffer a rollout writes: after one rollout, only the
     last slot holds transitions, and every row of the buffer is sampled."""
+    module, args, data, state = released_state(
+        name, pendulum_model, pendulum_random, rollout_buffer="released"
+    )
+    state, _ = jax.jit(lambda s, k: module.rollout(args, s, data, k))(state, jax.random.PRNGKey(3))
+    obs = np.asarray(state.buffer.data.obs)
+    assert not obs[:-1].any() and obs[-1].any()
+    rows = args.rollout_batch_size * args.rollout_length
+    np.testing.assert_array_equal(state.buffer.sizes, rows)
+
+
+def released_state(name, pendulum_model, pendulum_random, **settings):
+    """(module, args, data, state) of a model-based file on the pendulum world model."""
     module = load_method(name)
     if name == "unifloral":
         args = module.Args(
@@ -76,19 +91,80 @@ def test_released_rollout_buffer_is_one_flag_on_every_model_based_file(
             dynamics=str(pendulum_model[1]),
             model_based=True,
             normalize_obs=False,
-            rollout_batch_size=100,
-            rollout_buffer="released",
+            **{"rollout_batch_size": 100, **settings},
         )
         data = jax.device_put(module.load_dataset(pendulum_random)[0])
-        state = module.create_state(args, 4, 1, jax.random.PRNGKey(0))
-    else:  # MOReL's real ratio 0.01 would leave no real row in the tests' batch of 64
-        settings = dict(rollout_buffer="released", real_ratio=0.05)
-        args, data, state = model_state(module, pendulum_model, pendulum_random, **settings)
-    state, _ = jax.jit(lambda s, k: module.rollout(args, s, data, k))(state, jax.random.PRNGKey(3))
-    obs = np.asarray(state.buffer.data.obs)
-    assert not obs[:-1].any() and obs[-1].any()
+        return module, args, data, module.create_state(args, 4, 1, jax.random.PRNGKey(0))
+    # MOReL's real ratio 0.01 would leave no real row in the tests' batch of 64
+    settings = dict(real_ratio=0.05, **settings)
+    return module, *model_state(module, pendulum_model, pendulum_random, **settings)
+
+
+@pytest.mark.parametrize("name", ["mopo", "morel", "combo", "unifloral"])
+def test_released_rollout_steps_on_past_terminal_states_and_stores_every_step(
+    name, pendulum_model, pendulum_random
+):
+    """--rollout_past_terminal True --rollout_buffer released, the released rollout: all batch x
+    length steps are stored, in step order, each starting where the one before ended, past the
+    predicted terminal states (and MOReL's halts) that end a rollout by default."""
+    settings = dict(rollout_buffer="released", rollout_past_terminal=True, rollout_length=10)
+    module, args, data, state = released_state(name, pendulum_model, pendulum_random, **settings)
+    after, nonfinite = jax.jit(lambda s, k: module.rollout(args, s, data, k))(
+        state, jax.random.PRNGKey(3)
+    )
+    shape = (args.rollout_length, args.rollout_batch_size)
+    rows = jax.tree.map(
+        lambda x: np.asarray(x[-1]).reshape(*shape, *x.shape[2:]), after.buffer.data
+    )
+    assert int(nonfinite) == 0 and rows.obs.any(-1).all()  # every row a stored step
+    np.testing.assert_array_equal(rows.obs[1:], rows.next_obs[:-1])
+    assert rows.done[:-1].any()  # steps stored after a predicted terminal state
+    if name == "morel":  # halted steps too, with the halt reward
+        halted = rows.reward == float(state.model.min_reward + args.term_penalty_offset)
+        assert halted[:-1].any()
+
+
+def test_released_rollout_stores_non_finite_steps_and_counts_them(pendulum_model, pendulum_random):
+    """--rollout_nonfinite store (the released rollout stores whatever the model predicts): a model
+    whose predictions overflow stores every step, each counted; by default they are dropped
+    (test_model_based.py)."""
+    settings = dict(rollout_nonfinite="store", rollout_past_terminal=True, rollout_length=3)
+    module, args, data, state = released_state("mopo", pendulum_model, pendulum_random, **settings)
+    broken = state._replace(model=state.model.replace(out_std=state.model.out_std * 1e38))
+    after, nonfinite = jax.jit(lambda s, k: module.rollout(args, s, data, k))(
+        broken, jax.random.PRNGKey(6)
+    )
     rows = args.rollout_batch_size * args.rollout_length
-    np.testing.assert_array_equal(state.buffer.sizes, rows)
+    assert int(after.buffer.sizes[0]) == int(nonfinite) == rows
+    stored = jax.tree.map(lambda x: np.asarray(x[0]), after.buffer.data)
+    assert not (np.isfinite(stored.next_obs).all(-1) & np.isfinite(stored.reward)).any()
+
+
+def test_released_unifloral_rollout_actions_are_the_unclipped_sample(
+    pendulum_model, pendulum_random
+):
+    """Unifloral --rollout_clip False (the released file): the action a rollout steps the world
+    model with and stores is the raw Normal(tanh mu, sigma) sample, outside [-1, 1] where it falls
+    there (IQL's config: sigma 1 at first); by default, the environment's box."""
+    uni = load_method("unifloral")
+    data = jax.device_put(uni.load_dataset(pendulum_random)[0])
+    largest = {}
+    for clip in (True, False):
+        args = unifloral_config_args(
+            "iql",
+            dataset=pendulum_random,
+            dynamics=str(pendulum_model[1]),
+            model_based=True,
+            normalize_obs=False,
+            rollout_batch_size=100,
+            rollout_clip=clip,
+        )
+        state = uni.create_state(args, 4, 1, jax.random.PRNGKey(0))
+        after, _ = jax.jit(lambda s, k: uni.rollout(args, s, data, k))(state, jax.random.PRNGKey(1))
+        size = int(after.buffer.sizes[0])
+        largest[clip] = np.abs(np.asarray(after.buffer.data.action[0, :size])).max()
+        assert size > 0
+    assert largest[True] <= 1.0 < largest[False]
 
 
 def train_small(**overrides):
@@ -151,15 +227,20 @@ def test_largest_distance_is_the_brute_force_maximum(seed):
     assert dyn.largest_distance(points, chunk=64) == pytest.approx(brute, rel=1e-9)
 
 
-def test_released_threshold_statistic_compares_every_elite_on_every_row(
+def test_released_threshold_statistic_compares_every_elite_on_every_released_row(
     pendulum_model, pendulum_random
 ):
     """MOReL --threshold_stat released: the released file's statistic, the largest distance between
-    elite i's predicted (delta obs, reward) on one dataset row and elite j's on another (i = j and
-    the reward included), stored in the checkpoint; it is at least the same-input maximum."""
+    elite i's predicted (delta obs, reward) on one row and elite j's on another (i = j and the
+    reward included) over the released rows (floor(N / 500) x 500 drawn with the world model's
+    seed), stored in the checkpoint; it is at least the same-input maximum, which by default
+    (--disagreement_reward True, the released form) counts the reward too."""
     morel = load_method("morel")
     _, data, state = model_state(morel, pendulum_model, pendulum_random, real_ratio=0.05)
-    means = np.asarray(state.model.predict(data.obs, data.action)[0], np.float64).reshape(-1, 5)
+    rows = dyn.released_rows(len(data.obs), seed=0)
+    assert len(rows) == len(data.obs) // 500 * 500 and state.model.disagreement_reward
+    means = np.asarray(state.model.predict(data.obs[rows], data.action[rows])[0], np.float64)
+    means = means.reshape(-1, 5)
     sq = (means**2).sum(1)
     brute = max(
         (sq[i : i + 2000, None] + sq[None] - 2 * means[i : i + 2000] @ means.T).max()
@@ -194,3 +275,85 @@ def test_released_critic_entropy_sign_is_a_negative_coefficient(hopper_random):
     q = state.critic.apply_fn(state.critic.params, batch.obs, batch.action)
     expected = ((q - target) ** 2).mean(1).sum()
     np.testing.assert_allclose(metrics["critic_loss"], expected, rtol=1e-5)
+
+
+# termination_fns.py's rules written out by hand, one row at a time (True: the rollout ends).
+def released_hopper(x):
+    not_done = np.isfinite(x).all() * np.abs(x[1:] < 100).all() * (x[0] > 0.7) * (abs(x[1]) < 0.2)
+    return not not_done
+
+
+def released_walker2d(x):
+    inside = np.logical_and(np.all(x > -100), np.all(x < 100))
+    return not (inside * (x[0] > 0.8) * (x[0] < 2.0) * (x[1] > -1.0) * (x[1] < 1.0))
+
+
+def released_halfcheetah(x):
+    return not np.logical_and(np.all(x > -100), np.all(x < 100))
+
+
+def released_ant(x):
+    return not (np.isfinite(x).all() * (x[0] >= 0.2) * (x[0] <= 1.0))
+
+
+RELEASED_BY_HAND = {  # environment, a dataset of it, the released rule its name selects
+    "Hopper-v5": ("mujoco/hopper/medium-v0", released_hopper),
+    "Walker2d-v5": ("mujoco/walker2d/medium-v0", released_walker2d),
+    "HalfCheetah-v5": ("mujoco/halfcheetah/medium-v0", released_halfcheetah),
+    "Ant-v5": ("mujoco/ant/medium-v0", released_ant),
+    "InvertedPendulum-v5": ("mujoco/invertedpendulum/medium-v0", lambda x: False),
+}
+
+
+def edge_rows(dim: int, seed: int = 0, n: int = 4000):
+    """Rows around every bound the rules test: z and the angle near their limits, other elements
+    near +-100 and beyond, a few non-finite."""
+    r = np.random.default_rng(seed)
+    x = r.choice([-150.0, -100.0, -99.0, 0.0, 99.0, 100.0, 150.0], (n, dim)) * (
+        r.random((n, dim)) < 0.1
+    )
+    x[:, 0] = r.choice([0.1, 0.2, 0.7, 0.75, 0.8, 1.0, 1.2, 2.0, 2.5, -150.0], n)
+    x[:, 1] = r.choice([-1.0, -0.5, -0.2, -0.1, 0.0, 0.1, 0.2, 0.9, 1.0, 150.0], n)
+    bad = r.integers(0, n, 40)
+    x[bad, r.integers(0, dim, 40)] = r.choice([np.nan, np.inf, -np.inf], 40)
+    return x.astype(np.float32)
+
+
+@pytest.mark.parametrize("env_id", sorted(RELEASED_BY_HAND))
+def test_released_termination_rule_is_termination_fns(env_id):
+    """`python algorithms/dynamics.py --termination released`: the rule its dataset's name selects
+    gives termination_fns.py's verdict on every row (Hopper's one-sided state check, the +-100
+    checks of Walker2d and HalfCheetah, the fixed indices, InvertedPendulum never ending: its name
+    holds "pendulum"), through the checkpoint's JSON; where it differs from the environment's own
+    check, some row shows it."""
+    dataset_id, by_hand = RELEASED_BY_HAND[env_id]
+    spec = gym.spec(env_id)
+    rule = json.loads(json.dumps(dyn.termination_rule(spec, dataset_id)))  # as the header holds it
+    assert not dyn.rule_problem(rule)
+    x = edge_rows(gym.make(spec).observation_space.shape[0])
+    got = np.asarray(dyn.terminated(rule, x))
+    np.testing.assert_array_equal(got, [by_hand(row) for row in x])
+    ours = np.asarray(dyn.terminated(dyn.termination_rule(spec), x))
+    assert (got != ours).any() == (env_id != "Ant-v5")  # Ant's is the environment's own check
+
+
+def test_released_rule_is_chosen_by_the_first_name_the_dataset_id_contains():
+    """termination_fns.py's order: "antmaze" takes Ant's rule, "halfcheetah" not the
+    "halfcheetahvel" one; a name with no rule kept here, or none at all, is refused in one line."""
+    spec = gym.spec("Ant-v5")
+    assert dyn.termination_rule(spec, "D4RL/antmaze/umaze-v1")["released"] == "ant"
+    assert dyn.termination_rule(spec, "mujoco/halfcheetah/expert-v0")["released"] == "halfcheetah"
+    assert dyn.termination_rule(spec, "D4RL/door/human-v2")["name"] == "never"
+    for name, why in (("mujoco/humanoid/medium-v0", "humanoid"), ("mujoco/pusher/x-v0", "None")):
+        with pytest.raises(SystemExit, match=f"no rule for '{name}'.*for it: {why}"):
+            dyn.termination_rule(spec, name)
+
+
+def test_released_rows_are_floor_n_over_500_batches_of_500_at_most_1000():
+    """The released statistic's rows: a seeded random floor(N / 500) x 500 of the dataset's, at most
+    500,000, without repeats; none below 500 rows (the released statistic is then 0)."""
+    for n, size in ((499, 0), (500, 500), (1234, 1000), (10**6 + 7, 500_000)):
+        rows = dyn.released_rows(n, 0)
+        assert len(rows) == len(set(rows.tolist())) == size and (rows < n).all()
+    assert (dyn.released_rows(1234, 0) == dyn.released_rows(1234, 0)).all()
+    assert (dyn.released_rows(1234, 0) != dyn.released_rows(1234, 1)).any()

@@ -486,18 +486,24 @@ class TestMOReL:
         target = soft_target(state, batch, k_critic)
         check_squared_error_critic(state, after, metrics, batch, target)
 
-    def test_disagreement_is_of_the_state_change_alone(self, pendulum_model, pendulum_random):
-        """The halting rule reads the elites' predicted state changes, not their rewards: rollouts
-        whose reward column alone disagrees wildly are not halted."""
+    def test_disagreement_is_of_the_state_change_alone_without_the_reward_column(
+        self, pendulum_model, pendulum_random
+    ):
+        """With the world model's --disagreement_reward False, the halting rule reads the elites'
+        predicted state changes, not their rewards: rollouts whose reward column alone disagrees
+        wildly are not halted. By default (the released form) the reward counts: they are."""
         morel = load_method("morel")
         args, state, data = model_based_state(morel, pendulum_model, pendulum_random)
-        wild = state._replace(
-            model=state.model.replace(out_std=state.model.out_std.at[-1].mul(1e6))
-        )
-        a, _ = morel.rollout(args, wild, data, jax.random.PRNGKey(5))
-        b, _ = morel.rollout(args, state, data, jax.random.PRNGKey(5))
-        assert not b.buffer.data.done[0, : int(b.buffer.sizes[0])].all()
-        np.testing.assert_array_equal(a.buffer.data.done, b.buffer.data.done)
+        reward_std = state.model.out_std.at[-1].mul(1e6)
+        for with_reward in (False, True):
+            model = state.model.replace(disagreement_reward=with_reward)
+            plain = state._replace(model=model)
+            wild = state._replace(model=model.replace(out_std=reward_std))
+            a, _ = morel.rollout(args, wild, data, jax.random.PRNGKey(5))
+            b, _ = morel.rollout(args, plain, data, jax.random.PRNGKey(5))
+            assert not b.buffer.data.done[0, : int(b.buffer.sizes[0])].all()
+            same = np.array_equal(a.buffer.data.done, b.buffer.data.done)
+            assert same != with_reward
 
 
 class TestCOMBO:
