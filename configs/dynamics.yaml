@@ -1,4 +1,4 @@
-# dynamics: the world model that mopo, morel and combo load (../shared/reference/hyperparameters.md, Dynamics row).
+# dynamics: the world model that mopo, morel and combo load (the paper's hyperparameter table, Dynamics row; docs/settings.md).
 # One model per dataset; nothing is swept. Train it: python algorithms/dynamics.py --dataset <id>
 # The sweep runner trains one with these settings when a model-based sweep finds none (unifloral_kit.sweep --dynamics_config).
 program: algorithms/dynamics.py

@@ -339,3 +339,16 @@ def test_the_install_puts_one_package_of_ours_on_the_path():
     assert top_level == ["unifloral_kit"]
     assert not {p.stem for p in (REPO / "algorithms").glob("*.py")} & set(top_level)
     assert Path(importlib.import_module("unifloral_kit").__file__).parent == REPO / "unifloral_kit"
+
+
+def test_no_tracked_file_cites_a_path_outside_the_repository():
+    """A user's clone holds only the repository: configs, docs and code cite the project's own docs
+    or the paper by name, never a folder beside the clone."""
+    files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True).stdout
+    outside = re.compile(r"\.\./(shared|reference)/")
+    cited = [
+        name
+        for name in files.split()
+        if (REPO / name).is_file() and outside.search((REPO / name).read_text(errors="ignore"))
+    ]
+    assert not cited, cited

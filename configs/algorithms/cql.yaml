@@ -1,4 +1,4 @@
-# cql: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
+# cql: fixed settings and swept ranges (the paper's table of prior methods' hyperparameters; docs/settings.md).
 # Local: python -m unifloral_kit.sweep configs/algorithms/cql.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/cql.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/cql.py

@@ -1,4 +1,4 @@
-# edac: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
+# edac: fixed settings and swept ranges (the paper's table of prior methods' hyperparameters; docs/settings.md).
 # Local: python -m unifloral_kit.sweep configs/algorithms/edac.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/edac.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/edac.py

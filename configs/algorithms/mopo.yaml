@@ -1,4 +1,4 @@
-# mopo: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
+# mopo: fixed settings and swept ranges (the paper's table of prior methods' hyperparameters; docs/settings.md).
 # Local: python -m unifloral_kit.sweep configs/algorithms/mopo.yaml --dataset <id> --runs P --workers W
 #   (uses the newest world model for the dataset in <results_dir>/dynamics/, training one first if there is none)
 # wandb: wandb sweep configs/algorithms/mopo.yaml  (train the world model first; set dataset below)

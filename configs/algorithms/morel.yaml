@@ -1,4 +1,4 @@
-# morel: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
+# morel: fixed settings and swept ranges (the paper's table of prior methods' hyperparameters; docs/settings.md).
 # Local: python -m unifloral_kit.sweep configs/algorithms/morel.yaml --dataset <id> --runs P --workers W
 #   (uses the newest world model for the dataset in <results_dir>/dynamics/, training one first if there is none)
 # wandb: wandb sweep configs/algorithms/morel.yaml  (train the world model first; set dataset below)

@@ -1,4 +1,4 @@
-# rebrac: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
+# rebrac: fixed settings and swept ranges (the paper's table of prior methods' hyperparameters; docs/settings.md).
 # Local: python -m unifloral_kit.sweep configs/algorithms/rebrac.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/rebrac.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/rebrac.py

@@ -1,4 +1,4 @@
-# sac_n: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
+# sac_n: fixed settings and swept ranges (the paper's table of prior methods' hyperparameters; docs/settings.md).
 # Local: python -m unifloral_kit.sweep configs/algorithms/sac_n.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/sac_n.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/sac_n.py

@@ -1,4 +1,4 @@
-# td3_bc: fixed settings and swept ranges (../shared/reference/hyperparameters.md).
+# td3_bc: fixed settings and swept ranges (the paper's table of prior methods' hyperparameters; docs/settings.md).
 # Local: python -m unifloral_kit.sweep configs/algorithms/td3_bc.yaml --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/algorithms/td3_bc.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/td3_bc.py

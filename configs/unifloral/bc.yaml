@@ -1,7 +1,7 @@
 # bc: BC as the released unified config: the deterministic actor's squared error only, no critic. algorithms/bc.py
 # is it with init default and bc_mean_over_actions true (tests/test_unifloral.py, STANDALONE).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/bc.yaml
+# method's config; docs/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/bc.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/bc.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

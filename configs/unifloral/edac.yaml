@@ -1,6 +1,6 @@
 # edac: EDAC as a unifloral config (algorithms/edac.py); diversity_coef is EDAC's eta.
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/edac.yaml
+# method's config; docs/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/edac.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/edac.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

@@ -1,7 +1,7 @@
 # iql: IQL as the paper's table sets it: AWR actor, expectile value network, and (IQL's eq. 6, not the table's False)
 # the V(s') critic target. algorithms/iql.py is this config with init default (tests/test_unifloral.py, STANDALONE).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/iql.yaml
+# method's config; docs/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/iql.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/iql.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

@@ -1,6 +1,6 @@
 # mobrac: MoBRAC, the paper's second new method: ReBRAC on MOPO's world-model rollouts; actor LayerNorm as the paper's config.
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/mobrac.yaml
+# method's config; docs/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/mobrac.yaml
 #   --dataset <id> --runs P --workers W  (trains the world model first if there is none)
 # wandb: wandb sweep configs/unifloral/mobrac.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

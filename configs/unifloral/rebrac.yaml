@@ -1,7 +1,7 @@
 # rebrac: ReBRAC as the paper's table sets it (actor LayerNorm on, like td3_awr and mobrac). algorithms/rebrac.py, the
 # released file and CORL's have no actor LayerNorm: this config with actor_ln false (tests/test_unifloral.py, STANDALONE).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/rebrac.yaml
+# method's config; docs/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/rebrac.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/rebrac.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

@@ -1,6 +1,6 @@
 # sac_n: SAC-N as a unifloral config (algorithms/sac_n.py).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/sac_n.yaml
+# method's config; docs/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/sac_n.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/sac_n.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

@@ -1,6 +1,6 @@
 # td3_awr: TD3-AWR, the paper's first new method: ReBRAC with an AWR-weighted actor BC term (IQL's temperature and expectile ranges); actor LayerNorm as the paper's config.
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/td3_awr.yaml
+# method's config; docs/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/td3_awr.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/td3_awr.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py

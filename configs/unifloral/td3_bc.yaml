@@ -2,7 +2,7 @@
 # summed over action dimensions (the released unified file); algorithms/td3_bc.py is this config with init default and
 # bc_mean_over_actions true (tests/test_unifloral.py, STANDALONE).
 # Every switch of algorithms/unifloral.py is set here; `values` are the swept ranges (those of the standalone
-# method's config; ../shared/reference/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/td3_bc.yaml
+# method's config; docs/unifloral.md). Local: python -m unifloral_kit.sweep configs/unifloral/td3_bc.yaml
 #   --dataset <id> --runs P --workers W
 # wandb: wandb sweep configs/unifloral/td3_bc.yaml  (then wandb agent <sweep id>; set dataset below)
 program: algorithms/unifloral.py
