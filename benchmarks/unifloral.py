@@ -20,7 +20,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from helpers import unifloral_args  # noqa: E402
+from helpers import unifloral_args, unifloral_config_args  # noqa: E402
 
 from unifloral_kit.methods import load_method  # noqa: E402
 
@@ -28,6 +28,7 @@ from unifloral_kit.methods import load_method  # noqa: E402
 @dataclass
 class Bench:
     methods: tuple[str, ...] = ("bc", "td3_bc", "iql", "rebrac", "sac_n", "edac")
+    new_methods: tuple[str, ...] = ("td3_awr", "mobrac")  # configs with no standalone file
     dataset: str | None = None  # default: the methods' default (the embedded dataset)
     chunk_updates: int = 200  # updates per compiled lax.scan call
     repeats: int = 3  # timed calls per program, interleaved
@@ -69,6 +70,21 @@ def main(bench: Bench):
             f"ratio {rates[1] / rates[0]:.2f}",
             flush=True,
         )
+    for name in bench.new_methods:  # the config's fixed settings, the Args' defaults elsewhere
+        uni = load_method("unifloral")
+        args = unifloral_config_args(name, **({"dataset": bench.dataset} if bench.dataset else {}))
+        data, _ = uni.load_dataset(args.dataset)
+        obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]
+        chunk, state = compiled_chunk(
+            uni, args, jax.device_put(data), obs_dim, action_dim, bench.chunk_updates
+        )
+        times = []
+        for r in range(bench.repeats):
+            t0 = time.time()
+            jax.block_until_ready(chunk(state, jax.random.PRNGKey(2 + r)))
+            times.append(time.time() - t0)
+        rows.append((name, float("nan"), bench.chunk_updates / np.median(times)))
+        print(f"{name:8s} unifloral {rows[-1][2]:8.1f} updates/s (no standalone file)", flush=True)
     print("\n| method | standalone, updates/s | unifloral, updates/s | ratio |\n|---|---|---|---|")
     for name, a, b in rows:
         print(f"| {name} | {a:.1f} | {b:.1f} | {b / a:.2f} |")

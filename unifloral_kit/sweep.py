@@ -20,9 +20,11 @@ import concurrent.futures as cf
 import contextlib
 import dataclasses
 import hashlib
+import importlib.util
 import io
 import json
 import os
+import queue
 import shutil
 import subprocess
 import sys
@@ -64,6 +66,7 @@ class SweepArgs:
     # model-based methods: settings of the world model trained if missing
     dynamics_config: str = "configs/dynamics.yaml"
     pack: int = 1  # runs per program (runner's --num_policies): only seeds, floats differ
+    devices: str | None = None  # GPUs the local executors share out, e.g. 0,2 (default: every GPU)
 
 
 class ConfigError(SystemExit):
@@ -226,7 +229,80 @@ WITH_PARENT = (
 )
 
 
-def execute(program: Path, assignments: dict, results_dir: Path, log: Path) -> int:
+# The GPU memory-fraction variables JAX reads (the second: the older name; both set: an error).
+MEM_FRACTION = ("XLA_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_MEM_FRACTION")
+MEMORY_VARIABLES = (*MEM_FRACTION, "XLA_PYTHON_CLIENT_PREALLOCATE", "XLA_PYTHON_CLIENT_ALLOCATOR")
+
+
+def gpu_ids() -> list[str]:
+    """The GPUs this machine's processes may use: CUDA_VISIBLE_DEVICES's entries where it is set,
+    else every GPU nvidia-smi lists; none without it. Read without importing JAX, which would take
+    GPU memory in the sweep's own process."""
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        return [d.strip() for d in visible.split(",") if d.strip() not in ("", "-1")]
+    if not shutil.which("nvidia-smi"):
+        return []
+    query = ["nvidia-smi", "--query-gpu=index", "--format=csv,noheader"]
+    out = subprocess.run(query, capture_output=True, text=True)
+    return out.stdout.split() if out.returncode == 0 else []
+
+
+def mem_fraction_variable() -> str:
+    """The memory-fraction variable the installed jaxlib reads (the newer name if it knows it)."""
+    spec = importlib.util.find_spec("jaxlib")
+    source = Path(spec.origin).with_name("xla_client.py") if spec and spec.origin else None
+    knows_new = source is not None and source.exists() and MEM_FRACTION[0] in source.read_text()
+    return MEM_FRACTION[0] if knows_new else MEM_FRACTION[1]
+
+
+def worker_environments(workers: int, gpus: list[str], env: dict) -> tuple[list[dict], str]:
+    """What each of `workers` processes adds to its environment, and the line saying it: worker i
+    sees GPU i mod G alone (CUDA_VISIBLE_DEVICES); where k > 1 workers share a GPU, each
+    preallocates floor(90 / k)% of its memory, unless `env` already sets JAX's memory variables.
+    No GPU: nothing is added and nothing said."""
+    if not gpus:
+        return [{} for _ in range(workers)], ""
+    on = [gpus[i % len(gpus)] for i in range(workers)]
+    sharing = {g: on.count(g) for g in gpus}
+    user_set = [v for v in MEMORY_VARIABLES if v in env]
+    fraction = mem_fraction_variable()
+    envs = [{"CUDA_VISIBLE_DEVICES": g} for g in on]
+    for e in envs:
+        k = sharing[e["CUDA_VISIBLE_DEVICES"]]
+        if k > 1 and not user_set:
+            e[fraction] = f"{(90 // k) / 100:.2f}"
+    most, idle = max(sharing.values()), [g for g in gpus if not sharing[g]]
+    line = (
+        f"[sweep] {plural(workers, 'worker')} on {plural(len(gpus), 'GPU')} ({', '.join(gpus)}): "
+    )
+    if most == 1:
+        unused = f", {plural(len(idle), 'GPU')[2:]} {', '.join(idle)} idle" if idle else ""
+        return envs, f"{line}1 per GPU{unused}"
+    per = f"{most} per GPU" if min(sharing.values()) == most else f"up to {most} per GPU"
+    memory = f"memory as {user_set[0]} sets it" if user_set else f"{90 // most}% of memory each"
+    return envs, f"{line}{per}, {memory}"
+
+
+def plural(n: int, noun: str) -> str:
+    return f"{n} {noun}{'s' * (n != 1)}"
+
+
+def device_plan(args, workers: int) -> list[dict]:
+    """Each worker's environment additions, from --devices or the machine's GPUs (said once)."""
+    gpus = [d.strip() for d in args.devices.split(",")] if args.devices else gpu_ids()
+    if args.devices and not all(gpus):
+        raise ConfigError(f"error: --devices {args.devices!r} must be GPU ids, e.g. 0,2")
+    envs, line = worker_environments(workers, gpus, os.environ)
+    if line:
+        print(line, flush=True)
+    return envs
+
+
+def execute(
+    program: Path, assignments: dict, results_dir: Path, log: Path, env: dict | None = None
+) -> int:
+    """One run through the runner, its output to `log`, `env` added to its environment."""
     argv = [x for k, v in assignments.items() for x in (f"--{k}", *cli_value(v).split(" "))]
     with open(log, "w") as f:
         return subprocess.run(
@@ -247,6 +323,7 @@ def execute(program: Path, assignments: dict, results_dir: Path, log: Path) -> i
             stdout=f,
             stderr=subprocess.STDOUT,
             cwd=REPO,
+            env={**os.environ, **(env or {})},
         ).returncode
 
 
@@ -321,8 +398,10 @@ def submit(
         executor.update_parameters(
             slurm_partition=args.slurm_partition, slurm_array_parallelism=args.workers
         )
+    n = len(todo)  # submitit's local executor starts every job at once; SLURM places its own
+    envs = device_plan(args, n) if args.executor == "local" else [None] * n
     jobs = executor.map_array(
-        execute, [program] * len(todo), [a for _, a in todo], [results_dir] * len(todo), logs
+        execute, [program] * n, [a for _, a in todo], [results_dir] * n, logs, envs
     )
     print(
         f"[sweep] submitted {len(jobs)} runs to {args.executor}: job ids "
@@ -462,13 +541,21 @@ def sweep(args: SweepArgs) -> dict:
     if args.executor != "subprocess":
         return submit(args, program, algorithm, [(k, a) for k, a, _ in jobs], results_dir, skipped)
     done, failed, start = 0, [], time.time()
+    slots = queue.Queue()  # a worker's environment (its GPU), held while it trains a run
+    for env in device_plan(args, min(args.workers, len(jobs)) if jobs else 0):
+        slots.put(env)
+
+    def run_on_a_slot(k, a):
+        env = slots.get()
+        try:
+            return execute(
+                program, a, results_dir, results_dir / "logs" / f"{algorithm}-{k}.log", env
+            )
+        finally:
+            slots.put(env)
+
     with cf.ThreadPoolExecutor(args.workers) as pool:
-        futures = {
-            pool.submit(
-                execute, program, a, results_dir, results_dir / "logs" / f"{algorithm}-{k}.log"
-            ): (k, runs)
-            for k, a, runs in jobs
-        }
+        futures = {pool.submit(run_on_a_slot, k, a): (k, runs) for k, a, runs in jobs}
         for fut in cf.as_completed(futures):
             job, runs = futures[fut]
             log = results_dir / "logs" / f"{algorithm}-{job}.log"
