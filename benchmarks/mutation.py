@@ -32,9 +32,15 @@ survivor at once ("no test runs this line"); a line only run while a module is i
 an evaluation's environment server) runs the target's tests in TESTS. `curated` runs TESTS
 itself. Each mutant runs in its own copy of the repository, --workers at a time; it is killed
 when a test fails or errors or its tests run past twice their measured seconds plus a minute.
-Survivors are looked up in mutants.yaml's `equivalent` list (mutants that cannot change any
-output, with the reason). Results go to --out/<target>-<kind>.json (kept in the repository: the
-table is built from them).
+`given` runs --tests for every mutant. Survivors are looked up in mutants.yaml's `equivalent` list
+(mutants that cannot change any output, with the reason).
+
+Results go to --out/<target>-<kind>.jsonl (kept in the repository: the table is built from them):
+a first line with the target's mutant count, then one line per mutant, appended (and synced) the
+moment its outcome is decided. The same command run again skips the mutants already decided
+(killed, survived or timed out; a harness error is tried again), so an interrupted run loses at
+most the mutants in flight. A mutant is identified by its target, line, operator and mutated line;
+a later line for the same mutant (a --rerun's) replaces the earlier one.
 """
 
 import dataclasses
@@ -264,7 +270,8 @@ class Options:
     targets: tuple[str, ...] = tuple(TARGETS)  # method files, kit.<module>s and shared.<block>s
     collect: bool = False  # record which test runs which line (the whole suite under coverage)
     collect_tests: tuple[str, ...] = ()  # with --collect: only these tests, added to the map
-    selection: Literal["coverage", "curated"] = "coverage"  # the tests a mutant runs (above)
+    selection: Literal["coverage", "curated", "given"] = "coverage"  # the tests a mutant runs
+    tests: tuple[str, ...] = ()  # --selection given: the tests every mutant runs
     workers: int = 2  # mutants tested at once, each in its own copy of the repository
     budget_s: float = 120.0  # at most this many measured test seconds a mutant, per tier
     learning_tests: bool = False  # also the slow tests that run the line (after the fast ones)
@@ -272,8 +279,10 @@ class Options:
     seed: int = 0  # the sample's seed
     out: str = "benchmarks/mutation-results"  # one JSON file per (target, kind)
     table_only: bool = False  # only rebuild docs/testing.md's table from the saved results
+    table: bool = True  # rewrite docs/testing.md's table from --out's results at the end
     rerun: str | None = None  # only mutants saved in this results folder whose outcome ...
     rerun_if: str = "^survived"  # ... matches this regex ("killed tests/test_terms": by that file)
+    # (a survivor mutants.yaml lists as equivalent is not rerun)
 
 
 @dataclass
@@ -572,6 +581,8 @@ def import_time_lines(source: str) -> frozenset[int]:
 
 
 def plan(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> Plan:
+    if opts.selection == "given":  # --tests, as they are
+        return Plan([], list(opts.tests), (0.0, 0.0), len(opts.tests))
     if cover is None:  # --selection curated: one run of TESTS, in its own order
         return Plan([], curated(mutant.target, work, opts.learning_tests), (0.0, 0.0), 0)
     found = set()
@@ -612,9 +623,11 @@ def run_tests(work: Path, tests: list[str], fast: bool, timeout_s: float) -> tup
         return "timeout", ""
     if out.returncode == 0:
         return "survived", ""
-    if out.returncode not in (1, 2):  # 2: a test module no longer imports (a kill)
-        return "error", f"pytest exit {out.returncode}: {out.stdout.strip()[-300:]}"
     failed = re.search(r"^(?:FAILED|ERROR) (\S+)", out.stdout, re.M)
+    # 2 or 4 with an ERROR line: a test module no longer imports (a kill; 4 when a named test of
+    # it can then not be found)
+    if out.returncode not in (1, 2) and not (out.returncode == 4 and failed):
+        return "error", f"pytest exit {out.returncode}: {out.stdout.strip()[-300:]}"
     return "killed", failed.group(1) if failed else f"pytest exit {out.returncode}"
 
 
@@ -653,10 +666,11 @@ def make_workdir(root: Path, index: int) -> Path:
     return work
 
 
-def test_mutants(mutants: list[Mutant], opts: Options) -> None:
+def test_mutants(mutants: list[Mutant], opts: Options, record=lambda m: None) -> None:
     """Every mutant's tests, `opts.workers` copies of the repository at a time, after each
-    target's unmutated tests pass in a copy (its three fastest with coverage, all in curated)."""
-    cover = None
+    target's unmutated tests pass in a copy (its three fastest with coverage, all in curated);
+    `record(mutant)` the moment each is decided."""
+    cover = {} if opts.selection == "given" else None
     if opts.selection == "coverage":
         if not (COVERAGE / "lines.json").exists():
             raise SystemExit("error: no coverage map: run `benchmarks/mutation.py --collect True`")
@@ -664,31 +678,32 @@ def test_mutants(mutants: list[Mutant], opts: Options) -> None:
     root = Path(tempfile.mkdtemp(prefix="unifloral-mutation-"))
     free = [make_workdir(root, i) for i in range(opts.workers)]
     lock, done, start = threading.Lock(), [0], time.time()
+    totals = {
+        t: sum(m.target == t for m in mutants) for t in dict.fromkeys(m.target for m in mutants)
+    }
+    finished = {t: [] for t in totals}  # per target: its decided mutants
 
     def one(mutant: Mutant):
         with lock:
             work = free.pop()
         try:
             test_mutant(mutant, cover, opts, work)
+            mutant.equivalent = equivalent_reason(mutant) if mutant.outcome == "survived" else None
         finally:
             with lock:
                 free.append(work)
+                if mutant.outcome in DECIDED:
+                    record(mutant)
                 done[0] += 1
-                rate = done[0] / (time.time() - start)
-                eta = (len(mutants) - done[0]) / rate / 60
-                print(
-                    f"[mutation] {done[0]}/{len(mutants)} {mutant.target}:{mutant.line} "
-                    f"{mutant.models} {mutant.outcome} {mutant.killed_by} [{mutant.tests}] "
-                    f"({mutant.seconds:.0f} s) | ETA {eta:.0f} min",
-                    flush=True,
-                )
+                print(progress(mutant, finished, totals, done[0], len(mutants), start), flush=True)
 
     def baseline(target: str):  # the unmutated copy must pass the tests the target's mutants run
         with lock:
             work = free.pop()
         try:
-            tests = baseline_tests(target, [m for m in mutants if m.target == target], cover, work)
-            outcome, failed = run_tests(work, tests, cover is not None, 900)
+            mine = [m for m in mutants if m.target == target]
+            tests = baseline_tests(target, mine, cover, work, opts.tests)
+            outcome, failed = run_tests(work, tests, bool(cover), 900)
         finally:
             with lock:
                 free.append(work)
@@ -706,10 +721,30 @@ def test_mutants(mutants: list[Mutant], opts: Options) -> None:
             print(f"[mutation] harness error on {m.target}:{m.line} ({m.killed_by})")
 
 
-def baseline_tests(target: str, mutants: list[Mutant], cover: dict | None, work: Path) -> list:
+def progress(mutant: Mutant, finished: dict, totals: dict, done: int, total: int, start: float):
+    """One line per decided mutant: its outcome; its target's mutants done / total and kills so
+    far; every target's mean seconds a mutant and the run's ETA."""
+    finished[mutant.target].append(mutant)
+    mine = finished[mutant.target]
+    kills = sum(m.outcome in ("killed", "timeout") for m in mine)
+    mean = (time.time() - start) / done
+    eta = (total - done) * mean / 60
+    return (
+        f"[mutation] {mutant.target}:{mutant.line} {mutant.models} {mutant.outcome} "
+        f"{mutant.killed_by} [{mutant.tests}] ({mutant.seconds:.0f} s) | {mutant.target} "
+        f"{len(mine)}/{totals[mutant.target]}, {kills} killed | all {done}/{total}, "
+        f"{mean:.0f} s a mutant, ETA {eta:.0f} min"
+    )
+
+
+def baseline_tests(
+    target: str, mutants: list[Mutant], cover: dict | None, work: Path, opts_tests=()
+) -> list:
     """The three fastest fast-tier tests that run any of the mutated lines (curated: TESTS)."""
     if cover is None:
         return curated(target, work, learning=False)
+    if not cover:  # --selection given
+        return list(opts_tests)
     found = {
         i
         for m in mutants
@@ -720,17 +755,59 @@ def baseline_tests(target: str, mutants: list[Mutant], cover: dict | None, work:
     return [cover["tests"][i] for i in sorted(found, key=lambda i: cover["seconds"][i])[:3]]
 
 
-def save(mutants: list[Mutant], path: Path, population: int, merge: bool) -> dict:
-    """Write the mutants' results; with `merge` (a rerun), they replace the same mutants' rows."""
+DECIDED = ("killed", "survived", "timeout")  # outcomes a rerun of the command keeps
+
+
+def row_key(row: dict) -> tuple:
+    """A mutant's identity in the results: its target, line, operator and mutated line."""
+    return row["target"], row["line"], row["models"], row["mutated"]
+
+
+def results_path(out: Path, target: str, kind: str) -> Path:
+    return out / f"{target}-{kind}.jsonl"
+
+
+def read_results(path: Path) -> dict | None:
+    """{"population": n, "rows": [...]} of a results file, a later line for the same mutant
+    replacing an earlier one; a last line cut short by an interrupted write is dropped."""
+    if not path.exists():
+        return None
+    lines, rows, population = path.read_text().splitlines(), {}, 0
+    for i, line in enumerate(lines):
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                break
+            raise SystemExit(f"error: {path}:{i + 1} is not a JSON line") from None
+        if "population" in entry:
+            population = entry["population"]
+        else:
+            rows[row_key(entry)] = entry
+    return {"population": population, "rows": list(rows.values())}
+
+
+def start_results(path: Path, current: set) -> set:
+    """The results file with the target's mutant count first and the decided rows of its current
+    mutants kept (a row of code since changed is dropped), rewritten atomically; returns their
+    keys, which this run skips."""
+    saved, population = read_results(path) or {"rows": []}, len(current)
+    kept = [r for r in saved["rows"] if r["outcome"] in DECIDED and row_key(r) in current]
     path.parent.mkdir(parents=True, exist_ok=True)
-    rows = [{k: v for k, v in asdict(m).items() if k != "edits"} for m in mutants]
-    key = lambda r: (r["line"], r["mutated"], r["models"])  # noqa: E731
-    new = {key(r): r for r in rows}
-    old = json.loads(path.read_text())["rows"] if merge and path.exists() else []
-    merged = [new.pop(key(r), r) for r in old] + list(new.values())
-    saved = {"population": population, "rows": merged}
-    path.write_text(json.dumps(saved, indent=1) + "\n")
-    return saved
+    lines = [json.dumps({"population": population}), *map(json.dumps, kept)]
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(f"{line}\n" for line in lines))
+    os.replace(tmp, path)
+    return {row_key(r) for r in kept}
+
+
+def append_result(path: Path, mutant: Mutant) -> None:
+    """One line for a decided mutant, appended and synced to disk before the next is tested."""
+    row = {k: v for k, v in asdict(mutant).items() if k != "edits"}
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -787,8 +864,8 @@ def load(out: Path) -> dict:
     """target-kind -> saved results, each survivor's reason from mutants.yaml as it stands."""
     fields = {f.name for f in dataclasses.fields(Mutant)}
     results = {}
-    for p in sorted(out.glob("*.json")):
-        saved = json.loads(p.read_text())
+    for p in sorted(out.glob("*.jsonl")):
+        saved = read_results(p)
         for r in saved["rows"]:
             survivor = Mutant(**{k: v for k, v in r.items() if k in fields})
             r["equivalent"] = equivalent_reason(survivor) if r["outcome"] == "survived" else None
@@ -850,23 +927,29 @@ def write_table(out: Path) -> None:
     DOCS.write_text(f"{head}{begin}\n{table(out)}\n{end}{rest.split(end)[1]}")
 
 
+def fields(row: dict) -> dict:
+    """A saved row's Mutant fields."""
+    names = {f.name for f in dataclasses.fields(Mutant)}
+    return {k: v for k, v in row.items() if k in names}
+
+
 def chosen_mutants(opts: Options) -> dict[str, tuple[list[Mutant], int]]:
-    """target -> (its mutants to test, how many it has): the sample, or a rerun's."""
+    """target -> (its mutants to test, the keys of all it has): the sample, or a rerun's."""
     make = catalogue_mutants if opts.kind == "catalogue" else tool_mutants
     chosen = {}
     for target in opts.targets:
         every = make(target)
         mutants = stratified_sample(every, opts.sample, opts.seed) if opts.kind == "tool" else every
         if opts.rerun:  # e.g. the learning tests on what the fast tests left
-            path = REPO / opts.rerun / f"{target}-{opts.kind}.json"
-            rows = json.loads(path.read_text())["rows"] if path.exists() else []
+            saved = read_results(results_path(REPO / opts.rerun, target, opts.kind))
             keep = {
-                (r["line"], r["mutated"], r["models"])
-                for r in rows
+                row_key(r)
+                for r in (saved or {"rows": []})["rows"]
                 if re.search(opts.rerun_if, f"{r['outcome']} {r['killed_by']}")
+                and not (r["outcome"] == "survived" and equivalent_reason(Mutant(**fields(r))))
             }
-            mutants = [m for m in every if (m.line, m.mutated, m.models) in keep]
-        chosen[target] = (mutants, len(every))
+            mutants = [m for m in every if row_key(asdict(m)) in keep]
+        chosen[target] = (mutants, {row_key(asdict(m)) for m in every})
     return chosen
 
 
@@ -879,22 +962,29 @@ def main(opts: Options) -> None:
             if target not in TESTS:
                 raise SystemExit(f"error: unknown target {target!r}; one of {', '.join(TARGETS)}")
         chosen = chosen_mutants(opts)
-        mutants = [m for ms, _ in chosen.values() for m in ms]
-        print(f"[mutation] {len(mutants)} {opts.kind} mutants of {', '.join(opts.targets)}")
-        test_mutants(mutants, opts)
-        for m in mutants:
-            m.equivalent = equivalent_reason(m) if m.outcome == "survived" else None
-        for target, (ms, population) in chosen.items():
-            path = out / f"{target}-{opts.kind}.json"
-            saved = save(ms, path, population, merge=bool(opts.rerun))
+        paths, todo = {}, []
+        for target, (ms, current) in chosen.items():
+            paths[target] = results_path(out, target, opts.kind)
+            decided = start_results(paths[target], current)
+            if opts.rerun:  # a rerun tests its mutants again; their new lines replace the old
+                decided = set()
+            left = [m for m in ms if row_key(asdict(m)) not in decided]
+            print(f"[mutation] {target}: {len(ms) - len(left)} of {len(ms)} already decided")
+            todo += left
+        print(f"[mutation] {len(todo)} {opts.kind} mutants to test of {', '.join(opts.targets)}")
+        test_mutants(todo, opts, lambda m: append_result(paths[m.target], m))
+        for target, (ms, _) in chosen.items():
+            saved = read_results(paths[target])
             killed, equivalent, survived = counts(saved["rows"])
-            seconds = sum(m.seconds for m in ms) / max(len(ms), 1)
+            mine = [m for m in todo if m.target == target]
+            seconds = sum(m.seconds for m in mine) / max(len(mine), 1)
             print(
                 f"[mutation] {target} {opts.kind}: {killed} killed, {equivalent} equivalent, "
                 f"{survived} survived of {len(saved['rows'])} ({seconds:.1f} s a mutant)"
             )
-    write_table(out)
-    print(f"[mutation] table written to {DOCS.relative_to(REPO)}")
+    if opts.table or opts.table_only:
+        write_table(out)
+        print(f"[mutation] table written to {DOCS.relative_to(REPO)}")
 
 
 if __name__ == "__main__":

@@ -89,3 +89,66 @@ def test_tests_added_to_the_map_join_the_lines_they_run():
     merged = mutation.merged_map(old, new)
     assert merged["tests"] == ["t::a", "t::b"] and merged["slow"] == [False, True]
     assert merged["lines"] == {"f.py": {"3": [-1, 0, 1]}}
+
+
+def test_results_are_read_last_line_wins_and_a_cut_last_line_is_dropped(tmp_path):
+    """A results file: the count first, then a line per decided mutant; a --rerun's later line
+    replaces the earlier one; a last line cut short by an interrupted write is dropped; a new run
+    keeps only the decided rows of mutants the target still has."""
+    path = tmp_path / "kit.records-tool.jsonl"
+    a, b, c = (mutation.Mutant("kit.records", "tool", i, "x", f"y{i}", "op") for i in (1, 2, 3))
+    a.outcome, b.outcome, c.outcome = "survived", "killed", "error"
+    keys = {mutation.row_key(mutation.asdict(m)) for m in (a, b, c)}
+    assert mutation.start_results(path, keys) == set()
+    for m in (a, b, c):
+        mutation.append_result(path, m)
+    a.outcome = "killed"  # its rerun
+    mutation.append_result(path, a)
+    path.write_text(path.read_text() + '{"target": "kit.rec')  # cut short
+    saved = mutation.read_results(path)
+    assert saved["population"] == 3
+    assert {(r["line"], r["outcome"]) for r in saved["rows"]} == {
+        (1, "killed"),
+        (2, "killed"),
+        (3, "error"),
+    }
+    still = keys - {mutation.row_key(mutation.asdict(b))}  # b's line has since changed
+    decided = mutation.start_results(path, still)
+    assert decided == {mutation.row_key(mutation.asdict(a))}  # the error is tried again
+    assert [r["line"] for r in mutation.read_results(path)["rows"]] == [1]
+    assert mutation.read_results(path)["population"] == 2
+
+
+@pytest.mark.slow
+def test_a_run_killed_midway_resumes_and_loses_only_the_mutants_in_flight(tmp_path):
+    """The harness killed (SIGKILL, its pytest too) once a mutant is decided: the same command
+    again skips every mutant already decided and tests the rest, so each mutant of the sample
+    is decided exactly once and the first run's results are kept as they were."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "results"
+    test = "tests/test_protocol.py::test_a_record_whose_episodes_disagree_with_its_meta_is_refused"
+    cmd = [sys.executable, "benchmarks/mutation.py", "--kind", "tool", "--targets", "kit.records"]
+    cmd += ["--sample", "4", "--selection", "given", "--tests", test, "--workers", "1"]
+    cmd += ["--out", str(out), "--table", "False"]
+    path = out / "kit.records-tool.jsonl"
+    first = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL)
+    deadline = time.time() + 600
+    while not (path.exists() and len(path.read_text().splitlines()) >= 2):
+        assert first.poll() is None and time.time() < deadline, "no mutant decided"
+        time.sleep(0.5)
+    os.killpg(first.pid, signal.SIGKILL)
+    first.wait()
+    before = mutation.read_results(path)["rows"]
+    assert 1 <= len(before) < 4
+    second = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
+    assert f"kit.records: {len(before)} of 4 already decided" in second.stdout
+    lines = [json.loads(line) for line in path.read_text().splitlines()[1:]]
+    assert len(lines) == len({mutation.row_key(r) for r in lines}) == 4  # each tested once
+    assert all(r["outcome"] in mutation.DECIDED for r in lines)
+    assert lines[: len(before)] == before
