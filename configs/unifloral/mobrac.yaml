@@ -60,6 +60,9 @@ parameters:
   rollout_batch_size: {value: 50000}
   model_retain_epochs: {value: 5}
   rollout_buffer: {value: fifo}
+  rollout_past_terminal: {value: false}
+  rollout_nonfinite: {value: drop}
+  rollout_clip: {value: true}
   real_ratio: {value: 0.05}
   rollout_length:
     values: [1, 5]
