@@ -99,9 +99,7 @@ class Args:
     rollout_buffer: Literal["fifo", "released"] = "fifo"  # released: zeros, the newest last
     rollout_past_terminal: bool = False  # True (released): step on from terminal states, store all
     rollout_nonfinite: Literal["drop", "store"] = "drop"  # store (released): non-finite steps too
-    rollout_clip: bool = (
-        True  # rollout actions clipped to [-1, 1] (False, released: the raw sample)
-    )
+    rollout_clip: bool = True  # actions clipped to [-1, 1] (False, released: the raw sample)
     real_ratio: float = 0.05  # fraction of each batch from the dataset; the rest from the model
     penalty_coef: float = 0.5  # eta: reward penalty per unit of model uncertainty
     penalty_type: Literal["max_std", "ensemble_std"] = "max_std"  # u(s, a): largest elite std
