@@ -1,5 +1,6 @@
 """The evaluation protocol: configs, the sweep runner, UCB tuning-budget curves and their CIs."""
 
+import inspect
 import json
 import shutil
 from pathlib import Path
@@ -465,3 +466,57 @@ def test_slurm_off_a_cluster_says_what_to_use_instead(sweep_config, tmp_path):
             )
         )
     assert "\n" not in str(e.value) and not (tmp_path / "r" / "submitit").exists()
+
+
+def test_the_bandits_defaults_are_the_protocols():
+    """K = 8 policies, B = 1,000 repeats of 200 pulls, UCB's alpha 2, a 95% interval from 1,000
+    bootstrap resamples, seed 0; the table's budgets 1, 5, 10, 20, 50 and 100 pulls; the Python
+    API the same."""
+    args = bandit.BanditArgs()
+    assert (args.policies, args.repeats, args.max_pulls, args.ucb_alpha) == (8, 1000, 200, 2.0)
+    assert (args.confidence, args.bootstrap, args.seed) == (0.95, 1000, 0)
+    assert bandit.TABLE_PULLS == (1, 5, 10, 20, 50, 100)
+    api = inspect.signature(bandit.bootstrap_bandit_trials).parameters
+    defaults = {k: p.default for k, p in api.items() if p.default is not inspect.Parameter.empty}
+    assert defaults == dict(
+        num_subsample=8,
+        num_repeats=1000,
+        max_pulls=200,
+        ucb_alpha=2.0,
+        n_bootstraps=1000,
+        confidence=0.95,
+        seed=0,
+    )
+
+
+def test_ucb_pulls_the_arm_of_the_largest_mean_plus_sqrt_alpha_ln_t_plus_1_over_n():
+    """Deterministic rewards, every arm once in a random order, then each pull by hand: after t
+    pulls the arm maximising mean + sqrt(2 ln(t + 1) / n) (no ties with these rewards)."""
+    values = np.array([0.0, 0.9, 1.3])
+    _, pulled, _ = curves_for([[v] for v in values], policies=3, max_pulls=40, repeats=5)
+    for row in pulled:
+        pulls, sums = np.zeros(3), np.zeros(3)
+        for t, arm in enumerate(row):
+            if t >= 3:
+                ucb = sums / pulls + np.sqrt(2.0 * np.log(t + 1) / pulls)
+                assert arm == np.argmax(ucb), (t, row)
+            pulls[arm] += 1
+            sums[arm] += values[arm]
+        assert pulls.min() >= 1
+
+
+def test_the_interval_is_the_percentile_bootstrap_of_the_mean_at_the_asked_level():
+    """The (1 - c) / 2 and (1 + c) / 2 percentiles of the means of repeats resampled with
+    replacement, for every pull count; the level must be in (0, 1)."""
+    curves = np.random.default_rng(3).normal(size=(50, 4))
+    for confidence in (0.5, 0.9):
+        low, high = bandit.bootstrap_ci(curves, confidence, 2000, np.random.default_rng(7))
+        rng = np.random.default_rng(7)
+        weights = rng.multinomial(50, np.full(50, 1 / 50), size=2000)
+        means = weights @ curves / 50
+        tail = (1 - confidence) / 2
+        np.testing.assert_allclose(low, np.quantile(means, tail, axis=0))
+        np.testing.assert_allclose(high, np.quantile(means, 1 - tail, axis=0))
+    for bad in (0.0, 1.0, 1.5):
+        with pytest.raises(SystemExit, match="0 < --confidence < 1"):
+            bandit.run(bandit.BanditArgs(confidence=bad))
