@@ -122,8 +122,9 @@ def test_results_are_read_last_line_wins_and_a_cut_last_line_is_dropped(tmp_path
 @pytest.mark.slow
 def test_a_run_killed_midway_resumes_and_loses_only_the_mutants_in_flight(tmp_path):
     """The harness killed (SIGKILL, its pytest too) once a mutant is decided: the same command
-    again skips every mutant already decided and tests the rest, so each mutant of the sample
-    is decided exactly once and the first run's results are kept as they were."""
+    again skips every mutant already decided and tests the rest, so each mutant is decided
+    exactly once and the first run's results are kept as they were (kit.records' catalogue, one
+    given test)."""
     import json
     import os
     import signal
@@ -132,23 +133,28 @@ def test_a_run_killed_midway_resumes_and_loses_only_the_mutants_in_flight(tmp_pa
 
     out = tmp_path / "results"
     test = "tests/test_protocol.py::test_a_record_whose_episodes_disagree_with_its_meta_is_refused"
-    cmd = [sys.executable, "benchmarks/mutation.py", "--kind", "tool", "--targets", "kit.records"]
-    cmd += ["--sample", "4", "--selection", "given", "--tests", test, "--workers", "1"]
-    cmd += ["--out", str(out), "--table", "False"]
-    path = out / "kit.records-tool.jsonl"
+    cmd = [sys.executable, "benchmarks/mutation.py", "--kind", "catalogue"]
+    cmd += ["--targets", "kit.records", "--selection", "given", "--tests", test]
+    cmd += ["--workers", "1", "--out", str(out), "--table", "False"]
+    paths = [out / "kit.records-catalogue.jsonl"]
+    total = len(mutation.catalogue_mutants("kit.records"))
     first = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL)
     deadline = time.time() + 600
-    while not (path.exists() and len(path.read_text().splitlines()) >= 2):
+
+    def decided():
+        return [r for p in paths if p.exists() for r in mutation.read_results(p)["rows"]]
+
+    while not decided():
         assert first.poll() is None and time.time() < deadline, "no mutant decided"
         time.sleep(0.5)
     os.killpg(first.pid, signal.SIGKILL)
     first.wait()
-    before = mutation.read_results(path)["rows"]
-    assert 1 <= len(before) < 4
+    before = decided()
+    assert 1 <= len(before) < total
     second = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
-    assert f"kit.records: {len(before)} of 4 already decided" in second.stdout
-    lines = [json.loads(line) for line in path.read_text().splitlines()[1:]]
-    assert len(lines) == len({mutation.row_key(r) for r in lines}) == 4  # each tested once
+    assert f"{total - len(before)} catalogue mutants to test" in second.stdout
+    lines = [json.loads(line) for p in paths for line in p.read_text().splitlines()[1:]]
+    assert len(lines) == len({mutation.row_key(r) for r in lines}) == total  # each tested once
     assert all(r["outcome"] in mutation.DECIDED for r in lines)
-    assert lines[: len(before)] == before
+    assert all(r in lines for r in before)  # the first run's results, as they were
