@@ -927,7 +927,7 @@ def write_table(out: Path) -> None:
     DOCS.write_text(f"{head}{begin}\n{table(out)}\n{end}{rest.split(end)[1]}")
 
 
-def fields(row: dict) -> dict:
+def mutant_fields(row: dict) -> dict:
     """A saved row's Mutant fields."""
     names = {f.name for f in dataclasses.fields(Mutant)}
     return {k: v for k, v in row.items() if k in names}
@@ -946,7 +946,9 @@ def chosen_mutants(opts: Options) -> dict[str, tuple[list[Mutant], int]]:
                 row_key(r)
                 for r in (saved or {"rows": []})["rows"]
                 if re.search(opts.rerun_if, f"{r['outcome']} {r['killed_by']}")
-                and not (r["outcome"] == "survived" and equivalent_reason(Mutant(**fields(r))))
+                and not (
+                    r["outcome"] == "survived" and equivalent_reason(Mutant(**mutant_fields(r)))
+                )
             }
             mutants = [m for m in every if row_key(asdict(m)) in keep]
         chosen[target] = (mutants, {row_key(asdict(m)) for m in every})

@@ -48,6 +48,7 @@ def test_the_line_says_how_the_workers_share_the_gpus():
         "[sweep] 2 workers on 4 GPUs (0, 1, 2, 3): 1 per GPU, GPUs 2, 3 idle"
     )
     assert "up to 2 per GPU" in sweep.worker_environments(3, ["0", "1"], {})[1]
+    assert sweep.worker_environments(0, ["0", "1"], {}) == ([], "")  # a sweep with nothing to run
 
 
 @pytest.mark.parametrize("variable", sweep.MEMORY_VARIABLES)

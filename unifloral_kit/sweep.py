@@ -261,7 +261,7 @@ def worker_environments(workers: int, gpus: list[str], env: dict) -> tuple[list[
     sees GPU i mod G alone (CUDA_VISIBLE_DEVICES); where k > 1 workers share a GPU, each
     preallocates floor(90 / k)% of its memory, unless `env` already sets JAX's memory variables.
     No GPU: nothing is added and nothing said."""
-    if not gpus:
+    if not gpus or workers == 0:  # no GPU, or nothing to run: nothing to say
         return [{} for _ in range(workers)], ""
     on = [gpus[i % len(gpus)] for i in range(workers)]
     sharing = {g: on.count(g) for g in gpus}
