@@ -458,41 +458,13 @@ def test_a_model_based_run_resumes_bit_identically(pendulum_model, pendulum_rand
 
 
 @pytest.mark.slow
-def test_mopo_packs_two_policies_each_the_run_started_alone(
+def test_the_runner_writes_mopos_record_as_the_file_does_and_packs_two_policies(
     pendulum_model, pendulum_random, tmp_path
 ):
-    """The world model and the rollout buffer are in MOPO's state: packed, each policy rolls out in
-    its own buffer. Policy 0 is the run started alone (float tolerance: the vmapped program may
-    round sums differently)."""
-    _, path = pendulum_model
-    settings = dict(
-        FAST,
-        dataset=pendulum_random,
-        dynamics=str(path),
-        num_updates=250,
-        eval_interval=250,
-        eval_final_episodes=4,
-    )
-    packed = run(
-        mopo,
-        mopo.Args(**settings, results_dir=str(tmp_path / "packed")),
-        Options(num_policies=2),
-        {"penalty_coef": [1.0, 5.0]},
-    )
-    ours = [load_record(p) for p in packed]
-    alone = mopo.Args(**settings, penalty_coef=1.0, results_dir=str(tmp_path / "alone"))
-    alone = load_record(mopo.main(alone))
-    assert [r.meta["args"]["penalty_coef"] for r in ours] == [1.0, 5.0] and ours[1].meta["args"][
-        "seed"
-    ] == 1
-    for a, b in zip(jax.tree.leaves(ours[0].params), jax.tree.leaves(alone.params)):
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4 * max(np.abs(b).max(), 1e-6))
-
-
-@pytest.mark.slow
-def test_the_runner_with_one_policy_writes_mopos_record_as_the_file_does(
-    pendulum_model, pendulum_random, tmp_path
-):
+    """The world model and the rollout buffer are in MOPO's state: through the runner, one policy
+    writes the file's record bit for bit; packed, each policy rolls out in its own buffer, and
+    policy 0 is the run started alone (float tolerance: the vmapped program may round sums
+    differently)."""
     _, path = pendulum_model
     settings = dict(
         FAST,
@@ -510,6 +482,18 @@ def test_the_runner_with_one_policy_writes_mopos_record_as_the_file_does(
     )
     np.testing.assert_array_equal(alone.returns, ran.returns)
     assert alone.meta["history"] == ran.meta["history"]
+    default = mopo.Args().penalty_coef
+    packed = run(
+        mopo,
+        mopo.Args(**settings, results_dir=str(tmp_path / "packed")),
+        Options(num_policies=2),
+        {"penalty_coef": [default, 5.0]},
+    )
+    ours = [load_record(p) for p in packed]
+    assert [r.meta["args"]["penalty_coef"] for r in ours] == [default, 5.0]
+    assert ours[1].meta["args"]["seed"] == 1
+    for a, b in zip(jax.tree.leaves(ours[0].params), jax.tree.leaves(alone.params)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4 * max(np.abs(b).max(), 1e-6))
 
 
 def test_dynamics_config_parses_with_its_args():

@@ -226,7 +226,9 @@ def test_grouping_reads_content_and_skips_foreign_or_truncated_files(tmp_path, c
 
 
 @pytest.mark.slow
-def test_sweep_runs_resumes_and_survives_a_failing_run(sweep_config, tmp_path):
+def test_sweep_runs_resumes_groups_and_survives_a_failing_run(sweep_config, tmp_path, capsys):
+    """One sweep's records, read by every later step: rerun (nothing to do), another group beside
+    it, the bandit over both; then a sweep where some runs fail."""
     path, cfg = sweep_config
     results = tmp_path / "results"
     first = sweep(SweepArgs(config=str(path), runs=3, workers=2, results_dir=str(results)))
@@ -234,8 +236,43 @@ def test_sweep_runs_resumes_and_survives_a_failing_run(sweep_config, tmp_path):
     records = list(iter_records(results))
     assert len(records) == 3 and len({r.meta["args"]["seed"] for r in records}) == 3
     assert {r.meta["args"]["normalize_obs"] for r in records} <= {True, False}
+    assert {r.meta["group"] for r in records} == {"bc"}  # default group: the config file's stem
     again = sweep(SweepArgs(config=str(path), runs=3, workers=2, results_dir=str(results)))
     assert again == {"done": 0, "skipped": 3, "failed": []}
+    # Runs with other fixed arguments never join a group: they need a group of their own.
+    with pytest.raises(
+        ConfigError, match=r"other fixed arguments \(eval_final_episodes=3 there, 4 here\).*--group"
+    ):
+        sweep(
+            SweepArgs(
+                config=str(path), runs=2, results_dir=str(results), set=("eval_final_episodes=4",)
+            )
+        )
+    long = SweepArgs(
+        config=str(path),
+        runs=2,
+        results_dir=str(results),
+        set=("eval_final_episodes=4",),
+        group="bc-long",
+        workers=2,
+    )
+    beside = sweep(long)
+    assert beside["done"] == 2 and not beside["failed"]
+    assert len(list(iter_records(results))) == 5
+    groups = bandit.load_groups(results)
+    assert sorted((g.label, len(g.counts)) for g in groups) == [("bc", 3), ("bc [bc-long]", 2)]
+    assert all("seed" in g.varying and "eval_final_episodes" not in g.varying for g in groups)
+    csv_path = bandit.run(
+        bandit.BanditArgs(
+            results_dir=str(results), repeats=20, bootstrap=20, max_pulls=5, plots=False
+        )
+    )
+    out = capsys.readouterr().out
+    assert "2 group(s)" in out and "bc [bc-long] on" in out and "arguments that vary:" in out
+    assert {line.split(",")[1] for line in csv_path.read_text().splitlines()[1:]} == {
+        "bc",
+        "bc-long",
+    }
     # A run made to fail (num_updates not a multiple of eval_interval) does not stop the others.
     cfg["parameters"]["num_updates"] = {"values": [200, 250]}
     path.write_text(yaml.safe_dump(cfg))
@@ -311,48 +348,6 @@ def test_booleans_reach_the_cli_as_wandb_passes_them():
         )
         assert parsed.normalize_obs is value
     assert parse_method_args(Args, {"normalize_obs": False}).normalize_obs is False
-
-
-@pytest.mark.slow
-def test_sweep_groups_records_and_never_mixes_fixed_arguments(sweep_config, tmp_path, capsys):
-    path, cfg = sweep_config
-    results = tmp_path / "results"
-    sweep(SweepArgs(config=str(path), runs=2, workers=2, results_dir=str(results)))
-    assert {r.meta["group"] for r in iter_records(results)} == {
-        "bc"
-    }  # default group: the config file's stem
-    with pytest.raises(
-        ConfigError, match=r"other fixed arguments \(eval_final_episodes=3 there, 4 here\).*--group"
-    ):
-        sweep(
-            SweepArgs(
-                config=str(path), runs=2, results_dir=str(results), set=("eval_final_episodes=4",)
-            )
-        )
-    sweep(
-        SweepArgs(
-            config=str(path),
-            runs=2,
-            workers=2,
-            results_dir=str(results),
-            set=("eval_final_episodes=4",),
-            group="bc-long",
-        )
-    )
-    groups = bandit.load_groups(results)
-    assert sorted((g.label, len(g.counts)) for g in groups) == [("bc", 2), ("bc [bc-long]", 2)]
-    assert all("seed" in g.varying and "eval_final_episodes" not in g.varying for g in groups)
-    csv_path = bandit.run(
-        bandit.BanditArgs(
-            results_dir=str(results), repeats=20, bootstrap=20, max_pulls=5, plots=False
-        )
-    )
-    out = capsys.readouterr().out
-    assert "2 group(s)" in out and "bc [bc-long] on" in out and "arguments that vary:" in out
-    assert {line.split(",")[1] for line in csv_path.read_text().splitlines()[1:]} == {
-        "bc",
-        "bc-long",
-    }
 
 
 @pytest.mark.parametrize(

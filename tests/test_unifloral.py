@@ -4,6 +4,7 @@ contradictory switches fail in one line each."""
 
 import dataclasses
 import re
+import shutil
 
 import jax
 import numpy as np
@@ -210,23 +211,15 @@ def test_td3_awr_beats_the_random_dataset(pendulum_random, tmp_path, learned):
 
 
 def test_mobrac_sweeps_on_the_world_model_and_beats_the_random_dataset(
-    pendulum_random, tmp_path, learned
+    pendulum_model, pendulum_random, tmp_path, learned
 ):
     """The mobrac config through the sweep runner: it finds the world model already in the results
-    directory (a small one, trained here first), passes it to the run, and the policy beats the
+    directory (the run's small one, copied there), passes it to the run, and the policy beats the
     random dataset."""
     results = tmp_path / "results"
-    dyn = load_method("dynamics")
-    model = dyn.main(
-        dyn.Args(
-            dataset=pendulum_random,
-            results_dir=str(results),
-            num_epochs=60,
-            num_layers=3,
-            layer_size=64,
-            batch_size=64,
-        )
-    )
+    (results / "dynamics").mkdir(parents=True)
+    model = results / "dynamics" / pendulum_model[1].name
+    shutil.copy2(pendulum_model[1], model)
     small = {
         **RUN,
         "num_updates": 2000,

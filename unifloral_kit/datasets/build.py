@@ -223,7 +223,7 @@ def train_behaviour_policy(args: Args):
             action = env.action_space.sample()
         else:
             key, k = jax.random.split(key)
-            action = np.asarray(sac.act(state.actor, obs[None].astype(np.float32), k)[0])
+            action = np.asarray(sac.act(state.actor, obs[None].astype(np.float32), k))[0]
         next_obs, reward, terminated, truncated, _ = env.step(action)
         buffer.add(obs, action, reward, next_obs, terminated, truncated)
         obs, ep_ret = next_obs, ep_ret + reward
@@ -236,7 +236,7 @@ def train_behaviour_policy(args: Args):
             actor = jax.device_get(state.actor)
 
             def policy(o, _rng, p=actor):
-                return np.asarray(sac.act_deterministic(p, o[None].astype(np.float32))[0])
+                return np.asarray(sac.act_deterministic(p, o[None].astype(np.float32)))[0]
 
             last_eval = float(
                 episode_returns(eval_env, policy, args.eval_episodes, 10_000 + step).mean()
@@ -373,9 +373,9 @@ def build_levels(args: Args):
         t0 = time.time()
 
         def expert_policy(o, _rng):
-            return np.asarray(
-                sac.act_deterministic(params["expert"], o[None].astype(np.float32))[0]
-            )
+            return np.asarray(sac.act_deterministic(params["expert"], o[None].astype(np.float32)))[
+                0
+            ]
 
         ref_max = float(episode_returns(env, expert_policy, args.ref_episodes, 20_000).mean())
         ref_min = float(
@@ -423,7 +423,7 @@ def build_levels(args: Args):
         def policy(o, _rng):
             nonlocal key
             key, action = sac.split_and_act(params[level], o[None].astype(np.float32), key)
-            return np.asarray(action[0])
+            return np.asarray(action)[0]  # indexed on the host: a JAX index is a dispatch
 
         return policy
 
