@@ -108,6 +108,13 @@ OPERATORS += ["core/NumberReplacer", "core/ReplaceTrueWithFalse", "core/ReplaceF
 OPERATORS += ["core/ReplaceAndWithOr", "core/ReplaceOrWithAnd", "core/AddNot"]
 OPERATORS += ["core/ZeroIterationForLoop", "core/RemoveDecorator", "core/ReplaceBreakWithContinue"]
 
+# A figure's looks, not what it shows: a mutant that changes only the value of one of these keyword
+# arguments (a size, a font, a resolution, a margin, a legend's place, a line's or band's style) on
+# a line that calls matplotlib is not a target. What a figure plots (its data, thresholds, axes'
+# ranges, a legend's entries) is.
+LAYOUT_KEYWORDS = {"figsize", "fontsize", "dpi", "rect", "loc", "ncol", "frameon", "alpha"}
+LAYOUT_KEYWORDS |= {"capsize", "lw", "ls"}
+
 # The tests that concern each file, fastest first: pytest node ids, where a class or a parametrised
 # test's bare name selects all its cases. A test file missing from the copy (the state before its
 # tests were written) is left out. --selection curated runs them; with coverage, a line only run
@@ -362,6 +369,36 @@ def own_lines(source: str) -> set[int]:
     return own
 
 
+def keyword_values(line: str):
+    """(name, start, end) of each keyword argument's value in a line of code."""
+    for match in re.finditer(r"\b(\w+)=(?!=)", line):
+        depth, end = 0, match.end()
+        while end < len(line) and not (depth == 0 and line[end] in ",)]}"):
+            depth += (line[end] in "([{") - (line[end] in ")]}")
+            end += 1
+        yield match.group(1), match.end(), end
+
+
+def layout_only(original: str, mutated: str) -> bool:
+    """Whether a line's mutant changes nothing but one LAYOUT_KEYWORDS argument's value, on a line
+    of a matplotlib call (a figure's size may sit on a line of its own)."""
+    if not re.search(r"\b(plt|ax|axes|fig)\b[.\[]|^\s*figsize=", original):
+        return False
+    start = next((i for i, (a, b) in enumerate(zip(original, mutated)) if a != b), None)
+    if start is None:
+        start = min(len(original), len(mutated))
+    suffix = 0
+    while suffix < min(len(original), len(mutated)) - start and (
+        original[-1 - suffix] == mutated[-1 - suffix]
+    ):
+        suffix += 1
+    end = len(original) - suffix
+    return any(
+        name in LAYOUT_KEYWORDS and lo <= start and end <= hi
+        for name, lo, hi in keyword_values(original)
+    )
+
+
 def catalogue_mutants(target: str) -> list[Mutant]:
     """The catalogue's entries for `target`, each located on exactly one mutable line."""
     text = target_text(target)
@@ -412,6 +449,8 @@ def tool_mutants(target: str) -> list[Mutant]:
                 continue
             mutated = mutate_code(source, operator, occurrence)
             new = mutated.splitlines()
+            if len(new) == len(lines) and layout_only(lines[line - 1], new[line - 1]):
+                continue
             changed = [b for a, b in zip(lines, new) if a != b] or ["(lines removed)"]
             label = name.removeprefix("core/")
             changed = " / ".join(c.strip() for c in changed)

@@ -158,3 +158,32 @@ def test_a_run_killed_midway_resumes_and_loses_only_the_mutants_in_flight(tmp_pa
     assert len(lines) == len({mutation.row_key(r) for r in lines}) == total  # each tested once
     assert all(r["outcome"] in mutation.DECIDED for r in lines)
     assert all(r in lines for r in before)  # the first run's results, as they were
+
+
+SUBPLOTS = "fig, ax = plt.subplots(2, n, figsize=(4.2 * n, 3.4), squeeze=False)"
+SIZE_LINE = "    figsize=(3.6 * len(names), 0.6 + 0.55 * len(methods)),"
+LEGEND = 'fig.legend(h, labels, loc="lower center", ncol=min(len(labels), 6))'
+BAND = "ax.fill_between(x, mean - std, mean + std, alpha=0.3)"
+
+
+@pytest.mark.parametrize(
+    "original, mutated, layout",
+    [
+        (SUBPLOTS, SUBPLOTS.replace("4.2 * n", "4.2 / n"), True),
+        (SUBPLOTS, SUBPLOTS.replace("False", "True"), False),  # the axes' shape: what code reads
+        (SIZE_LINE, SIZE_LINE.replace("0.55 *", "0.55 /"), True),
+        ("ax.set_title(name, fontsize=9)", "ax.set_title(name, fontsize= 10)", True),
+        (LEGEND, LEGEND.replace("6", "7"), True),
+        (BAND, BAND.replace("mean + std", "mean - std"), False),  # what the band shows
+        ('ax.axvline(0.5, color="grey", lw=0.8)', 'ax.axvline(1.5, color="grey", lw=0.8)', False),
+        (
+            "curve = ucb_curves(episodes, alpha=2.0)",
+            "curve = ucb_curves(episodes, alpha=3.0)",
+            False,
+        ),
+    ],
+)
+def test_a_mutant_that_only_changes_a_figures_looks_is_no_target(original, mutated, layout):
+    """The stated rule (LAYOUT_KEYWORDS): only a layout keyword's value on a matplotlib line; the
+    same keyword in a call that draws nothing is a number like any other."""
+    assert mutation.layout_only(original, mutated) is layout

@@ -515,3 +515,44 @@ def test_the_interval_is_the_percentile_bootstrap_of_the_mean_at_the_asked_level
     for bad in (0.0, 1.0, 1.5):
         with pytest.raises(SystemExit, match="0 < --confidence < 1"):
             bandit.run(bandit.BanditArgs(confidence=bad))
+
+
+def test_the_printed_table_and_summary_md_hold_the_csvs_numbers(tmp_path, capsys):
+    """What the bandit prints and writes beside its CSV: each group's line (nothing varies here:
+    'none'), the warning for fewer policies than K, the table at N = 1, 5 and 10, summary.md's
+    cells and separator row, the IQM note and the aggregate lines: every number the CSV's at that
+    N."""
+    bc = load_method("bc")
+    for algorithm, base in (("td3_bc", 50), ("bc", 30)):
+        for k in range(3):
+            write_record(bc, tmp_path, algorithm, "ns/a-v0", [base + 7 * k, base + 7 * k + 3.0])
+    args = bandit.BanditArgs(
+        results_dir=str(tmp_path), repeats=30, bootstrap=30, max_pulls=10, plots=False
+    )
+    csv_path = bandit.run(args)
+    out, err = capsys.readouterr()
+    assert out.count("arguments that vary: none") == 2
+    assert err.count("only 3 policies (< K=8); every bandit run uses all of them") == 2
+    assert "\nAcross 1 dataset(s) (ns/a-v0); normalised score" in out
+    csv = {}
+    for line in csv_path.read_text().splitlines()[1:]:
+        algorithm, _, _, pulls, mean, low, high, _ = line.split(",")
+        csv[algorithm, int(pulls)] = tuple(map(float, (mean, low, high)))
+    for algorithm in ("bc", "td3_bc"):
+        printed = out.split(f"\n{algorithm} on ns/a-v0 (3 policies; normalised score)\n")[1]
+        values = printed.splitlines()[1]
+        assert values == "  " + "  ".join(
+            f"{m:7.1f} [{lo:5.1f},{hi:5.1f}]"
+            for m, lo, hi in (csv[algorithm, 1], csv[algorithm, 5], csv[algorithm, 10])
+        )
+    summary = (tmp_path / "bandit" / "summary.md").read_text()
+    assert "IQM: interquartile mean over the shared datasets" in summary.splitlines()[0]
+    lines = [line for line in summary.splitlines() if line.startswith("|")]
+    columns = lines[0].split("|")[2:-1]
+    assert [c.strip() for c in columns][:2] == ["ns/a-v0 @ 1", "ns/a-v0 @ 10"]
+    assert lines[1] == "|---" * (len(columns) + 1) + "|"
+    for line in lines[2:]:
+        algorithm, *cells = (c.strip().strip("*") for c in line.split("|")[1:-1])
+        for cell, pulls in zip(cells, (1, 10)):
+            m, lo, hi = csv[algorithm, pulls]
+            assert cell == f"{m:.1f} [{lo:.1f}, {hi:.1f}]"
