@@ -144,6 +144,81 @@ def test_record_round_trip_reproduces_the_evaluation(pendulum_expert, tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
+class Clock:
+    """A module's `time` whose clock advances `step` seconds at each reading, from `now`."""
+
+    def __init__(self, now: float, step: float):
+        self.now, self.step = now, step
+
+    def time(self) -> float:
+        self.now += self.step
+        return self.now - self.step
+
+    def __getattr__(self, name):  # the rest of the time module as it is
+        return getattr(time, name)
+
+
+def test_the_progress_line_prints_the_training_rate_and_the_eta(
+    pendulum_expert, tmp_path, monkeypatch, capsys
+):
+    """Each chunk reads the clock before and after its updates and once for its line: with a clock
+    that advances 10 s a reading, chunk k of 10 has trained 10k s (100 updates a chunk: 10/s) at
+    30k s since the start, so the ETA is 30k (1000 / 100k - 1) / 60 minutes; the record's wall time
+    is the 31st reading after the start's."""
+    monkeypatch.setattr(bc, "time", Clock(1000.0, 10.0))
+    args = bc.Args(
+        dataset=pendulum_expert,
+        num_updates=1000,
+        eval_interval=100,
+        eval_episodes=1,
+        eval_workers=1,
+        eval_final_episodes=1,
+        batch_size=8,
+        hidden_dims=(8,),
+        results_dir=str(tmp_path),
+    )
+    rec = load_record(bc.main(args))
+    lines = capsys.readouterr().out.splitlines()
+    progress = [line.split(" | ")[0] for line in lines if " updates, " in line]
+    assert progress == [
+        f"[bc] {100 * k}/1000 updates, 10/s, ETA {30 * k * (10 / k - 1) / 60:.1f} min"
+        for k in range(1, 11)
+    ]
+    assert rec.meta["wall_time_s"] == 310.0
+
+
+def test_the_runners_progress_lines_print_each_policys_rate_and_eta(
+    pendulum_expert, tmp_path, monkeypatch, capsys
+):
+    """The runner reads the clock at the start twice (its start, its last checkpoint), then in each
+    chunk before and after the updates, once for each policy's line and once to ask whether to
+    checkpoint, and once for each record's wall time: with two packed policies and a clock that
+    advances 10 s a reading, chunk k trained 10k s, and policy i's line reads it 50k - 10 + 10i s
+    after the start."""
+    monkeypatch.setattr(runner, "time", Clock(1000.0, 10.0))
+    args = bc.Args(
+        dataset=pendulum_expert,
+        num_updates=1000,
+        eval_interval=100,
+        eval_episodes=1,
+        eval_workers=1,
+        eval_final_episodes=1,
+        batch_size=8,
+        hidden_dims=(8,),
+        results_dir=str(tmp_path),
+    )
+    paths = runner.run(bc, args, runner.Options(num_policies=2, checkpoint_interval_s=1e9))
+    lines = capsys.readouterr().out.splitlines()
+    progress = [line.split(" | ")[0] for line in lines if " updates, " in line]
+    expected = []
+    for k in range(1, 11):
+        for i in range(2):
+            eta = (50 * k - 10 + 10 * i) / k * (10 - k) / 60
+            expected.append(f"[bc] policy {i} {100 * k}/1000 updates, 10/s, ETA {eta:.1f} min")
+    assert progress == expected
+    assert [load_record(p).meta["wall_time_s"] for p in paths] == [520.0, 530.0]
+
+
 def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnormalised, tmp_path):
     args = bc.Args(
         dataset=pendulum_unnormalised,
