@@ -556,3 +556,59 @@ def test_the_printed_table_and_summary_md_hold_the_csvs_numbers(tmp_path, capsys
         for cell, pulls in zip(cells, (1, 10)):
             m, lo, hi = csv[algorithm, pulls]
             assert cell == f"{m:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def band_bounds(collection, x):
+    """(lowest, highest) y of a fill_between band's outline at each x."""
+    xy = collection.get_paths()[0].vertices
+    return (
+        np.array([xy[np.isclose(xy[:, 0], v), 1].min() for v in x]),
+        np.array([xy[np.isclose(xy[:, 0], v), 1].max() for v in x]),
+    )
+
+
+def test_the_figures_plot_each_curve_its_band_and_each_policys_spread(tmp_path, monkeypatch):
+    """The summary figure: in each dataset's panel, each method's mean curve over pulls 1..N and
+    its band from low to high; the ranked-policy figure: policies sorted by mean, a band of
+    mean +- std, and their mean, min and max (the figures as drawn, read before they are saved)."""
+    from matplotlib.figure import Figure
+
+    drawn, save = [], Figure.savefig
+    monkeypatch.setattr(
+        Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k))
+    )
+    bc = load_method("bc")
+    for algorithm, dataset, episodes in [
+        ("bc", "ns/a-v0", [[40.0, 60.0], [10.0, 12.0], [70.0, 90.0]]),
+        ("td3_bc", "ns/a-v0", [[20.0, 22.0], [30.0, 50.0], [5.0, 7.0]]),
+        ("bc", "ns/b-v0", [[1.0, 3.0], [2.0, 2.0], [8.0, 9.0]]),
+    ]:
+        for returns in episodes:
+            write_record(bc, tmp_path, algorithm, dataset, returns)
+    groups = {(g.label, g.dataset): g for g in bandit.load_groups(tmp_path)}
+    curves = {key: np.arange(5.0) * (i + 1) for i, key in enumerate(groups)}
+    rows = {}
+    for key, mean in curves.items():
+        rows.setdefault(key[1], []).append((groups[key], mean, mean - 1.0, mean + 2.0))
+    bandit.plot_summary(rows, tmp_path)
+    panels = drawn[-1].axes
+    for ax, dataset in zip(panels, sorted(rows)):
+        assert ax.get_title() == dataset and len(ax.lines) == len(rows[dataset])
+        for line, band, (_, mean, low, high) in zip(ax.lines, ax.collections, rows[dataset]):
+            np.testing.assert_array_equal(line.get_xdata(), np.arange(1, 6))
+            np.testing.assert_array_equal(line.get_ydata(), mean)
+            lowest, highest = band_bounds(band, np.arange(1, 6))
+            np.testing.assert_allclose(lowest, low)
+            np.testing.assert_allclose(highest, high)
+    group = groups["bc", "ns/a-v0"]
+    bandit.plot_ranked_policies(group, tmp_path)
+    (ax,) = drawn[-1].axes
+    ranked = [np.asarray(e) for e in (group.all_episodes[i] for i in np.argsort(group.true_means))]
+    mean, std = np.array([e.mean() for e in ranked]), np.array([e.std() for e in ranked])
+    lowest, highest = band_bounds(ax.collections[0], np.arange(3))
+    np.testing.assert_allclose(lowest, mean - std)
+    np.testing.assert_allclose(highest, mean + std)
+    mean_line, minimum, maximum = ax.lines
+    np.testing.assert_allclose(mean_line.get_ydata(), mean)
+    np.testing.assert_allclose(minimum.get_ydata(), [e.min() for e in ranked])
+    np.testing.assert_allclose(maximum.get_ydata(), [e.max() for e in ranked])
