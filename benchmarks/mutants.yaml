@@ -217,3 +217,8 @@ equivalent:
   - {file: kit.records, line: "uuid.uuid4().hex[:8]", operator: NumberReplacer, reason: "one more random character in a run id"}
   - {file: shared.evaluation, line: "keys = np.asarray(jax.random.split(jax.random.fold_in(rng, episodes.t), 1024))", operator: NumberReplacer, reason: "JAX's partitionable threefry (its default) gives key i of a split the same whatever the split's size, so the 1024 keys used are the same"}
   - {file: shared.training_loop, line: "@jax.jit", operator: RemoveDecorator, reason: "only whether the chunk is compiled as one program: the same operations run op by op (slower)"}
+  - {file: kit.run, line: "flush=True,", operator: TrueWithFalse, reason: "only when a printed line leaves the process's buffer, not what it says"}
+  - {file: kit.run, line: "if backend == \"auto\":", reason: "only which evaluation backend steps the environments: sync and async give the same returns (tests/test_eval_envs.py)"}
+  - {file: kit.run, line: "many = (os.cpu_count() or 1) > 2 and num_episodes >= 100", reason: "only which evaluation backend steps the environments: sync and async give the same returns (tests/test_eval_envs.py)"}
+  - {file: kit.run, line: "stacked = [jnp.stack(x) if b else x[0] for b, x in zip(self.batched, leaves)]", operator: NumberReplacer, reason: "the unbatched leaves are the optimisers' step counters, 0 in every fresh policy: x[1] is x[0]"}
+  - {file: shared.training_loop, line: "finite = np.all([np.isfinite(v).reshape(len(v), -1).all(1) for v in metrics.values()], 0)", operator: NumberReplacer, reason: "NumPy reads any negative size as the one it infers"}
