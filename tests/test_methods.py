@@ -217,6 +217,12 @@ def test_the_runners_progress_lines_print_each_policys_rate_and_eta(
             expected.append(f"[bc] policy {i} {100 * k}/1000 updates, 10/s, ETA {eta:.1f} min")
     assert progress == expected
     assert [load_record(p).meta["wall_time_s"] for p in paths] == [520.0, 530.0]
+    # the start line names the pack; each final line names its policy
+    assert lines[0].endswith(
+        " transitions, env InvertedPendulum-v5; 2 policies in one program (seeds)"
+    )
+    finals = [line for line in lines if " final: " in line]
+    assert [line.split(" final: ")[0] for line in finals] == ["[bc] policy 0", "[bc] policy 1"]
 
 
 def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnormalised, tmp_path):
