@@ -160,3 +160,58 @@ def test_methods_are_compared_only_on_the_datasets_they_share():
         "d3: left out of the aggregate (no records of a)",
         "d4: left out of the aggregate (no reference scores for a: raw returns)",
     ]
+
+
+def test_the_figures_show_each_estimate_its_interval_and_the_profiles_grid(tmp_path, monkeypatch):
+    """aggregate.png: in each metric's panel, one marker row per budget at its offset inside each
+    method's row, bars from the interval's low to high, '1 pull' / '10 pulls' in the legend, method
+    names on the first panel only; profiles-<N>.png: the profiles over 81 thresholds from
+    min(0, lowest score) to max(100, highest score); improvement.png: the 0.5 line and [0, 1]."""
+    import inspect
+
+    from matplotlib.figure import Figure
+
+    drawn, save = [], Figure.savefig
+    monkeypatch.setattr(
+        Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k))
+    )
+    assert aggregate.DEFAULT_PULLS == (1, 10, 100)
+    defaults = inspect.signature(aggregate.aggregate).parameters
+    assert [defaults[k].default for k in ("reps", "confidence", "seed", "plots")] == [
+        1000,
+        0.95,
+        0,
+        True,
+    ]
+    curves = synthetic_curves({"good": 30.0, "bad": 0.0})
+    pulls = [1, 10]
+    result = aggregate.aggregate(curves, {k: True for k in curves}, pulls, tmp_path, reps=50)
+    intervals, *profiles, improvement = drawn
+    methods = sorted(result["estimates"][1])
+    names = list(aggregate.metric_functions())
+    for ax, name in zip(intervals.axes, names):
+        assert ax.get_title() == name + (" (lower is better)" if name == "optimality gap" else "")
+        labels = [t.get_text() for t in ax.get_yticklabels()]
+        assert labels == (methods if ax is intervals.axes[0] else [""] * len(methods))
+        for j, (bars, p) in enumerate(zip(ax.containers, pulls)):
+            est = np.array([result["estimates"][p][m][name] for m in methods])
+            marker, _, (segments,) = bars.lines
+            np.testing.assert_allclose(marker.get_xdata(), est[:, 0])
+            np.testing.assert_allclose(marker.get_ydata(), np.arange(2) + (j - 0.5) * 0.4)
+            ends = np.array([[a[0], b[0]] for a, b in segments.get_segments()])
+            np.testing.assert_allclose(ends[:, 0], np.minimum(est[:, 1], est[:, 0]))
+            np.testing.assert_allclose(ends[:, 1], np.maximum(est[:, 2], est[:, 0]))
+    legend = intervals.axes[-1].get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == ["1 pull", "10 pulls"]
+    for fig, p in zip(profiles, pulls):
+        (ax,) = fig.axes
+        assert ax.get_title() == f"performance profiles after {p} pull{'s' * (p > 1)}"
+        scores = np.concatenate([c[:, p - 1] for c in curves.values()])  # all within (0, 100)
+        taus = np.linspace(min(0.0, scores.min()), max(100.0, scores.max()), 81)
+        curves_drawn = [line for line in ax.lines if len(line.get_xdata()) > 2]
+        assert len(curves_drawn) == 2
+        for line in curves_drawn:
+            np.testing.assert_allclose(line.get_xdata(), taus)
+    (ax,) = improvement.axes
+    assert ax.get_xlim() == (0.0, 1.0)
+    assert any(np.allclose(line.get_xdata(), 0.5) for line in ax.lines)
