@@ -215,3 +215,18 @@ def test_the_figures_show_each_estimate_its_interval_and_the_profiles_grid(tmp_p
     (ax,) = improvement.axes
     assert ax.get_xlim() == (0.0, 1.0)
     assert any(np.allclose(line.get_xdata(), 0.5) for line in ax.lines)
+
+
+def test_no_shared_dataset_or_no_budget_writes_nothing_and_says_which(tmp_path):
+    curves = synthetic_curves({"good": 30.0, "bad": 0.0}, repeats=4, max_pulls=3)
+    every = {k: True for k in curves}
+    # good's scores normalised on a only, bad's on b and c only: no dataset both have
+    none_shared = {(m, d): (m == "good") == (d == "a") for m, d in curves}
+    for normalised, pulls, note in [
+        (every, [], "no budget within --max_pulls: no aggregate written"),
+        (none_shared, [1], "no dataset is shared by every method with normalised scores"),
+    ]:
+        result = aggregate.aggregate(curves, normalised, pulls, tmp_path, reps=10)
+        assert result["estimates"] == {} and result["paths"] == []
+        assert any(n.startswith(note) for n in result["notes"]), result["notes"]
+    assert list(tmp_path.iterdir()) == []
