@@ -225,6 +225,45 @@ def test_the_runners_progress_lines_print_each_policys_rate_and_eta(
     assert [line.split(" final: ")[0] for line in finals] == ["[bc] policy 0", "[bc] policy 1"]
 
 
+def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
+    pendulum_expert, tmp_path, monkeypatch, capsys
+):
+    """The loops' arithmetic when the first non-finite metric is update 7 (0-based) of chunk 2 of
+    100 updates: the run diverged at update 100 + 7 + 1 and keeps chunk 1's policy and evaluation.
+    In the runner with two packed policies, policy 0 diverges there and policy 1 trains on."""
+    real, calls = bc.first_nonfinite, []
+
+    def seventh_of_the_second_chunk(metrics, finite):
+        calls.append(real(metrics, finite))
+        return 7 if len(calls) == hit else calls[-1]
+
+    monkeypatch.setattr(bc, "first_nonfinite", seventh_of_the_second_chunk)
+    args = bc.Args(
+        dataset=pendulum_expert,
+        num_updates=300,
+        eval_interval=100,
+        eval_episodes=1,
+        eval_workers=1,
+        eval_final_episodes=1,
+        batch_size=8,
+        hidden_dims=(8,),
+        results_dir=str(tmp_path),
+    )
+    hit = 2  # the file: one call a chunk
+    rec = load_record(bc.main(args))
+    assert rec.meta["diverged_at"] == 108 and len(rec.meta["history"]) == 1
+    assert "[bc] diverged at update 108; keeping the last finite state" in capsys.readouterr().out
+    calls.clear()
+    hit = 3  # the runner: one call a chunk for each policy still training
+    paths = runner.run(bc, args, runner.Options(num_policies=2))
+    p0, p1 = map(load_record, paths)
+    assert p0.meta["diverged_at"] == 108 and len(p0.meta["history"]) == 1
+    assert p1.meta["diverged_at"] is None and len(p1.meta["history"]) == 3
+    assert len(calls) == 5  # chunks 1 and 2: both policies; chunk 3: policy 1 alone
+    out = capsys.readouterr().out
+    assert "[bc] policy 0 (seed 0) diverged at update 108; keeping the last finite state" in out
+
+
 def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnormalised, tmp_path):
     args = bc.Args(
         dataset=pendulum_unnormalised,
