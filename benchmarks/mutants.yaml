@@ -222,3 +222,4 @@ equivalent:
   - {file: kit.run, line: "many = (os.cpu_count() or 1) > 2 and num_episodes >= 100", reason: "only which evaluation backend steps the environments: sync and async give the same returns (tests/test_eval_envs.py)"}
   - {file: kit.run, line: "stacked = [jnp.stack(x) if b else x[0] for b, x in zip(self.batched, leaves)]", operator: NumberReplacer, reason: "the unbatched leaves are the optimisers' step counters, 0 in every fresh policy: x[1] is x[0]"}
   - {file: shared.training_loop, line: "finite = np.all([np.isfinite(v).reshape(len(v), -1).all(1) for v in metrics.values()], 0)", operator: NumberReplacer, reason: "NumPy reads any negative size as the one it infers"}
+  - {file: kit.bandit, line: "columns = [(d, p) for d in datasets for p in pulls if p <= len(rows_by_dataset[d][0][1])]", operator: NumberReplacer, mutated: "[0][ 2]", reason: "entry 2 of a curve's row is its lower bound, as long as its mean (entry 1)"}
