@@ -381,8 +381,10 @@ def keyword_values(line: str):
 
 def layout_only(original: str, mutated: str) -> bool:
     """Whether a line's mutant changes nothing but one LAYOUT_KEYWORDS argument's value, on a line
-    of a matplotlib call (a figure's size may sit on a line of its own)."""
-    if not re.search(r"\b(plt|ax|axes|fig)\b[.\[]|^\s*figsize=", original):
+    of a matplotlib call (or a line of its own holding a size, font, resolution, cap or legend
+    keyword: no other call takes those)."""
+    own_line = r"^\s*(figsize|fontsize|dpi|capsize|frameon|ncol)="  # a call's argument on its line
+    if not re.search(rf"\b(plt|ax|axes|fig)\b[.\[]|{own_line}", original):
         return False
     start = next((i for i, (a, b) in enumerate(zip(original, mutated)) if a != b), None)
     if start is None:

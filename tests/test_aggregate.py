@@ -12,7 +12,7 @@ from rliable import metrics
 from conftest import load_method
 from unifloral_kit import aggregate, bandit, records
 from unifloral_kit.data import DatasetInfo
-from test_protocol import curves_for
+from test_protocol import band_bounds, curves_for
 
 
 def test_iqm_and_optimality_gap_equal_hand_computed_values_and_intervals_are_rliables():
@@ -166,7 +166,9 @@ def test_the_figures_show_each_estimate_its_interval_and_the_profiles_grid(tmp_p
     """aggregate.png: in each metric's panel, one marker row per budget at its offset inside each
     method's row, bars from the interval's low to high, '1 pull' / '10 pulls' in the legend, method
     names on the first panel only; profiles-<N>.png: the profiles over 81 thresholds from
-    min(0, lowest score) to max(100, highest score); improvement.png: the 0.5 line and [0, 1]."""
+    min(0, lowest score) to max(100, highest score), each band rliable's with at most 200
+    bootstrap repetitions; improvement.png: the 0.5 line and [0, 1]. Budgets of 1 and 2 pulls: the
+    plural starts at 2."""
     import inspect
 
     from matplotlib.figure import Figure
@@ -183,9 +185,9 @@ def test_the_figures_show_each_estimate_its_interval_and_the_profiles_grid(tmp_p
         0,
         True,
     ]
-    curves = synthetic_curves({"good": 30.0, "bad": 0.0})
-    pulls = [1, 10]
-    result = aggregate.aggregate(curves, {k: True for k in curves}, pulls, tmp_path, reps=50)
+    curves = synthetic_curves({"good": 30.0, "bad": 0.0}, repeats=20, max_pulls=3)
+    pulls = [1, 2]
+    result = aggregate.aggregate(curves, {k: True for k in curves}, pulls, tmp_path, reps=201)
     intervals, *profiles, improvement = drawn
     methods = sorted(result["estimates"][1])
     names = list(aggregate.metric_functions())
@@ -202,7 +204,7 @@ def test_the_figures_show_each_estimate_its_interval_and_the_profiles_grid(tmp_p
             np.testing.assert_allclose(ends[:, 0], np.minimum(est[:, 1], est[:, 0]))
             np.testing.assert_allclose(ends[:, 1], np.maximum(est[:, 2], est[:, 0]))
     legend = intervals.axes[-1].get_legend()
-    assert [t.get_text() for t in legend.get_texts()] == ["1 pull", "10 pulls"]
+    assert [t.get_text() for t in legend.get_texts()] == ["1 pull", "2 pulls"]
     for fig, p in zip(profiles, pulls):
         (ax,) = fig.axes
         assert ax.get_title() == f"performance profiles after {p} pull{'s' * (p > 1)}"
@@ -212,6 +214,13 @@ def test_the_figures_show_each_estimate_its_interval_and_the_profiles_grid(tmp_p
         assert len(curves_drawn) == 2
         for line in curves_drawn:
             np.testing.assert_allclose(line.get_xdata(), taus)
+        matrices = aggregate.score_matrices(curves, result["datasets"], p)
+        with aggregate.seeded_bootstrap(0):
+            _, cis = rly.create_performance_profile(matrices, taus, reps=200)
+        for band, method in zip(ax.collections, sorted(matrices)):
+            lowest, highest = band_bounds(band, taus)
+            np.testing.assert_allclose(lowest, cis[method][0], atol=1e-12)
+            np.testing.assert_allclose(highest, cis[method][1], atol=1e-12)
     (ax,) = improvement.axes
     assert ax.get_xlim() == (0.0, 1.0)
     assert any(np.allclose(line.get_xdata(), 0.5) for line in ax.lines)

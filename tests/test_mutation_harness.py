@@ -172,6 +172,8 @@ BAND = "ax.fill_between(x, mean - std, mean + std, alpha=0.3)"
         (SUBPLOTS, SUBPLOTS.replace("4.2 * n", "4.2 / n"), True),
         (SUBPLOTS, SUBPLOTS.replace("False", "True"), False),  # the axes' shape: what code reads
         (SIZE_LINE, SIZE_LINE.replace("0.55 *", "0.55 /"), True),
+        ("            capsize=3,", "            capsize= 4,", True),
+        ("            alpha=0.5,", "            alpha= 1.5,", False),  # alpha: also a method's
         ("ax.set_title(name, fontsize=9)", "ax.set_title(name, fontsize= 10)", True),
         (LEGEND, LEGEND.replace("6", "7"), True),
         (BAND, BAND.replace("mean + std", "mean - std"), False),  # what the band shows
