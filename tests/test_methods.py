@@ -278,6 +278,10 @@ def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnorm
     )
     rec = load_record(bc.main(args))
     assert rec.meta["normalised"] is False and rec.scores is None and rec.meta["mean_score"] is None
+    # through the runner too: the same record, its final line without a score
+    ran = load_record(runner.run(bc, dataclasses.replace(args, results_dir=str(tmp_path / "r"))))
+    np.testing.assert_array_equal(ran.returns, rec.returns)
+    assert ran.meta["normalised"] is False and ran.meta["mean_score"] is None
 
 
 @pytest.mark.parametrize("method", ["bc", "td3_bc", "dt", "dynamics", "mopo", "unifloral"])
