@@ -218,9 +218,8 @@ def test_the_runners_progress_lines_print_each_policys_rate_and_eta(
     assert progress == expected
     assert [load_record(p).meta["wall_time_s"] for p in paths] == [520.0, 530.0]
     # the start line names the pack; each final line names its policy
-    assert lines[0].endswith(
-        " transitions, env InvertedPendulum-v5; 2 policies in one program (seeds)"
-    )
+    (start,) = [line for line in lines if " transitions, env " in line]
+    assert start.endswith(" InvertedPendulum-v5; 2 policies in one program (seeds)")
     finals = [line for line in lines if " final: " in line]
     assert [line.split(" final: ")[0] for line in finals] == ["[bc] policy 0", "[bc] policy 1"]
 
