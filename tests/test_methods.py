@@ -144,6 +144,21 @@ def test_record_round_trip_reproduces_the_evaluation(pendulum_expert, tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
+def chunked_bc(dataset: str, results_dir, num_updates: int):
+    """A tiny BC run in chunks of 100 updates, one evaluation episode each: the loops' tests."""
+    return bc.Args(
+        dataset=dataset,
+        num_updates=num_updates,
+        eval_interval=100,
+        eval_episodes=1,
+        eval_workers=1,
+        eval_final_episodes=1,
+        batch_size=8,
+        hidden_dims=(8,),
+        results_dir=str(results_dir),
+    )
+
+
 class Clock:
     """A module's `time` whose clock advances `step` seconds at each reading, from `now`."""
 
@@ -166,17 +181,7 @@ def test_the_progress_line_prints_the_training_rate_and_the_eta(
     30k s since the start, so the ETA is 30k (1000 / 100k - 1) / 60 minutes; the record's wall time
     is the 31st reading after the start's."""
     monkeypatch.setattr(bc, "time", Clock(1000.0, 10.0))
-    args = bc.Args(
-        dataset=pendulum_expert,
-        num_updates=1000,
-        eval_interval=100,
-        eval_episodes=1,
-        eval_workers=1,
-        eval_final_episodes=1,
-        batch_size=8,
-        hidden_dims=(8,),
-        results_dir=str(tmp_path),
-    )
+    args = chunked_bc(pendulum_expert, tmp_path, 1000)
     rec = load_record(bc.main(args))
     lines = capsys.readouterr().out.splitlines()
     progress = [line.split(" | ")[0] for line in lines if " updates, " in line]
@@ -196,17 +201,7 @@ def test_the_runners_progress_lines_print_each_policys_rate_and_eta(
     advances 10 s a reading, chunk k trained 10k s, and policy i's line reads it 50k - 10 + 10i s
     after the start."""
     monkeypatch.setattr(runner, "time", Clock(1000.0, 10.0))
-    args = bc.Args(
-        dataset=pendulum_expert,
-        num_updates=1000,
-        eval_interval=100,
-        eval_episodes=1,
-        eval_workers=1,
-        eval_final_episodes=1,
-        batch_size=8,
-        hidden_dims=(8,),
-        results_dir=str(tmp_path),
-    )
+    args = chunked_bc(pendulum_expert, tmp_path, 1000)
     paths = runner.run(bc, args, runner.Options(num_policies=2, checkpoint_interval_s=1e9))
     lines = capsys.readouterr().out.splitlines()
     progress = [line.split(" | ")[0] for line in lines if " updates, " in line]
@@ -237,17 +232,7 @@ def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
         return 7 if len(calls) == hit else calls[-1]
 
     monkeypatch.setattr(bc, "first_nonfinite", seventh_of_the_second_chunk)
-    args = bc.Args(
-        dataset=pendulum_expert,
-        num_updates=300,
-        eval_interval=100,
-        eval_episodes=1,
-        eval_workers=1,
-        eval_final_episodes=1,
-        batch_size=8,
-        hidden_dims=(8,),
-        results_dir=str(tmp_path),
-    )
+    args = chunked_bc(pendulum_expert, tmp_path, 300)
     hit = 2  # the file: one call a chunk
     rec = load_record(bc.main(args))
     assert rec.meta["diverged_at"] == 108 and len(rec.meta["history"]) == 1
