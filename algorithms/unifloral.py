@@ -256,16 +256,16 @@ class Ensemble(nn.Module):
         return vmapped(self.hidden_dims, self.ln, self.init_scheme)(obs, action)
 
 
-class State(NamedTuple):  # {} marks a part the switches leave out
+class State(NamedTuple):  # {}: a part the switches leave out
     actor: TrainState
-    actor_target: dict  # target_actor
-    critic: TrainState  # when the actor reads a critic (a Q term or AWR)
-    critic_target: dict
-    value: TrainState  # use_awr or value_target
-    alpha: TrainState  # entropy_loss
     hyper: dict  # HYPERPARAMETERS as arrays
-    model: WorldModel  # model_based
-    buffer: RolloutBuffer  # model_based
+    actor_target: dict = {}  # target_actor
+    critic: TrainState = {}  # when the actor reads a critic (a Q term or AWR)
+    critic_target: dict = {}
+    value: TrainState = {}  # use_awr or value_target
+    alpha: TrainState = {}  # entropy_loss
+    model: WorldModel = {}  # model_based
+    buffer: RolloutBuffer = {}  # model_based
 
 
 def uses_critic(args) -> bool:
@@ -327,17 +327,7 @@ def create_state(args, obs_dim: int, action_dim: int, rng) -> State:
     actor_params = actor.init(rng_actor, obs)
     hyper = {k: jnp.asarray(getattr(args, k), jnp.float32) for k in HYPERPARAMETERS}
     target = actor_params if args.target_actor else {}
-    state = State(
-        actor=train_state(actor, actor_params, args.actor_lr),
-        actor_target=target,
-        critic={},
-        critic_target={},
-        value={},
-        alpha={},
-        hyper=hyper,
-        model={},
-        buffer={},
-    )
+    state = State(train_state(actor, actor_params, args.actor_lr), hyper, actor_target=target)
     if uses_critic(args):
         critic = Ensemble(args.critic_hidden_dims, args.critic_ln, args.init, args.num_critics)
         critic_params = critic.init(rng_critic, obs, action)

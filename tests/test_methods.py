@@ -388,9 +388,8 @@ def shared_block_lines(text: str) -> int:
 
 
 # Lines of the paper's released file for each method (BC's, TD3-BC's, ...): none of ours may be
-# longer. DT has no released file (450 is its budget); unifloral's 760 is the released 699 plus the
-# switches the released file lacks; dynamics' 739 is the released dynamics.py (521) and
-# termination_fns.py (218), whose rules ours holds.
+# longer. DT has no released file (450 is its budget); dynamics' 739 is the released dynamics.py
+# (521) and termination_fns.py (218), whose rules ours holds.
 RELEASED_LINES = {
     "bc": 263,
     "td3_bc": 379,
@@ -404,7 +403,7 @@ RELEASED_LINES = {
     "combo": 481,
     "dynamics": 739,
     "dt": 450,
-    "unifloral": 760,
+    "unifloral": 699,
 }
 
 
