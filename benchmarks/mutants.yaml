@@ -223,6 +223,16 @@ equivalent:
   - {file: kit.run, line: "stacked = [jnp.stack(x) if b else x[0] for b, x in zip(self.batched, leaves)]", operator: NumberReplacer, reason: "the unbatched leaves are the optimisers' step counters, 0 in every fresh policy: x[1] is x[0]"}
   - {file: shared.training_loop, line: "finite = np.all([np.isfinite(v).reshape(len(v), -1).all(1) for v in metrics.values()], 0)", operator: NumberReplacer, reason: "NumPy reads any negative size as the one it infers"}
   - {file: kit.bandit, line: "columns = [(d, p) for d in datasets for p in pulls if p <= len(rows_by_dataset[d][0][1])]", operator: NumberReplacer, mutated: "[0][ 2]", reason: "entry 2 of a curve's row is its lower bound, as long as its mean (entry 1)"}
-  - {file: "*", line: "log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(-1)", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the tanh correction's terms are (batch, |A|): summing axis 1 is summing axis -1"}
+  - {file: sac_n, line: "log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(-1)", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the tanh correction's terms are (batch, |A|) (this file never draws several actions a state): summing axis 1 is summing axis -1"}
+  - {file: edac, line: "log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(-1)", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the tanh correction's terms are (batch, |A|) (this file never draws several actions a state): summing axis 1 is summing axis -1"}
+  - {file: mopo, line: "log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(-1)", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the tanh correction's terms are (batch, |A|) (this file never draws several actions a state): summing axis 1 is summing axis -1"}
+  - {file: morel, line: "log_prob -= (2 * (jnp.log(2.0) - pre_tanh - nn.softplus(-2 * pre_tanh))).sum(-1)", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the tanh correction's terms are (batch, |A|) (this file never draws several actions a state): summing axis 1 is summing axis -1"}
   - {file: edac, line: "sum_all = (g.sum(0) ** 2).sum(-1)", operator: USub_UAdd, reason: "the summed gradients are (batch, |A|): summing axis 1 is summing axis -1"}
   - {file: edac, line: "obs = jnp.broadcast_to(obs, (*action.shape[:-1], obs.shape[-1]))", operator: USub_UAdd, mutated: "obs.shape[+1]", reason: "observations are (batch, obs_dim): shape[1] is shape[-1]"}
+  - {file: sac_n, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}
+  - {file: edac, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}
+  - {file: cql, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}
+  - {file: mopo, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}
+  - {file: morel, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}
+  - {file: combo, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}
+  - {file: unifloral, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}

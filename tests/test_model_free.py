@@ -1,6 +1,8 @@
 """IQL, ReBRAC, SAC-N, EDAC, CQL: learning on small fixtures and each method's term against hand
 computations."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,6 +10,7 @@ import pytest
 
 from conftest import episode_mean_return, load_method
 from helpers import FAST, brute_force_diversity
+from unifloral_kit.data import Transitions
 from unifloral_kit.records import load_record
 
 iql, rebrac, sac_n, edac, cql = (load_method(m) for m in ("iql", "rebrac", "sac_n", "edac", "cql"))
@@ -347,3 +350,89 @@ def test_defaults_follow_the_released_code():
     assert cql.Args().actor_lr == 3e-5 and cql.Args().num_updates == 1_000_000
     assert sac_n.Args().num_updates == edac.Args().num_updates == 3_000_000
     assert not any(m.Args().deterministic_eval for m in (sac_n, edac, cql))
+
+
+MODEL_FREE = ["bc", "td3_bc", "iql", "rebrac", "sac_n", "edac", "cql", "unifloral"]
+ENSEMBLES = ["td3_bc", "iql", "rebrac", "sac_n", "edac", "cql", "mopo", "morel", "combo"]
+
+
+def small_args(method, **values):
+    """The method's defaults with small networks (unifloral: both of its widths)."""
+    fields = {f.name for f in dataclasses.fields(method.Args)}
+    small = dict(hidden_dims=(8,), actor_hidden_dims=(8,), critic_hidden_dims=(8,), batch_size=4)
+    return method.Args(**{k: v for k, v in {**small, **values}.items() if k in fields})
+
+
+@pytest.mark.parametrize("name", [*MODEL_FREE, "mopo", "morel", "combo"])
+def test_a_batch_draws_every_transition_alike(name):
+    """sample_batch draws each of N rows with probability 1/N (N not the observation width)."""
+    method, n = load_method(name), 5
+    rows = jnp.arange(n, dtype=jnp.float32)
+    obs, action = jnp.broadcast_to(rows[:, None], (n, 3)), jnp.broadcast_to(rows[:, None], (n, 2))
+    data = Transitions(obs, action, rows, obs, rows, action, rows)
+    batch = jax.jit(method.sample_batch, static_argnums=1)(data, 5000, jax.random.PRNGKey(0))
+    counts = np.bincount(np.asarray(batch.reward, int), minlength=n)
+    np.testing.assert_allclose(counts / 5000, 1 / n, atol=0.03)
+    np.testing.assert_array_equal(batch.obs[:, 0], batch.reward)  # one row's fields together
+
+
+@pytest.mark.parametrize("name", [*ENSEMBLES, "unifloral"])
+def test_each_critic_of_the_ensemble_is_its_own_slice_and_starts_apart(name):
+    """The ensemble's parameters lead with the critic axis, critic i's output is the network of
+    slice i, and the critics start from different initial parameters."""
+    method = load_method(name)
+    extra = dict(ln=True, init_scheme="released") if name == "unifloral" else {}
+    ensemble = method.Ensemble(hidden_dims=(8,), num=3, **extra)
+    obs, action = jnp.ones((4, 3)), jnp.full((4, 2), 0.5)
+    params = ensemble.init(jax.random.PRNGKey(0), obs, action)
+    assert all(leaf.shape[0] == 3 for leaf in jax.tree.leaves(params))
+    q = ensemble.apply(params, obs, action)
+    for i in range(3):
+        alone = method.Ensemble(hidden_dims=(8,), num=1, **extra)
+        one = jax.tree.map(lambda p: p[i : i + 1], params)
+        np.testing.assert_allclose(alone.apply(one, obs, action)[0], q[i], rtol=1e-6)
+    kernels = [k for k in jax.tree.leaves(params) if k.ndim == 3]
+    assert all(not np.allclose(k[0], k[1]) and not np.allclose(k[1], k[2]) for k in kernels)
+
+
+@pytest.mark.parametrize("name", ["rebrac", "sac_n", "edac", "cql", "mopo", "morel", "combo"])
+def test_released_output_layers_are_uniform_on_both_sides_of_zero(name):
+    """uniform(scale): U(-scale, scale), its draws spread over both halves of the interval."""
+    draws = np.asarray(load_method(name).uniform(3e-3)(jax.random.PRNGKey(0), (2000,)))
+    assert draws.min() >= -3e-3 and draws.max() <= 3e-3
+    assert (draws < -2e-3).mean() > 0.1 and (draws > 2e-3).mean() > 0.1
+    np.testing.assert_allclose(draws.mean(), 0, atol=2e-4)
+
+
+@pytest.mark.parametrize("name", MODEL_FREE)
+def test_the_first_adam_step_is_the_released_optimisers(name):
+    """Adam's first step moves each parameter by -lr g / (|g| + 1e-5) (the released eps): the
+    ratio of step to g / (|g| + eps) is one learning rate for every parameter of a network."""
+    method = load_method(name)
+    args = small_args(method, num_critics=2)
+    state = method.create_state(args, 3, 2, jax.random.PRNGKey(0))
+    after, _ = jax.jit(method.make_train_step(args, one_transition()))(state, jax.random.PRNGKey(1))
+    checked = 0
+    for field in state._fields:
+        before, trained = getattr(state, field), getattr(after, field)
+        if not hasattr(before, "opt_state") or int(trained.step) != 1:
+            continue  # a network stepped more than once (TD3's two critic steps) or absent
+        g = jax.tree.map(lambda m: m / 0.1, trained.opt_state[0].mu)
+        ratios = []
+        for p0, p1, gi in zip(*map(jax.tree.leaves, (before.params, trained.params, g))):
+            p0, p1, gi = (np.asarray(x, np.float64) for x in (p0, p1, gi))
+            p0, p1, gi = (x[np.abs(gi) > 1e-4] for x in (p0, p1, gi))  # the moved ones
+            ratios.append((p0 - p1) * (np.abs(gi) + 1e-5) / gi)
+        ratios = np.concatenate(ratios)
+        np.testing.assert_allclose(ratios, np.median(ratios), rtol=2e-3, err_msg=field)
+        checked += 1
+    assert checked >= 1
+
+
+@pytest.mark.parametrize("name", ["td3_bc", "iql", "rebrac"])
+def test_the_files_without_a_critic_count_train_two_critics(name):
+    """TD3's clipped double Q (and IQL's, ReBRAC's): two critics, as the released files."""
+    method = load_method(name)
+    state = method.create_state(small_args(method), 3, 2, jax.random.PRNGKey(0))
+    assert {leaf.shape[0] for leaf in jax.tree.leaves(state.critic.params)} == {2}
+    assert {leaf.shape[0] for leaf in jax.tree.leaves(state.critic_target)} == {2}
