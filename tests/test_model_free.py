@@ -436,3 +436,21 @@ def test_the_files_without_a_critic_count_train_two_critics(name):
     state = method.create_state(small_args(method), 3, 2, jax.random.PRNGKey(0))
     assert {leaf.shape[0] for leaf in jax.tree.leaves(state.critic.params)} == {2}
     assert {leaf.shape[0] for leaf in jax.tree.leaves(state.critic_target)} == {2}
+
+
+@pytest.mark.parametrize("name", ["sac_n", "edac", "cql", "mopo", "morel", "combo"])
+@pytest.mark.parametrize("num", [None, 3])
+def test_a_sampled_action_and_its_log_probability_are_the_tanh_gaussians(name, num):
+    """a = tanh(u), u = mean + std * noise, noise the key's normal draw, and log pi(a) =
+    sum over actions of log N(u; mean, std) - log(1 - tanh(u)^2) (SAC, appendix C)."""
+    r = np.random.default_rng(0)
+    mean, log_std = r.normal(size=(4, 2)), r.uniform(-1, 0.5, (4, 2))
+    outputs = (jnp.asarray(mean, jnp.float32), jnp.asarray(log_std, jnp.float32))
+    key = jax.random.PRNGKey(3)
+    action, log_prob = load_method(name).sample_action(lambda p, o: outputs, None, None, key, num)
+    noise = np.asarray(jax.random.normal(key, (4, 2) if num is None else (num, 4, 2)), np.float64)
+    u = mean + np.exp(log_std) * noise
+    log_normal = -0.5 * noise**2 - log_std - 0.5 * np.log(2 * np.pi)
+    expected = (log_normal - np.log(1 - np.tanh(u) ** 2)).sum(-1)
+    np.testing.assert_allclose(action, np.tanh(u), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(log_prob, expected, rtol=1e-4, atol=1e-4)
