@@ -232,3 +232,6 @@ equivalent:
   - {file: morel, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}
   - {file: combo, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}
   - {file: unifloral, line: "num: int = 2", operator: NumberReplacer, reason: "the ensemble's default size is never used: every construction passes num"}
+  - {file: cql, line: "q_next = state.critic.apply_fn(params, batch.next_obs, samples[2])", operator: NumberReplacer, mutated: "samples[ 3]", reason: "samples holds three draws: JAX clamps index 3 to the last, samples[2]"}
+  - {file: "*", line: "return (next_obs, timestep + 1, on), (new, kept, alive & ~finite)", reason: "a model row's timestep only fills its Transitions field: no model-based file reads it"}
+  - {file: "*", line: "carry = data.obs[start], data.timestep[start], jnp.ones(args.rollout_batch_size, bool)", mutated: "data.timestep", reason: "a model row's timestep only fills its Transitions field: no model-based file reads it"}

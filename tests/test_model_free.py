@@ -454,3 +454,45 @@ def test_a_sampled_action_and_its_log_probability_are_the_tanh_gaussians(name, n
     expected = (log_normal - np.log(1 - np.tanh(u) ** 2)).sum(-1)
     np.testing.assert_allclose(action, np.tanh(u), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(log_prob, expected, rtol=1e-4, atol=1e-4)
+
+
+SAC_FAMILY = ["sac_n", "edac", "cql", "mopo", "morel", "combo"]
+
+
+@pytest.mark.parametrize("name", SAC_FAMILY)
+def test_the_log_std_is_clipped_to_the_released_range(name):
+    """The actor's log-std head is clipped to [-5, 2] (the released LOG_STD_MIN, LOG_STD_MAX); the
+    mean head is not clipped."""
+    method, obs = load_method(name), jnp.ones((2, 3))
+    actor = method.Actor(2, (8,))
+    params = actor.init(jax.random.PRNGKey(0), obs)
+    for bias, log_std in [(-100.0, -5.0), (100.0, 2.0)]:
+        heads = {k: v for k, v in params["params"].items() if k != "Dense_0"}
+        shifted = {k: {**v, "bias": jnp.full_like(v["bias"], bias)} for k, v in heads.items()}
+        mean, clipped = actor.apply({"params": {**params["params"], **shifted}}, obs)
+        np.testing.assert_array_equal(clipped, log_std)
+        assert np.abs(mean).min() > 50
+
+
+def kernel_shapes(params) -> list[tuple[int, ...]]:
+    """The Dense layers' kernel shapes in the order the network applies them."""
+    paths = jax.tree_util.tree_leaves_with_path(params)
+    kernels = {jax.tree_util.keystr(k): v.shape for k, v in paths if "kernel" in str(k[-1])}
+    return [kernels[k] for k in sorted(kernels, key=lambda k: int(k.split("Dense_")[1][0]))]
+
+
+@pytest.mark.parametrize("name", [*MODEL_FREE, "mopo", "morel", "combo"])
+def test_every_network_has_the_hidden_layers_its_widths_say(name):
+    """Hidden layers of the widths asked for, then the heads (the action or mean, SAC's log-std,
+    one output per critic)."""
+    method, widths = load_method(name), dict(actor_hidden_dims=(8, 6), critic_hidden_dims=(8, 6))
+    args = small_args(method, hidden_dims=(8, 6), **widths)
+    actor = method.Actor(2, (8, 6)) if name != "unifloral" else method.build_actor(args, 2)
+    heads = 2 if name in SAC_FAMILY else 1  # a log-std head beside the mean (IQL: a parameter)
+    shapes = kernel_shapes(actor.init(jax.random.PRNGKey(0), jnp.ones((1, 3))))
+    assert shapes == [(3, 8), (8, 6), *[(6, 2)] * heads], shapes
+    if hasattr(method, "Ensemble"):
+        extra = dict(ln=True, init_scheme="released") if name == "unifloral" else {}
+        ensemble = method.Ensemble(hidden_dims=(8, 6), num=2, **extra)
+        params = ensemble.init(jax.random.PRNGKey(0), jnp.ones((1, 3)), jnp.ones((1, 2)))
+        assert kernel_shapes(params) == [(2, 5, 8), (2, 8, 6), (2, 6, 1)]
