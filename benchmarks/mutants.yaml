@@ -235,3 +235,5 @@ equivalent:
   - {file: cql, line: "q_next = state.critic.apply_fn(params, batch.next_obs, samples[2])", operator: NumberReplacer, mutated: "samples[ 3]", reason: "samples holds three draws: JAX clamps index 3 to the last, samples[2]"}
   - {file: "*", line: "return (next_obs, timestep + 1, on), (new, kept, alive & ~finite)", reason: "a model row's timestep only fills its Transitions field: no model-based file reads it"}
   - {file: "*", line: "carry = data.obs[start], data.timestep[start], jnp.ones(args.rollout_batch_size, bool)", mutated: "data.timestep", reason: "a model row's timestep only fills its Transitions field: no model-based file reads it"}
+  - {file: dt, line: "x, mask = x[:, -1:], mask[..., -1:, :]", reason: "only the last token's output is read from the last block: keeping more tokens beside it (each under the last mask row) is extra work, the same last output"}
+  - {file: dt, line: "valid.reshape(*valid.shape, *[1] * (x.ndim - 1)), x[jnp.where(valid, idx, 0)], 0", operator: NumberReplacer, mutated: "idx, 1)", reason: "a padding position is zeroed whichever row it reads"}

@@ -1,6 +1,8 @@
 """Decision Transformer: the causal mask, returns-to-go and windows, per-worker contexts, learning,
 conditioning."""
 
+import types
+
 import pytest
 import jax
 import jax.numpy as jnp
@@ -126,11 +128,12 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
     """Two workers, episodes of different lengths: each context counts its own steps and restarts
     with its own episode."""
     _, info = dt.load_dataset(pendulum_random)
-    seen, rng = [], np.random.default_rng(0)
+    seen, taken, rng = [], [], np.random.default_rng(0)
 
     def predict(params, rtg, obs, action, timestep, valid):
         seen.append((np.array(rtg), np.array(timestep), np.array(valid), np.array(action)))
-        return rng.uniform(-1, 1, (len(rtg), 1))
+        taken.append(rng.uniform(-1, 1, (len(rtg), 1)).astype(np.float32))
+        return taken[-1]
 
     policy = dt.ContextPolicy(
         predict, context_len=4, reward_scale=0.01, target_return=50.0, target_multiple=None
@@ -154,6 +157,8 @@ def test_each_worker_keeps_its_own_context(pendulum_random):
             # reward 1 a step, scaled by 0.01
             np.testing.assert_allclose(rtg[i, -1], 0.5 - 0.01 * t, atol=1e-6)
             assert (action[i, -1] == 0).all()  # the newest step's action is not taken yet
+            if c > 0 and c not in starts[i]:  # the step before holds the action taken there
+                np.testing.assert_array_equal(action[i, -2], taken[c - 1][i])
     # Reward 1 a step, 0 on the step that topples the pole: each worker's first return is its first
     # episode's length - 1.
     assert (returns[0], returns[3]) == (starts[0][1] - 1, starts[1][1] - 1)
@@ -237,3 +242,83 @@ def test_the_evaluation_forward_pass_equals_the_full_context(pendulum_expert):
         np.testing.assert_allclose(
             fast.predict(params, *context), full(params, *context), atol=1e-5
         )
+
+
+def test_the_evaluation_standardises_every_observation_as_the_training_data(pendulum_random):
+    """The context's states are (obs - mean) / std of the policy's statistics, at the reset and at
+    every later step (zero actions: the same episodes with any statistics)."""
+    _, info = dt.load_dataset(pendulum_random)
+    mean, std = np.array([0.5, -1.0, 2.0, 0.1], np.float32), np.array([2, 0.5, 4, 1], np.float32)
+
+    def states(statistics):
+        seen = []
+
+        def predict(params, rtg, obs, action, timestep, valid):
+            seen.append(np.array(obs[:, -1]))
+            return np.zeros((len(rtg), 1), np.float32)
+
+        policy = dt.ContextPolicy(predict, 4, 0.01, target_return=50.0, target_multiple=None)
+        dt.evaluate(policy, {"actor": None, **statistics}, info, 4, 2, seed=5)
+        return np.array(seen)
+
+    raw = states(untrained(None))
+    standardised = states({"actor": None, "obs_mean": mean, "obs_std": std})
+    assert len(raw) > 2 and np.abs(raw).max() > 0
+    np.testing.assert_allclose(standardised, (raw - mean) / std, rtol=1e-5, atol=1e-6)
+
+
+def test_the_warmup_rises_linearly_to_the_learning_rate():
+    """AdamW's step size at update k is lr * min(1, (k + 1) / warmup_updates): a constant gradient
+    (under the norm clip) moves every parameter by exactly that much."""
+    args = dt.Args(**{**SMALL, "warmup_updates": 4}, lr=1e-3, weight_decay=0.0)
+    create = jax.jit(lambda key: dt.create_state(args, 4, 2, key))  # compiled: faster than eager
+    state = create(jax.random.PRNGKey(0)).actor
+    grads = jax.tree.map(lambda p: jnp.full_like(p, 1e-5), state.params)
+    opt_state, update = state.tx.init(state.params), jax.jit(state.tx.update)
+    for k in range(7):
+        updates, opt_state = update(grads, opt_state, state.params)
+        step = np.concatenate([np.abs(np.asarray(u)).ravel() for u in jax.tree.leaves(updates)])
+        lr = 1e-3 * min(1.0, (k + 1) / 4) * 1e-5 / (1e-5 + 1e-8)  # Adam's |g| / (|g| + eps)
+        np.testing.assert_allclose(step, lr, rtol=1e-4, err_msg=f"update {k}")
+
+
+def test_timesteps_past_the_embedding_share_its_last_entry():
+    """Timesteps from max_timestep on are embedded as max_timestep - 1, the earlier ones each as
+    their own."""
+    args = dt.Args(**SMALL, max_timestep=10, dropout=0.0)
+    model, inputs = dt.make_model(args, 2), random_context(args.context_len)
+    params = model.init(jax.random.PRNGKey(0), *inputs)
+
+    def actions(t):
+        return np.asarray(model.apply(params, *inputs[:3], jnp.full_like(inputs[3], t), inputs[4]))
+
+    last = actions(9)
+    np.testing.assert_allclose(actions(10), last, atol=1e-6)
+    np.testing.assert_allclose(actions(25), last, atol=1e-6)
+    assert not np.allclose(actions(8), last, atol=1e-6)
+
+
+def test_attention_dropout_draws_each_sequences_own_mask():
+    """Dropout on the attention weights is drawn per sequence (not one mask for the batch): two
+    copies of a sequence get different attention outputs in training."""
+    block = dt.Block(embed_dim=16, num_heads=2, dropout=0.5)
+    x = jnp.tile(
+        jnp.asarray(np.random.default_rng(0).normal(size=(1, 6, 16)), jnp.float32), (2, 1, 1)
+    )
+    mask = jnp.tril(jnp.ones((6, 6), bool))[None, None]
+    params = block.init(jax.random.PRNGKey(0), x, mask, True)
+    _, inter = block.apply(
+        params, x, mask, False, rngs={"dropout": jax.random.PRNGKey(1)}, capture_intermediates=True
+    )
+    attended = np.asarray(inter["intermediates"]["MultiHeadDotProductAttention_0"]["__call__"][0])
+    assert not np.allclose(attended[0], attended[1])
+
+
+def test_the_papers_targets_and_one_announcement_per_target(capsys):
+    """The DT paper's evaluation targets (its appendix A), and each target said once a process."""
+    assert dt.DT_TARGET_RETURNS == {"Hopper": 3600.0, "HalfCheetah": 6000.0, "Walker2d": 5000.0}
+    policy = dt.ContextPolicy(None, 4, 0.01, target_return=1234.5, target_multiple=None)
+    info = types.SimpleNamespace(episode_returns=[10.0])
+    assert dt.target_return(policy, info) == dt.target_return(policy, info) == 1234.5
+    said = capsys.readouterr().out.splitlines()
+    assert said == ["[dt] evaluation conditions on a target return of 1234.5 (--target_return)"]
