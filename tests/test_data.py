@@ -150,26 +150,68 @@ def test_nan_in_dataset_fails_loudly(minari_root):
         kit.load_dataset("unifloral-test/invertedpendulum/nan-v0")
 
 
-@pytest.mark.slow
-def test_unrecoverable_env_names_env_and_package(pendulum_random, minari_root, tmp_path):
+def tiny_dataset_with_specs(minari_root, dataset_id, **spec):
+    """A three-step InvertedPendulum dataset written by minari, then its environment specs (the
+    collection's and the evaluation's) edited in its metadata as `spec` says (key "eval_" +
+    name: the evaluation spec's only)."""
     import json
     from pathlib import Path
 
-    meta_path = Path(minari_root) / "unifloral-test/invertedpendulum/random-v0/data/metadata.json"
-    broken = Path(minari_root) / "unifloral-test/invertedpendulum/brokenenv-v0/data"
-    broken.mkdir(parents=True)
-    for f in meta_path.parent.iterdir():
-        (broken / f.name).write_bytes(f.read_bytes())
-    meta = json.loads((broken / "metadata.json").read_text())
-    meta["dataset_id"] = "unifloral-test/invertedpendulum/brokenenv-v0"
+    from unifloral_kit.datasets.build import write_dataset
+
+    ep = {
+        "observations": np.zeros((4, 4)),
+        "actions": np.zeros((3, 1)),
+        "rewards": np.ones(3),
+        "terminations": np.array([False, False, True]),
+        "truncations": np.zeros(3, bool),
+    }
+    write_dataset(dataset_id, [ep], "InvertedPendulum-v5", None, None, "specs edited")
+    meta_path = Path(minari_root) / dataset_id / "data" / "metadata.json"
+    meta = json.loads(meta_path.read_text())
     for key in ("env_spec", "eval_env_spec"):
-        spec = json.loads(meta[key])
-        spec.update(id="SomeRobot-v9", entry_point="some_robot_pkg.envs:SomeRobotEnv")
-        meta[key] = json.dumps(spec)
-    (broken / "metadata.json").write_text(json.dumps(meta))
+        edited = json.loads(meta[key])
+        for name, value in spec.items():
+            if key == "eval_env_spec" or not name.startswith("eval_"):
+                edited[name.removeprefix("eval_")] = value
+        meta[key] = json.dumps(edited)
+    meta_path.write_text(json.dumps(meta))
+    return dataset_id
+
+
+def test_unrecoverable_env_names_env_and_package(minari_root):
+    robot = dict(id="SomeRobot-v9", entry_point="some_robot_pkg.envs:SomeRobotEnv")
+    name = tiny_dataset_with_specs(
+        minari_root, "unifloral-test/invertedpendulum/brokenenv-v0", **robot
+    )
     with pytest.raises(SystemExit) as e:
-        kit.load_dataset("unifloral-test/invertedpendulum/brokenenv-v0")
-    assert "SomeRobot-v9" in str(e.value) and "some-robot-pkg" in str(e.value)
+        kit.load_dataset(name)
+    assert "'SomeRobot-v9' cannot be built" in str(e.value)
+    assert "it needs the package 'some-robot-pkg' (pip install some-robot-pkg)" in str(e.value)
+
+
+def test_the_evaluation_environment_is_the_datasets_evaluation_spec(minari_root):
+    """minari's eval_env_spec, not the collection's env_spec, is what the policy is scored on."""
+    name = tiny_dataset_with_specs(
+        minari_root, "unifloral-test/invertedpendulum/evalspec-v0", eval_max_episode_steps=77
+    )
+    assert kit.load_dataset(name)[1].env_spec.max_episode_steps == 77
+
+
+def test_observations_narrower_than_the_environments_are_refused(minari_root):
+    """A dataset whose observation width is not its environment's fails in one line naming
+    both."""
+    double = dict(
+        id="InvertedDoublePendulum-v5",
+        entry_point=gym.spec("InvertedDoublePendulum-v5").entry_point,
+    )
+    name = tiny_dataset_with_specs(
+        minari_root, "unifloral-test/invertedpendulum/width-v0", **double
+    )
+    with pytest.raises(
+        SystemExit, match="observations have 4 dims, env InvertedDoublePendulum-v5 has 9"
+    ):
+        kit.load_dataset(name)
 
 
 @pytest.mark.parametrize(
