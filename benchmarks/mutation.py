@@ -552,15 +552,16 @@ def line_map(rc: Path, merge: Path | None = None) -> None:
 
 
 def merged_map(old: dict, new: dict) -> dict:
-    """`old` with `new`'s tests added (a test in both: `new`'s seconds) and their lines."""
+    """`old` with `new`'s tests added (a test in both: `new`'s seconds and tier) and their lines."""
     index = {t: i for i, t in enumerate(old["tests"])}
     for i, test in enumerate(new["tests"]):
         if test not in index:
             index[test] = len(old["tests"])
             old["tests"].append(test)
             old["seconds"].append(0.0)
-            old["slow"].append(new["slow"][i])
+            old["slow"].append(False)
         old["seconds"][index[test]] = new["seconds"][i]
+        old["slow"][index[test]] = new["slow"][i]  # a test may have moved between tiers
     for path, lines in new["lines"].items():
         known = old["lines"].setdefault(path, {})
         for line, ids in lines.items():  # JSON's keys are strings, a new map's are numbers

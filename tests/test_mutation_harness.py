@@ -83,12 +83,16 @@ def test_a_mutant_runs_the_tests_that_run_its_line_fastest_first_within_the_budg
 
 def test_tests_added_to_the_map_join_the_lines_they_run():
     """A map read from JSON (string line keys) gains a new map's tests (number keys) on the same
-    lines, not a second entry for the line."""
+    lines, not a second entry for the line; a test collected again takes its new seconds and
+    tier."""
     old = {"tests": ["t::a"], "seconds": [1.0], "slow": [False], "lines": {"f.py": {"3": [0]}}}
     new = {"tests": ["t::b"], "seconds": [2.0], "slow": [True], "lines": {"f.py": {3: [0, -1]}}}
     merged = mutation.merged_map(old, new)
     assert merged["tests"] == ["t::a", "t::b"] and merged["slow"] == [False, True]
     assert merged["lines"] == {"f.py": {"3": [-1, 0, 1]}}
+    moved = {"tests": ["t::b"], "seconds": [0.5], "slow": [False], "lines": {}}  # now fast
+    merged = mutation.merged_map(merged, moved)
+    assert merged["slow"] == [False, False] and merged["seconds"] == [1.0, 0.5]
 
 
 def test_results_are_read_last_line_wins_and_a_cut_last_line_is_dropped(tmp_path):
