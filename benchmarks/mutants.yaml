@@ -237,3 +237,5 @@ equivalent:
   - {file: "*", line: "carry = data.obs[start], data.timestep[start], jnp.ones(args.rollout_batch_size, bool)", mutated: "data.timestep", reason: "a model row's timestep only fills its Transitions field: no model-based file reads it"}
   - {file: dt, line: "x, mask = x[:, -1:], mask[..., -1:, :]", reason: "only the last token's output is read from the last block: keeping more tokens beside it (each under the last mask row) is extra work, the same last output"}
   - {file: dt, line: "valid.reshape(*valid.shape, *[1] * (x.ndim - 1)), x[jnp.where(valid, idx, 0)], 0", operator: NumberReplacer, mutated: "idx, 1)", reason: "a padding position is zeroed whichever row it reads"}
+  - {file: "*", line: "obs = jnp.broadcast_to(obs, (*action.shape[:-1], obs.shape[-1]))", operator: USub_UAdd, mutated: "obs.shape[+1]", reason: "every critic call passes (batch, obs_dim) observations: shape[1] is shape[-1]"}
+  - {file: "*", line: "finite = jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)", operator: USub_UAdd, mutated: "all(+1)", reason: "a model step's next observations are (batch, obs_dim): axis 1 is axis -1"}

@@ -868,3 +868,22 @@ def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_mode
         gaps[weight] = q(real) - q(model)
     # the released world model (the default): 0.16 without the term, 0.24 with it
     assert gaps[10.0] > gaps[0.0] + 0.05, gaps
+
+
+@pytest.mark.parametrize("module", [mopo, morel, combo], ids=["mopo", "morel", "combo"])
+def test_a_model_step_is_the_elites_mean_plus_its_std_times_a_normal_draw(
+    module, pendulum_model, pendulum_random
+):
+    """With every member a copy of one, each stored row's state change standardised by that
+    member's predicted mean and std is a standard normal draw (mean 0, std 1 over 8,000 values)."""
+    args, data, state = model_state(
+        module, pendulum_model, pendulum_random, rollout_batch_size=2000, rollout_length=1
+    )
+    one = jax.tree.map(lambda p: jnp.broadcast_to(p[:1], p.shape), state.model.params)
+    state = state._replace(model=state.model.replace(params=one))
+    rows = stored(
+        jax.jit(lambda s, k: module.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(7)), 0
+    )
+    mean, std = (np.asarray(x[0, :, :-1]) for x in state.model.predict(rows.obs, rows.action))
+    z = (rows.next_obs - rows.obs - mean) / std
+    assert z.size == 2000 * 4 and abs(z.mean()) < 0.05 and abs(z.std() - 1) < 0.05, z.std()

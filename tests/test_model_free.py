@@ -496,3 +496,17 @@ def test_every_network_has_the_hidden_layers_its_widths_say(name):
         ensemble = method.Ensemble(hidden_dims=(8, 6), num=2, **extra)
         params = ensemble.init(jax.random.PRNGKey(0), jnp.ones((1, 3)), jnp.ones((1, 2)))
         assert kernel_shapes(params) == [(2, 5, 8), (2, 8, 6), (2, 6, 1)]
+
+
+@pytest.mark.parametrize("name", SAC_FAMILY)
+def test_the_heads_start_within_the_released_bounds(name):
+    """The actor's mean and log-std heads U(+-1e-3), the critics' U(+-3e-3), hidden biases 0.1."""
+    method, obs, action = load_method(name), jnp.ones((1, 3)), jnp.ones((1, 2))
+    actor = method.Actor(2, (8,)).init(jax.random.PRNGKey(0), obs)["params"]
+    critic = method.Ensemble((8,), 2).init(jax.random.PRNGKey(0), obs, action)["params"]
+    critic = next(iter(critic.values()))  # the vmapped critic's layers
+    for layers, bound in [({k: actor[k] for k in ("Dense_1", "Dense_2")}, 1e-3), (critic, 3e-3)]:
+        heads = [leaf for k, v in layers.items() if k != "Dense_0" for leaf in v.values()]
+        assert all(1e-4 < np.abs(h).max() <= bound for h in heads), name
+    np.testing.assert_array_equal(actor["Dense_0"]["bias"], np.float32(0.1))
+    np.testing.assert_array_equal(critic["Dense_0"]["bias"], np.float32(0.1))

@@ -89,9 +89,10 @@ def check_squared_error_critic(state, after, metrics, batch, target):
     assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
 
 
-def check_sac_actor_and_alpha(state, after, metrics, batch, key):
+def check_sac_actor_and_alpha(state, after, metrics, batch, key, action_dim=None):
     """SAC's actor loss E[alpha log pi(a|s) - min_i Q_i(s, a)] with the updated critics, and the
     temperature loss -log(alpha) (log pi + target entropy), target entropy -|A|."""
+    action_dim = action_dim or ACT
     alpha = state.alpha.apply_fn(state.alpha.params)
 
     def actor_loss(params):
@@ -106,7 +107,7 @@ def check_sac_actor_and_alpha(state, after, metrics, batch, key):
     assert_tree_close(gradient(after.actor), grads)
     # d/d(log alpha) of -log(alpha) (log_prob - |A|) is -(log_prob - |A|)
     np.testing.assert_allclose(
-        gradient(after.alpha)["params"]["log_alpha"], -(log_prob - ACT), rtol=1e-4
+        gradient(after.alpha)["params"]["log_alpha"], -(log_prob - action_dim), rtol=1e-4
     )
 
 
@@ -479,12 +480,13 @@ class TestMOReL:
         self, pendulum_model, pendulum_random
     ):
         morel = load_method("morel")
-        _, state, after, metrics, batch, (k_critic, _) = model_based_first_update(
+        _, state, after, metrics, batch, (k_critic, k_actor) = model_based_first_update(
             morel, pendulum_model, pendulum_random, threshold_coef=0.5
         )
         assert batch.done[8:].any()  # some model rows halted: the done mask is exercised
         target = soft_target(state, batch, k_critic)
         check_squared_error_critic(state, after, metrics, batch, target)
+        check_sac_actor_and_alpha(state, after, metrics, batch, k_actor, action_dim=1)  # SAC-N's
 
     def test_disagreement_is_of_the_state_change_alone_without_the_reward_column(
         self, pendulum_model, pendulum_random
