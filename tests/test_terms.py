@@ -533,6 +533,7 @@ class TestCOMBO:
         value, grads = jax.value_and_grad(loss)(state.critic.params)
         np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
         assert_tree_close(gradient(after.critic), grads)
+        check_sac_actor_and_alpha(state, after, metrics, batch, k_actor, action_dim=1)  # SAC-N's
 
     def test_released_estimator_runs_over_every_row_with_critics_mixed(
         self, pendulum_model, pendulum_random
@@ -542,14 +543,19 @@ class TestCOMBO:
         the mean over critics and real rows of Q(s, a))."""
         combo = load_method("combo")
         args, state, after, metrics, batch, (k_critic, _) = model_based_first_update(
-            combo, pendulum_model, pendulum_random, cql_estimator="released", cql_min_q_weight=2.0
+            combo,
+            pendulum_model,
+            pendulum_random,
+            cql_estimator="released",
+            cql_min_q_weight=2.0,
+            cql_temperature=0.5,
         )
         k_next, k_cql = jax.random.split(k_critic)
         target = soft_target(state, batch, k_next)
         samples, _ = cql_samples(state, batch, k_cql, 1, action_dim=1)
 
         def loss(params):
-            q, lse = released_logsumexp(state, params, batch, samples, 1.0)
+            q, lse = released_logsumexp(state, params, batch, samples, 0.5)
             penalty = 2.0 * (lse.mean() - q[:, :8].mean())
             return squared_error(state, params, batch, target) + penalty
 
