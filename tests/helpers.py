@@ -11,6 +11,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import yaml
 
 from unifloral_kit.methods import ALGORITHMS, load_method
@@ -106,3 +107,24 @@ def run_as_main(argv: list[str], monkeypatch) -> tuple[int, str, str]:
         except SystemExit as e:
             return e.code or 0, out.getvalue(), err.getvalue()
     raise AssertionError(f"{argv} finished without exiting in its command-line parse")
+
+
+def assert_first_adam_steps(state, after, eps=1e-5) -> int:
+    """Every network of `state` that `after` stepped once moved by Adam's first step, -lr g /
+    (|g| + eps): the ratio of step to g / (|g| + eps) is one learning rate for every parameter of
+    a network (g read back from the first moment, 0.1 g). Returns how many were checked."""
+    checked = 0
+    for field in state._fields:
+        before, trained = getattr(state, field), getattr(after, field)
+        if not hasattr(before, "opt_state") or int(trained.step) != 1:
+            continue  # a network stepped more than once (TD3's two critic steps) or absent
+        g = jax.tree.map(lambda m: m / 0.1, trained.opt_state[0].mu)
+        ratios = []
+        for p0, p1, gi in zip(*map(jax.tree.leaves, (before.params, trained.params, g))):
+            p0, p1, gi = (np.asarray(x, np.float64) for x in (p0, p1, gi))
+            p0, p1, gi = (x[np.abs(gi) > 1e-4] for x in (p0, p1, gi))  # the moved ones
+            ratios.append((p0 - p1) * (np.abs(gi) + eps) / gi)
+        ratios = np.concatenate(ratios)
+        np.testing.assert_allclose(ratios, np.median(ratios), rtol=2e-3, err_msg=field)
+        checked += 1
+    return checked

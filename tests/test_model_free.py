@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import episode_mean_return, load_method
-from helpers import FAST, brute_force_diversity
+from helpers import FAST, assert_first_adam_steps, brute_force_diversity
 from unifloral_kit.data import Transitions
 from unifloral_kit.records import load_record
 
@@ -293,29 +293,26 @@ def test_rebrac_critic_is_dense_relu_layernorm():
     np.testing.assert_allclose(post, expected, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("method", [sac_n, edac, cql], ids=["sac_n", "edac", "cql"])
-def test_sac_family_evaluates_a_sample_unless_deterministic(method):
+@pytest.mark.parametrize("name", ["sac_n", "edac", "cql", "mopo", "morel", "combo"])
+def test_sac_family_evaluates_a_sample_unless_deterministic(name):
+    method = load_method(name)
     args = method.Args(hidden_dims=(16,), num_critics=2)
-    state = method.create_state(args, 3, 2, jax.random.PRNGKey(0))
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(4, 3)), jnp.float32)
+    actor = method.Actor(2, args.hidden_dims)
+    params = actor.init(jax.random.PRNGKey(0), obs)
+    params = jax.tree.map(lambda p: p * 100, params)  # a spread and a mean far from 0
     act = method.make_act(args, 2)
-    a, b = (
-        act(state.actor.params, obs, jax.random.PRNGKey(1)),
-        act(state.actor.params, obs, jax.random.PRNGKey(2)),
-    )
+    a, b = act(params, obs, jax.random.PRNGKey(1)), act(params, obs, jax.random.PRNGKey(2))
     assert not np.allclose(a, b) and np.abs(a).max() <= 1
     # the key decides
-    np.testing.assert_array_equal(a, act(state.actor.params, obs, jax.random.PRNGKey(1)))
+    np.testing.assert_array_equal(a, act(params, obs, jax.random.PRNGKey(1)))
     mean_act = method.make_act(
         method.Args(hidden_dims=(16,), num_critics=2, deterministic_eval=True), 2
     )
-    mean = jnp.tanh(state.actor.apply_fn(state.actor.params, obs)[0])
-    np.testing.assert_allclose(
-        mean_act(state.actor.params, obs, jax.random.PRNGKey(1)), mean, rtol=1e-6
-    )
-    np.testing.assert_allclose(
-        mean_act(state.actor.params, obs, jax.random.PRNGKey(2)), mean, rtol=1e-6
-    )
+    mean = jnp.tanh(actor.apply(params, obs)[0])  # the mean head's, squashed
+    assert not np.allclose(mean, jnp.tanh(actor.apply(params, obs)[1]))
+    np.testing.assert_allclose(mean_act(params, obs, jax.random.PRNGKey(1)), mean, rtol=1e-6)
+    np.testing.assert_allclose(mean_act(params, obs, jax.random.PRNGKey(2)), mean, rtol=1e-6)
 
 
 def test_iql_cosine_schedule_reaches_zero_for_actor_critics_and_value():
@@ -412,21 +409,7 @@ def test_the_first_adam_step_is_the_released_optimisers(name):
     args = small_args(method, num_critics=2)
     state = method.create_state(args, 3, 2, jax.random.PRNGKey(0))
     after, _ = jax.jit(method.make_train_step(args, one_transition()))(state, jax.random.PRNGKey(1))
-    checked = 0
-    for field in state._fields:
-        before, trained = getattr(state, field), getattr(after, field)
-        if not hasattr(before, "opt_state") or int(trained.step) != 1:
-            continue  # a network stepped more than once (TD3's two critic steps) or absent
-        g = jax.tree.map(lambda m: m / 0.1, trained.opt_state[0].mu)
-        ratios = []
-        for p0, p1, gi in zip(*map(jax.tree.leaves, (before.params, trained.params, g))):
-            p0, p1, gi = (np.asarray(x, np.float64) for x in (p0, p1, gi))
-            p0, p1, gi = (x[np.abs(gi) > 1e-4] for x in (p0, p1, gi))  # the moved ones
-            ratios.append((p0 - p1) * (np.abs(gi) + 1e-5) / gi)
-        ratios = np.concatenate(ratios)
-        np.testing.assert_allclose(ratios, np.median(ratios), rtol=2e-3, err_msg=field)
-        checked += 1
-    assert checked >= 1
+    assert assert_first_adam_steps(state, after) >= 1
 
 
 @pytest.mark.parametrize("name", ["td3_bc", "iql", "rebrac"])

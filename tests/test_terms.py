@@ -19,7 +19,7 @@ import pytest
 from conftest import load_method
 from unifloral_kit.data import Transitions
 from test_unifloral import assert_same
-from helpers import brute_force_diversity, unifloral_args
+from helpers import assert_first_adam_steps, brute_force_diversity, unifloral_args
 
 OBS, ACT = 3, 2
 GAMMA, TAU = 0.9, 0.25  # far from the defaults, so a swapped constant shows
@@ -487,6 +487,7 @@ class TestMOReL:
         target = soft_target(state, batch, k_critic)
         check_squared_error_critic(state, after, metrics, batch, target)
         check_sac_actor_and_alpha(state, after, metrics, batch, k_actor, action_dim=1)  # SAC-N's
+        assert assert_first_adam_steps(state, after) == 3  # actor, critics, alpha: the released eps
 
     def test_disagreement_is_of_the_state_change_alone_without_the_reward_column(
         self, pendulum_model, pendulum_random
@@ -534,6 +535,7 @@ class TestCOMBO:
         np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
         assert_tree_close(gradient(after.critic), grads)
         check_sac_actor_and_alpha(state, after, metrics, batch, k_actor, action_dim=1)  # SAC-N's
+        assert assert_first_adam_steps(state, after) == 3  # actor, critics, alpha: the released eps
 
     def test_released_estimator_runs_over_every_row_with_critics_mixed(
         self, pendulum_model, pendulum_random
