@@ -719,25 +719,26 @@ def test_morel_halts_exactly_the_transitions_above_its_threshold(
     assert kept.done[unknown].all()
 
 
+@pytest.mark.parametrize("module", [mopo, morel, combo], ids=["mopo", "morel", "combo"])
 def test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions_are_dropped(
-    pendulum_model, pendulum_random
+    module, pendulum_model, pendulum_random
 ):
     """Long rollouts of an untrained policy end early: the rows after each slot's stored count are
-    zeros (not 1e5s from stepping on past a terminal). A model whose predictions overflow stores
-    nothing and counts every drop."""
+    zeros (not 1e5s from stepping on past a terminal). A model whose predictions are not finite
+    stores nothing and counts every drop."""
     args, data, state = model_state(
-        mopo, pendulum_model, pendulum_random, rollout_batch_size=200, rollout_length=50
+        module, pendulum_model, pendulum_random, rollout_batch_size=200, rollout_length=50
     )
-    after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(
+    after, dropped = jax.jit(lambda s, k: module.rollout(args, s, data, k))(
         state, jax.random.PRNGKey(6)
     )
     count = int(after.buffer.sizes[0])
     assert 0 < count < 200 * 50 and int(dropped) == 0
     assert all((np.asarray(x[0, count:]) == 0).all() for x in jax.tree.leaves(after.buffer.data))
     assert np.abs(np.asarray(after.buffer.data.next_obs[0, :count])).max() < 100
-    # std * noise overflows
-    broken = state._replace(model=state.model.replace(out_std=state.model.out_std * 1e38))
-    after, dropped = jax.jit(lambda s, k: mopo.rollout(args, s, data, k))(
+    # every predicted change and reward infinite (or NaN where the network's output is 0)
+    broken = state._replace(model=state.model.replace(out_std=state.model.out_std * np.inf))
+    after, dropped = jax.jit(lambda s, k: module.rollout(args, s, data, k))(
         broken, jax.random.PRNGKey(6)
     )
     assert int(after.buffer.sizes[0]) == 0 and int(dropped) == 200
