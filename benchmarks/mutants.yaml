@@ -239,3 +239,5 @@ equivalent:
   - {file: dt, line: "valid.reshape(*valid.shape, *[1] * (x.ndim - 1)), x[jnp.where(valid, idx, 0)], 0", operator: NumberReplacer, mutated: "idx, 1)", reason: "a padding position is zeroed whichever row it reads"}
   - {file: "*", line: "obs = jnp.broadcast_to(obs, (*action.shape[:-1], obs.shape[-1]))", operator: USub_UAdd, mutated: "obs.shape[+1]", reason: "every critic call passes (batch, obs_dim) observations: shape[1] is shape[-1]"}
   - {file: "*", line: "finite = jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)", operator: USub_UAdd, mutated: "all(+1)", reason: "a model step's next observations are (batch, obs_dim): axis 1 is axis -1"}
+  - {file: dynamics, line: "return ~(jnp.isfinite(next_obs).all(-1) & (z_lo <= z) & (z <= z_hi))", operator: USub_UAdd, mutated: "all(+1)", reason: "the rule reads (batch, obs_dim) next observations: axis 1 is axis -1"}
+  - {file: dynamics, line: "def keep_better(better, new, old, shared: bool = False):", operator: FalseWithTrue, reason: "the default is never used: the one call passes shared"}

@@ -888,3 +888,47 @@ def test_a_model_step_is_the_elites_mean_plus_its_std_times_a_normal_draw(
     mean, std = (np.asarray(x[0, :, :-1]) for x in state.model.predict(rows.obs, rows.action))
     z = (rows.next_obs - rows.obs - mean) / std
     assert z.size == 2000 * 4 and abs(z.mean()) < 0.05 and abs(z.std() - 1) < 0.05, z.std()
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(num_layers=0), "--num_layers must be positive (got 0)"),
+        (dict(num_elites=8, num_members=7), "--num_elites (8) cannot exceed --num_members (7)"),
+        (dict(num_elites=1), "--num_elites must be at least 2 (got 1)"),
+        (dict(patience=-1), "--patience must be 0 or positive (got -1)"),
+        (dict(holdout_ratio=0.0), "--holdout_ratio must be in (0, 1) (got 0.0)"),
+        (dict(holdout_ratio=1.0), "--holdout_ratio must be in (0, 1) (got 1.0)"),
+        (dict(holdout_ratio=1.5), "--holdout_ratio must be in (0, 1) (got 1.5)"),
+    ],
+)
+def test_bad_dynamics_settings_fail_in_one_line(overrides, message):
+    with pytest.raises(SystemExit) as e:
+        dyn.check_args(dyn.Args(**overrides))
+    assert str(e.value) == f"error: {message}"
+
+
+def test_an_existing_checkpoint_is_refused_before_training(tmp_path):
+    (tmp_path / "model.dynamics").write_bytes(b"")
+    with pytest.raises(SystemExit, match="model.dynamics exists .pass --overwrite True"):
+        dyn.check_args(dyn.Args(checkpoint=str(tmp_path / "model.dynamics")))
+    dyn.check_args(dyn.Args(checkpoint=str(tmp_path / "model.dynamics"), overwrite=True))
+
+
+def test_the_log_variance_is_softly_bounded_by_the_learned_limits():
+    """PETS' appendix A.1: l' = max - softplus(max - l), then min + softplus(l' - min), l the
+    network's raw log-variance, here far outside the limits on both sides."""
+    member = dyn.Member(out_dim=3, num_layers=1, layer_size=8, activation="swish")
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(5, 4)) * 30, jnp.float32)
+    params = member.init(jax.random.PRNGKey(0), x)
+    params = jax.tree.map(lambda p: p * 20, params)  # raw log-variances far on both sides
+    params["params"]["max_logvar"] = jnp.array([0.5, 1.0, 2.0])
+    params["params"]["min_logvar"] = jnp.array([-10.0, -5.0, -1.0])
+    (_, logvar), inter = member.apply(params, x, capture_intermediates=True)
+    raw = np.asarray(inter["intermediates"]["Dense_1"]["__call__"][0][:, 3:], np.float64)
+    top, bottom = np.array([0.5, 1.0, 2.0]), np.array([-10.0, -5.0, -1.0])
+    upper = top - np.logaddexp(0, top - raw)
+    np.testing.assert_allclose(
+        logvar, bottom + np.logaddexp(0, upper - bottom), rtol=1e-5, atol=1e-5
+    )
+    assert (raw > top + 5).any() and (raw < bottom - 5).any()

@@ -313,7 +313,7 @@ def edge_rows(dim: int, seed: int = 0, n: int = 4000):
         r.random((n, dim)) < 0.1
     )
     x[:, 0] = r.choice([0.1, 0.2, 0.7, 0.75, 0.8, 1.0, 1.2, 2.0, 2.5, -150.0], n)
-    x[:, 1] = r.choice([-1.0, -0.5, -0.2, -0.1, 0.0, 0.1, 0.2, 0.9, 1.0, 150.0], n)
+    x[:, 1] = r.choice([-1.5, -1.0, -0.5, -0.2, -0.1, 0.0, 0.1, 0.2, 0.9, 1.0, 1.5, 150.0], n)
     bad = r.integers(0, n, 40)
     x[bad, r.integers(0, dim, 40)] = r.choice([np.nan, np.inf, -np.inf], 40)
     return x.astype(np.float32)
