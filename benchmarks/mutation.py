@@ -252,6 +252,7 @@ TESTS = {
         f"{MB}::test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty",
         f"{MB}::test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise",
         f"{MB}::test_checkpoint_round_trip_and_refusals",
+        f"{MB}::test_model_buffer_is_a_fifo_of_the_newest_rollout_batches",  # RolloutBuffer
         f"{MB}::test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them",
         f"{MB}::test_dynamics_beats_predicting_no_change_on_hopper",
     ],
@@ -673,12 +674,27 @@ def run_tests(work: Path, tests: list[str], fast: bool, timeout_s: float) -> tup
     return "killed", failed.group(1) if failed else f"pytest exit {out.returncode}"
 
 
+def not_compiling(edits: dict[str, str]) -> bool:
+    """Whether a mutant's edited Python files fail to compile (an operator can write code Python
+    refuses, such as `**mapping` turned into `*mapping` inside a dict)."""
+    for path, text in edits.items():
+        try:
+            compile(text, path, "exec")
+        except SyntaxError:
+            if path.endswith(".py"):
+                return True
+    return False
+
+
 def test_mutant(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> None:
     """Write the mutant into the copy, run its plan, restore the copy."""
     t0, p = time.time(), plan(mutant, cover, opts, work)
     mutant.tests = f"{len(p.fast) + len(p.slow)}/{p.covering}"
     if p.note:
         mutant.outcome, mutant.killed_by = "survived", p.note
+        return
+    if not_compiling(mutant.edits):  # every test that imports it fails: killed without a run
+        mutant.outcome, mutant.killed_by = "killed", "SyntaxError: the mutant does not compile"
         return
     originals = {path: (work / path).read_text() for path in mutant.edits}
     for path, text in mutant.edits.items():
@@ -915,9 +931,11 @@ def load(out: Path) -> dict:
     return results
 
 
-def cell(code: str) -> str:
-    """A line of code for a table cell: its pipes escaped, and `](` spaced so that no link
-    checker reads a call like `f[0](x)` as a link."""
+def cell(code: str, width: int = 200) -> str:
+    """A line of code for a table cell: cut to `width` characters (a removed decorator's mutant
+    holds its whole function), its pipes escaped, and `](` spaced so that no link checker reads a
+    call like `f[0](x)` as a link."""
+    code = code if len(code) <= width else code[: width - 4] + " ..."
     return code.replace("|", "\\|").replace("](", "] (")
 
 

@@ -193,3 +193,11 @@ def test_a_mutant_that_only_changes_a_figures_looks_is_no_target(original, mutat
     """The stated rule (LAYOUT_KEYWORDS): only a layout keyword's value on a matplotlib line; the
     same keyword in a call that draws nothing is a number like any other."""
     assert mutation.layout_only(original, mutated) is layout
+
+
+def test_a_mutant_that_does_not_compile_is_killed_without_running_tests(tmp_path):
+    """`**mapping` turned into `*mapping` inside a dict literal is a SyntaxError: any test importing
+    it fails, so it is a kill, decided without a pytest run (an unrunnable run was a harness
+    error tried again on every rerun)."""
+    assert mutation.not_compiling({"a.py": "x = {*({}), 'k': 1}\n"})
+    assert not mutation.not_compiling({"notes.md": "{*", "a.py": "x = {**({}), 'k': 1}\n"})
