@@ -241,3 +241,4 @@ equivalent:
   - {file: "*", line: "finite = jnp.isfinite(next_obs).all(-1) & jnp.isfinite(reward)", operator: USub_UAdd, mutated: "all(+1)", reason: "a model step's next observations are (batch, obs_dim): axis 1 is axis -1"}
   - {file: dynamics, line: "return ~(jnp.isfinite(next_obs).all(-1) & (z_lo <= z) & (z <= z_hi))", operator: USub_UAdd, mutated: "all(+1)", reason: "the rule reads (batch, obs_dim) next observations: axis 1 is axis -1"}
   - {file: dynamics, line: "def keep_better(better, new, old, shared: bool = False):", operator: FalseWithTrue, reason: "the default is never used: the one call passes shared"}
+  - {file: combo, line: "q_next = state.critic.apply_fn(params, batch.next_obs, samples[2])", operator: NumberReplacer, mutated: "samples[ 3]", reason: "samples holds three draws: JAX clamps index 3 to the last, samples[2]"}

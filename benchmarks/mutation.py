@@ -141,6 +141,7 @@ TESTS = {
     ],
     "td3_bc": [
         f"{DEFAULTS}[td3_bc]",
+        "tests/test_model_free.py::test_the_files_without_a_critic_count_train_two_critics",
         f"{TERMS}::TestTD3BC",
         f"{FREE}::test_defaults_follow_the_released_code",
         f"{FREE}::test_one_update_is_two_critic_steps_then_one_actor_step[td3_bc]",
@@ -150,6 +151,7 @@ TESTS = {
     ],
     "iql": [
         f"{DEFAULTS}[iql]",
+        "tests/test_model_free.py::test_the_files_without_a_critic_count_train_two_critics",
         f"{TERMS}::TestIQL",
         f"{FREE}::test_expectile_loss_matches_hand_values",
         f"{FREE}::test_awr_weights_and_their_clip",
@@ -159,6 +161,7 @@ TESTS = {
     ],
     "rebrac": [
         f"{DEFAULTS}[rebrac]",
+        "tests/test_model_free.py::test_the_files_without_a_critic_count_train_two_critics",
         f"{TERMS}::TestReBRAC",
         f"{FREE}::test_defaults_follow_the_released_code",
         f"{FREE}::test_rebrac_critic_bc_term_inside_the_target",
@@ -199,6 +202,7 @@ TESTS = {
     ],
     "dt": [
         f"{DEFAULTS}[dt]",
+        f"{DT}::test_the_papers_targets_and_one_announcement_per_target",
         f"{DT}::test_a_later_token_never_changes_an_earlier_prediction",
         f"{DT}::test_padding_is_never_attended_to",
         f"{DT}::test_returns_to_go_and_windows_stay_inside_their_episode",
