@@ -133,16 +133,21 @@ def test_normalised_score_matches_hand_computation(pendulum_expert, pendulum_unn
     assert info.ref_min_score is None and info.score(np.array([1.0])) is None
 
 
-def test_nan_in_dataset_fails_loudly(minari_root):
-    from unifloral_kit.datasets.build import write_dataset
-
-    ep = {
+def three_step_episode(rewards) -> dict:
+    """An InvertedPendulum episode of three steps (zero states and actions) ending in a terminal."""
+    return {
         "observations": np.zeros((4, 4)),
         "actions": np.zeros((3, 1)),
-        "rewards": np.array([1.0, np.nan, 1.0]),
+        "rewards": rewards,
         "terminations": np.array([False, False, True]),
         "truncations": np.zeros(3, bool),
     }
+
+
+def test_nan_in_dataset_fails_loudly(minari_root):
+    from unifloral_kit.datasets.build import write_dataset
+
+    ep = three_step_episode(rewards=np.array([1.0, np.nan, 1.0]))
     write_dataset(
         "unifloral-test/invertedpendulum/nan-v0", [ep], "InvertedPendulum-v5", None, None, "bad"
     )
@@ -159,13 +164,7 @@ def tiny_dataset_with_specs(minari_root, dataset_id, **spec):
 
     from unifloral_kit.datasets.build import write_dataset
 
-    ep = {
-        "observations": np.zeros((4, 4)),
-        "actions": np.zeros((3, 1)),
-        "rewards": np.ones(3),
-        "terminations": np.array([False, False, True]),
-        "truncations": np.zeros(3, bool),
-    }
+    ep = three_step_episode(rewards=np.ones(3))
     write_dataset(dataset_id, [ep], "InvertedPendulum-v5", None, None, "specs edited")
     meta_path = Path(minari_root) / dataset_id / "data" / "metadata.json"
     meta = json.loads(meta_path.read_text())
