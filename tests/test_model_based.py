@@ -22,6 +22,7 @@ from unifloral_kit.run import Options, run
 from unifloral_kit.sweep import SweepArgs, sweep
 
 dyn, mopo, morel, combo = (load_method(m) for m in ("dynamics", "mopo", "morel", "combo"))
+uni = load_method("unifloral")
 SMALL_MODEL = dict(num_layers=3, layer_size=64, batch_size=64)
 # MBPO's recipe (standardised units, swish, each member its own order), which early stopping and
 # the tests of what a model learns use; the released recipe is the default (test_released.py).
@@ -890,6 +891,53 @@ def test_a_model_step_is_the_elites_mean_plus_its_std_times_a_normal_draw(
     assert z.size == 2000 * 4 and abs(z.mean()) < 0.05 and abs(z.std() - 1) < 0.05, z.std()
 
 
+def rollout_state(module, pendulum_model, pendulum_random, **overrides):
+    """model_state's (args, data, state), unifloral.py's under MoBRAC's config."""
+    if module is not uni:
+        return model_state(module, pendulum_model, pendulum_random, **overrides)
+    widths = dict(actor_hidden_dims=(64, 64), critic_hidden_dims=(64, 64))
+    run = dict(**helpers.EVAL, **widths, batch_size=64, **overrides)
+    args = helpers.unifloral_config_args(
+        "mobrac", dataset=pendulum_random, dynamics=str(pendulum_model[1]), **run
+    )
+    data, _ = uni.load_dataset(pendulum_random)
+    return args, jax.device_put(data), uni.create_state(args, 4, 1, jax.random.PRNGKey(0))
+
+
+UNPENALISED = {mopo: dict(penalty_coef=0.0), morel: dict(threshold_coef=1e6), combo: {}}
+UNPENALISED[uni] = dict(penalty_coef=0.0)
+
+
+@pytest.mark.parametrize("module", list(UNPENALISED), ids=["mopo", "morel", "combo", "unifloral"])
+def test_a_model_steps_change_and_reward_are_one_elites_and_every_elite_is_drawn(
+    module, pendulum_model, pendulum_random
+):
+    """With every elite's log-variance bounded at -40 a step is its elite's mean: each stored row's
+    state change is one elite's predicted change, its reward that elite's reward column (no
+    penalty, no halt), and each of the elites steps some of the rows."""
+    args, data, state = rollout_state(
+        module,
+        pendulum_model,
+        pendulum_random,
+        rollout_batch_size=400,
+        rollout_length=1,
+        **UNPENALISED[module],
+    )
+    bounds = {"max_logvar": -40.0, "min_logvar": -40.0}
+    params = {**state.model.params["params"]}
+    params.update({k: jnp.full_like(params[k], v) for k, v in bounds.items()})
+    state = state._replace(model=state.model.replace(params={"params": params}))
+    rows = stored(
+        jax.jit(lambda s, k: module.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(8)), 0
+    )
+    mean = np.asarray(state.model.predict(rows.obs, rows.action)[0])  # (elites, rows, 4 + 1)
+    distance = np.abs(mean[..., :-1] - (rows.next_obs - rows.obs)).max(-1)
+    elite = distance.argmin(0)
+    assert len(rows.obs) == 400 and distance.min(0).max() < 1e-5
+    np.testing.assert_allclose(rows.reward, mean[elite, np.arange(400), -1], rtol=1e-5, atol=1e-6)
+    assert set(elite) == set(range(len(mean)))
+
+
 @pytest.mark.parametrize(
     "overrides, message",
     [
@@ -906,6 +954,82 @@ def test_bad_dynamics_settings_fail_in_one_line(overrides, message):
     with pytest.raises(SystemExit) as e:
         dyn.check_args(dyn.Args(**overrides))
     assert str(e.value) == f"error: {message}"
+
+
+class Clock:
+    """A stand-in for dynamics.py's `time` module: each reading is 600 s after the last."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def time(self):
+        self.now += 600.0
+        return self.now
+
+
+def test_early_stopping_ends_a_run_without_improvement_and_prints_its_rate_and_eta(
+    monkeypatch, capsys
+):
+    """No member improves by 1,000% an epoch, so at patience 2 training stops after two epochs and
+    keeps the initial weights, whose holdout error is returned: the mean squared error of the
+    predicted mean in the targets' own units. The normalisation (MBPO's standardised units) is
+    the training split's mean and std (+1e-6); at 600 s an epoch the ETA of the 5-epoch bound is
+    40 then 30 minutes."""
+    monkeypatch.setattr(dyn, "time", Clock())
+    data = linear_system(400)
+    args = dyn.Args(num_epochs=5, patience=2, min_improvement=10.0, num_members=3, num_elites=2)
+    args = dataclasses.replace(args, num_layers=2, layer_size=16, batch_size=64, **MBPO)
+    params, norm, best, elites, epochs = dyn.train(args, data)
+    out = capsys.readouterr().out
+    assert epochs == 2 and "stopping: no member improved by 1000% in 2 epochs" in out
+    assert "0.00 epochs/s | ETA  40.0 min" in out and "0.00 epochs/s | ETA  30.0 min" in out
+    x = np.concatenate([data.obs, data.action], 1)
+    y = np.concatenate([data.next_obs - data.obs, data.reward[:, None]], 1)
+    perm = np.random.default_rng(args.seed).permutation(len(x))
+    hold, tr = perm[:80], perm[80:]
+    np.testing.assert_allclose(norm["in_std"], x[tr].std(0) + 1e-6, rtol=1e-6)
+    np.testing.assert_allclose(norm["out_std"], y[tr].std(0) + 1e-6, rtol=1e-6)
+    np.testing.assert_allclose(norm["out_mean"], y[tr].mean(0), rtol=1e-6, atol=1e-7)
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), 3)
+    member = dyn.Member(4, 2, 16, args.activation)
+    initial = jax.vmap(member.init, in_axes=(0, None))(keys, jnp.zeros((1, 5)))
+    nx = (x[hold] - norm["in_mean"]) / norm["in_std"]
+    mean = np.asarray(jax.vmap(member.apply, in_axes=(0, None))(initial, nx)[0])
+    error = (((mean * norm["out_std"] + norm["out_mean"]) - y[hold]) ** 2).mean((1, 2))
+    np.testing.assert_allclose(best, error, rtol=1e-4)
+    # each member's initial weights (the shared log-variance bounds are always the last epoch's)
+    bounds = ("max_logvar", "min_logvar")
+    assert_trees_equal(
+        *({k: v for k, v in p["params"].items() if k not in bounds} for p in (params, initial))
+    )
+    np.testing.assert_array_equal(elites, np.sort(np.argsort(error)[:2]))
+
+
+def assert_trees_equal(x, y):
+    for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_checkpoint_without_the_statistics_measures_them_and_one_with_them_does_not(
+    pendulum_model, pendulum_random, tmp_path, capsys
+):
+    """A checkpoint written before the disagreement statistics were recorded: loading it measures
+    them on its dataset, to the values recorded in a current checkpoint; a current one is read as
+    it is."""
+    _, path = pendulum_model
+    current = dyn.load_world_model(str(path), "", pendulum_random, 4, 1)
+    assert "predates" not in capsys.readouterr().out
+    header, blob = dyn.read_header(path)
+    names = ("mean_disagreement", "max_disagreement", "cross_disagreement", "min_reward")
+    later = ("max_disagreement", "cross_disagreement", "payload_bytes", "payload_sha256")
+    old = {k: v for k, v in header.items() if k not in later}  # as the first format wrote it
+    dyn.write_checkpoint(
+        tmp_path / "old.dynamics", old, dyn.serialization.msgpack_restore(blob), False
+    )
+    measured = dyn.load_world_model(str(tmp_path / "old.dynamics"), "", pendulum_random, 4, 1)
+    assert "predates the recorded disagreement statistics; measuring" in capsys.readouterr().out
+    for name in names:
+        np.testing.assert_allclose(getattr(measured, name), getattr(current, name), rtol=1e-5)
 
 
 def test_an_existing_checkpoint_is_refused_before_training(tmp_path):

@@ -227,6 +227,13 @@ def test_largest_distance_is_the_brute_force_maximum(seed):
     assert dyn.largest_distance(points, chunk=64) == pytest.approx(brute, rel=1e-9)
 
 
+def test_largest_distance_finds_a_diameter_that_misses_the_row_farthest_from_the_centroid():
+    """Twenty rows at the origin pull the centroid near it: (0, 3) is farthest from the centroid,
+    yet the diameter is (-2.6, 0) to (2.6, 0), so the first lower bound (3.97) is not the answer."""
+    points = np.array([[0.0, 0.0]] * 20 + [[0.0, 3.0], [-2.6, 0.0], [2.6, 0.0]])
+    assert dyn.largest_distance(points) == pytest.approx(5.2, rel=1e-12)
+
+
 def test_released_threshold_statistic_compares_every_elite_on_every_released_row(
     pendulum_model, pendulum_random
 ):

@@ -118,38 +118,48 @@ SAC_ARGS = dict(hidden_dims=(16, 16), num_critics=3, batch_size=16, gamma=GAMMA,
 SAC_ARGS.update(init_entropy_coef=0.5)
 
 
+def the_file_or_its_config(name, unified, **values):
+    """(module, Args): the file `name` with `values`, or unifloral.py's config `name` carrying the
+    same settings (the unified run that reproduces the file's, tests/helpers.py)."""
+    method = load_method(name)
+    args = method.Args(**values)
+    return (load_method("unifloral"), unifloral_args(name, args)) if unified else (method, args)
+
+
+def check_sac_n(method, args):
+    state, after, metrics, rng = first_update(method, args, transitions())
+    k_batch, k_critic, k_actor = jax.random.split(rng, 3)  # unifloral's first three of five
+    batch = method.sample_batch(transitions(), 16, k_batch)
+    target = soft_target(state, batch, k_critic)
+    check_squared_error_critic(state, after, metrics, batch, target)
+    check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
+
+
+def check_edac(method, args):
+    state, after, metrics, rng = first_update(method, args, transitions())
+    k_batch, k_critic, k_actor = jax.random.split(rng, 3)
+    batch = method.sample_batch(transitions(), 16, k_batch)
+    target = soft_target(state, batch, k_critic)
+
+    def loss(params):
+        diversity, _ = brute_force_diversity(state.critic.apply_fn, params, batch.obs, batch.action)
+        return squared_error(state, params, batch, target) + 0.7 * diversity
+
+    value, grads = jax.value_and_grad(loss)(state.critic.params)
+    np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
+    assert_tree_close(gradient(after.critic), grads)
+    assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+    check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
+
+
 class TestSACN:
     def test_critic_actor_alpha_and_targets_are_the_equations(self):
-        sac_n, data = load_method("sac_n"), transitions()
-        args = sac_n.Args(**SAC_ARGS)
-        state, after, metrics, rng = first_update(sac_n, args, data)
-        k_batch, k_critic, k_actor = jax.random.split(rng, 3)
-        batch = sac_n.sample_batch(data, 16, k_batch)
-        target = soft_target(state, batch, k_critic)
-        check_squared_error_critic(state, after, metrics, batch, target)
-        check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
+        check_sac_n(*the_file_or_its_config("sac_n", False, **SAC_ARGS))
 
 
 class TestEDAC:
     def test_critic_loss_is_the_soft_target_plus_the_diversity_term(self):
-        edac, data = load_method("edac"), transitions()
-        args = edac.Args(**SAC_ARGS, eta=0.7)
-        state, after, metrics, rng = first_update(edac, args, data)
-        k_batch, k_critic, k_actor = jax.random.split(rng, 3)
-        batch = edac.sample_batch(data, 16, k_batch)
-        target = soft_target(state, batch, k_critic)
-
-        def loss(params):
-            diversity, _ = brute_force_diversity(
-                state.critic.apply_fn, params, batch.obs, batch.action
-            )
-            return squared_error(state, params, batch, target) + 0.7 * diversity
-
-        value, grads = jax.value_and_grad(loss)(state.critic.params)
-        np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
-        assert_tree_close(gradient(after.critic), grads)
-        assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
-        check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
+        check_edac(*the_file_or_its_config("edac", False, **SAC_ARGS, eta=0.7))
 
 
 class TestCQL:
@@ -224,6 +234,7 @@ class TestCQL:
 
 TD3_ARGS = dict(hidden_dims=(16, 16), batch_size=16, gamma=GAMMA, polyak_step=TAU)
 TD3_ARGS.update(critic_updates_per_step=1, policy_noise=0.4, noise_clip=0.3)
+REBRAC_ARGS = dict(**TD3_ARGS, actor_bc_coef=0.3, critic_bc_coef=0.6)
 
 
 def td3_target(state, batch, key, critic_bc=0.0, noise=(0.4, 0.3)):
@@ -243,7 +254,10 @@ def check_td3_critic(method, args, data, critic_bc=0.0):
     k_batch, k_noise = jax.random.split(rng)
     batch = method.sample_batch(data, 16, k_batch)
     noise = (args.policy_noise, args.noise_clip)
-    target = td3_target(state, batch, jax.random.split(k_noise, 1)[0], critic_bc, noise)
+    # the critic step's key: the files split the second key per critic step; unifloral.py, at one
+    # critic step, uses that key itself (as SAC-N's single critic key)
+    k_critic = k_noise if method.ALGORITHM == "unifloral" else jax.random.split(k_noise, 1)[0]
+    target = td3_target(state, batch, k_critic, critic_bc, noise)
     loss, grads = jax.value_and_grad(squared_error, 1)(state, state.critic.params, batch, target)
     np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
     assert_tree_close(gradient(after.critic), grads)
@@ -271,23 +285,25 @@ class TestTD3BC:
         assert_tree_close(gradient(after.actor), grads)
 
 
+def check_rebrac(method, args):
+    """ReBRAC: the critic's target subtracts beta_2 ||a' - a'_data||^2; the actor minimises
+    beta_1 ||pi(s) - a||^2 - min_i Q_i(s, pi(s)) / mean|min_i Q_i| (held constant)."""
+    state, after, metrics, batch = check_td3_critic(method, args, transitions(), critic_bc=0.6)
+
+    def actor_loss(params):
+        action = state.actor.apply_fn(params, batch.obs)
+        q = after.critic.apply_fn(after.critic.params, batch.obs, action).min(0)
+        lmbda = jax.lax.stop_gradient(1 / jnp.abs(q).mean())
+        return (0.3 * ((action - batch.action) ** 2).sum(-1) - lmbda * q).mean()
+
+    loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+    np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
+    assert_tree_close(gradient(after.actor), grads)
+
+
 class TestReBRAC:
     def test_critic_actor_and_targets_are_the_equations(self):
-        """ReBRAC: the critic's target subtracts beta_2 ||a' - a'_data||^2; the actor minimises
-        beta_1 ||pi(s) - a||^2 - min_i Q_i(s, pi(s)) / mean|min_i Q_i| (held constant)."""
-        rebrac, data = load_method("rebrac"), transitions()
-        args = rebrac.Args(**TD3_ARGS, actor_bc_coef=0.3, critic_bc_coef=0.6)
-        state, after, metrics, batch = check_td3_critic(rebrac, args, data, critic_bc=0.6)
-
-        def actor_loss(params):
-            action = state.actor.apply_fn(params, batch.obs)
-            q = after.critic.apply_fn(after.critic.params, batch.obs, action).min(0)
-            lmbda = jax.lax.stop_gradient(1 / jnp.abs(q).mean())
-            return (0.3 * ((action - batch.action) ** 2).sum(-1) - lmbda * q).mean()
-
-        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
-        np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
-        assert_tree_close(gradient(after.actor), grads)
+        check_rebrac(*the_file_or_its_config("rebrac", False, **REBRAC_ARGS))
 
     def test_noisy_target_actions_are_clipped_and_q_can_stay_unnormalised(self):
         """Noise large enough that pi'(s') + eps leaves [-1, 1] on both sides (the target's clip
@@ -307,48 +323,52 @@ class TestReBRAC:
         assert_tree_close(gradient(after.actor), grads)
 
 
+IQL_ARGS = dict(hidden_dims=(16, 16), batch_size=16, gamma=GAMMA, polyak_step=TAU, num_updates=10)
+IQL_ARGS.update(expectile=0.8, beta=2.0, exp_adv_clip=1.5)
+
+
+def check_iql(method, args):
+    """IQL's eqs. 5-7: V regresses the tau-expectile of min_i Q'_i(s, a); Q regresses
+    r + gamma (1 - d) V(s'); the actor maximises min(exp(beta (Q'(s, a) - V(s))), clip) log
+    pi(a|s)."""
+    data = transitions()
+    state, after, metrics, rng = first_update(method, args, data)
+    batch = method.sample_batch(data, 16, jax.random.split(rng)[0])
+    q_target = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)
+
+    def value_loss(params):
+        u = q_target - state.value.apply_fn(params, batch.obs)
+        return (jnp.where(u < 0, 0.2, 0.8) * u**2).mean()
+
+    loss, grads = jax.value_and_grad(value_loss)(state.value.params)
+    np.testing.assert_allclose(metrics["value_loss"], loss, rtol=1e-4)
+    assert_tree_close(gradient(after.value), grads)
+    v_next = state.value.apply_fn(state.value.params, batch.next_obs)
+    target = batch.reward + GAMMA * (1 - batch.done) * v_next
+    loss, grads = jax.value_and_grad(squared_error, 1)(state, state.critic.params, batch, target)
+    np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
+    assert_tree_close(gradient(after.critic), grads)
+    weights = jnp.minimum(
+        jnp.exp(2.0 * (q_target - state.value.apply_fn(state.value.params, batch.obs))), 1.5
+    )
+
+    def actor_loss(params):
+        mean, log_std = state.actor.apply_fn(params, batch.obs)
+        std = jnp.exp(log_std)
+        log_prob = (
+            -((batch.action - mean) ** 2) / (2 * std**2) - jnp.log(std * np.sqrt(2 * np.pi))
+        ).sum(-1)
+        return -(weights * log_prob).mean()
+
+    loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+    np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
+    assert_tree_close(gradient(after.actor), grads)
+    assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+
+
 class TestIQL:
     def test_value_critic_actor_and_targets_are_the_equations(self):
-        """IQL's eqs. 5-7: V regresses the tau-expectile of min_i Q'_i(s, a); Q regresses
-        r + gamma (1 - d) V(s'); the actor maximises min(exp(beta (Q'(s, a) - V(s))), clip) log
-        pi(a|s)."""
-        iql, data = load_method("iql"), transitions()
-        args = iql.Args(hidden_dims=(16, 16), batch_size=16, gamma=GAMMA, polyak_step=TAU)
-        args = dataclasses.replace(args, expectile=0.8, beta=2.0, exp_adv_clip=1.5, num_updates=10)
-        state, after, metrics, rng = first_update(iql, args, data)
-        batch = iql.sample_batch(data, 16, jax.random.split(rng)[0])
-        q_target = state.critic.apply_fn(state.critic_target, batch.obs, batch.action).min(0)
-
-        def value_loss(params):
-            u = q_target - state.value.apply_fn(params, batch.obs)
-            return (jnp.where(u < 0, 0.2, 0.8) * u**2).mean()
-
-        loss, grads = jax.value_and_grad(value_loss)(state.value.params)
-        np.testing.assert_allclose(metrics["value_loss"], loss, rtol=1e-4)
-        assert_tree_close(gradient(after.value), grads)
-        v_next = state.value.apply_fn(state.value.params, batch.next_obs)
-        target = batch.reward + GAMMA * (1 - batch.done) * v_next
-        loss, grads = jax.value_and_grad(squared_error, 1)(
-            state, state.critic.params, batch, target
-        )
-        np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
-        assert_tree_close(gradient(after.critic), grads)
-        weights = jnp.minimum(
-            jnp.exp(2.0 * (q_target - state.value.apply_fn(state.value.params, batch.obs))), 1.5
-        )
-
-        def actor_loss(params):
-            mean, log_std = state.actor.apply_fn(params, batch.obs)
-            std = jnp.exp(log_std)
-            log_prob = (
-                -((batch.action - mean) ** 2) / (2 * std**2) - jnp.log(std * np.sqrt(2 * np.pi))
-            ).sum(-1)
-            return -(weights * log_prob).mean()
-
-        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
-        np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
-        assert_tree_close(gradient(after.actor), grads)
-        assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
+        check_iql(*the_file_or_its_config("iql", False, **IQL_ARGS))
 
     def test_the_log_std_is_clipped_to_the_released_range(self):
         iql = load_method("iql")
@@ -357,6 +377,50 @@ class TestIQL:
         params["params"]["log_std"] = jnp.array([-30.0, 5.0])
         _, log_std = iql.Actor(ACT, (8,)).apply(params, jnp.zeros((1, OBS)))
         np.testing.assert_array_equal(log_std, [-20.0, 2.0])
+
+
+class TestUnifloral:
+    """unifloral.py under the prior methods' configs against the equations their files are tested
+    on, and a switch set no config uses: a sampling actor's Q term and -log pi(a|s) without SAC's
+    entropy."""
+
+    @pytest.mark.parametrize(
+        "name, check, values",
+        [
+            ("sac_n", check_sac_n, SAC_ARGS),
+            ("edac", check_edac, {**SAC_ARGS, "eta": 0.7}),
+            ("rebrac", check_rebrac, REBRAC_ARGS),
+            ("iql", check_iql, IQL_ARGS),
+        ],
+        ids=["sac_n", "edac", "rebrac", "iql"],
+    )
+    def test_the_configs_first_update_is_the_equations(self, name, check, values):
+        check(*the_file_or_its_config(name, True, **values))
+
+    def test_a_tanh_gaussian_actor_without_entropy_samples_for_q_and_scores_the_data_action(self):
+        """-min_i Q_i(s, tanh(u)), u ~ N(mu, sigma) by the actor's key, plus beta_BC times
+        -log pi(a|s) of the dataset action: log N(atanh a) - sum log(1 - a^2)."""
+        uni, data = load_method("unifloral"), transitions()
+        _, args = the_file_or_its_config("sac_n", True, **SAC_ARGS)
+        args = dataclasses.replace(args, entropy_loss=False, actor_entropy_coef=0.0)
+        args = dataclasses.replace(args, critic_entropy_coef=0.0, actor_bc_coef=0.5)
+        state, after, metrics, rng = first_update(uni, args, data)
+        k_batch, _, k_actor = jax.random.split(rng, 3)
+        batch = uni.sample_batch(data, 16, k_batch)
+
+        def actor_loss(params):
+            mean, log_std = state.actor.apply_fn(params, batch.obs)
+            action, _ = tanh_gaussian(mean, log_std, jax.random.normal(k_actor, mean.shape))
+            q = after.critic.apply_fn(after.critic.params, batch.obs, action).min(0)
+            u = jnp.arctanh(batch.action)
+            z = (u - mean) / jnp.exp(log_std)
+            log_normal = (-0.5 * z**2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+            log_prob = log_normal - jnp.log(1 - batch.action**2).sum(-1)
+            return (-q - 0.5 * log_prob).mean()
+
+        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+        np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
+        assert_tree_close(gradient(after.actor), grads)
 
 
 class TestBC:
