@@ -872,13 +872,15 @@ def test_combo_pushes_q_down_at_model_states_relative_to_real_ones(pendulum_mode
     assert gaps[10.0] > gaps[0.0] + 0.05, gaps
 
 
-@pytest.mark.parametrize("module", [mopo, morel, combo], ids=["mopo", "morel", "combo"])
+@pytest.mark.parametrize(
+    "module", [mopo, morel, combo, uni], ids=["mopo", "morel", "combo", "unifloral"]
+)
 def test_a_model_step_is_the_elites_mean_plus_its_std_times_a_normal_draw(
     module, pendulum_model, pendulum_random
 ):
     """With every member a copy of one, each stored row's state change standardised by that
     member's predicted mean and std is a standard normal draw (mean 0, std 1 over 8,000 values)."""
-    args, data, state = model_state(
+    args, data, state = rollout_state(
         module, pendulum_model, pendulum_random, rollout_batch_size=2000, rollout_length=1
     )
     one = jax.tree.map(lambda p: jnp.broadcast_to(p[:1], p.shape), state.model.params)
