@@ -6,6 +6,7 @@ import dataclasses
 import io
 import runpy
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -128,3 +129,17 @@ def assert_first_adam_steps(state, after, eps=1e-5) -> int:
         np.testing.assert_allclose(ratios, np.median(ratios), rtol=2e-3, err_msg=field)
         checked += 1
     return checked
+
+
+class Clock:
+    """A module's `time` whose clock advances `step` seconds at each reading, from `now`."""
+
+    def __init__(self, now: float, step: float):
+        self.now, self.step = now, step
+
+    def time(self) -> float:
+        self.now += self.step
+        return self.now - self.step
+
+    def __getattr__(self, name):  # the rest of the time module as it is
+        return getattr(time, name)

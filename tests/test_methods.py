@@ -19,7 +19,7 @@ from conftest import (
     episode_mean_return,
     load_method,
 )
-from helpers import EVAL, run_as_main
+from helpers import EVAL, Clock, run_as_main
 from unifloral_kit import data as kit_data
 from unifloral_kit import run as runner
 from unifloral_kit.records import load_record
@@ -157,20 +157,6 @@ def chunked_bc(dataset: str, results_dir, num_updates: int):
         hidden_dims=(8,),
         results_dir=str(results_dir),
     )
-
-
-class Clock:
-    """A module's `time` whose clock advances `step` seconds at each reading, from `now`."""
-
-    def __init__(self, now: float, step: float):
-        self.now, self.step = now, step
-
-    def time(self) -> float:
-        self.now += self.step
-        return self.now - self.step
-
-    def __getattr__(self, name):  # the rest of the time module as it is
-        return getattr(time, name)
 
 
 def test_the_progress_line_prints_the_training_rate_and_the_eta(

@@ -958,17 +958,6 @@ def test_bad_dynamics_settings_fail_in_one_line(overrides, message):
     assert str(e.value) == f"error: {message}"
 
 
-class Clock:
-    """A stand-in for dynamics.py's `time` module: each reading is 600 s after the last."""
-
-    def __init__(self):
-        self.now = 0.0
-
-    def time(self):
-        self.now += 600.0
-        return self.now
-
-
 def test_early_stopping_ends_a_run_without_improvement_and_prints_its_rate_and_eta(
     monkeypatch, capsys
 ):
@@ -977,7 +966,7 @@ def test_early_stopping_ends_a_run_without_improvement_and_prints_its_rate_and_e
     predicted mean in the targets' own units. The normalisation (MBPO's standardised units) is
     the training split's mean and std (+1e-6); at 600 s an epoch the ETA of the 5-epoch bound is
     40 then 30 minutes."""
-    monkeypatch.setattr(dyn, "time", Clock())
+    monkeypatch.setattr(dyn, "time", helpers.Clock(0.0, 600.0))
     data = linear_system(400)
     args = dyn.Args(num_epochs=5, patience=2, min_improvement=10.0, num_members=3, num_elites=2)
     args = dataclasses.replace(args, num_layers=2, layer_size=16, batch_size=64, **MBPO)
