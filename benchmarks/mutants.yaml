@@ -194,6 +194,7 @@ equivalent:
   - {file: "*", line: "jnp.concatenate([obs, action], -1)", operator: USub_UAdd, reason: "the critic's inputs are (batch, features): axis 1 is axis -1"}
   - {file: td3_bc, line: "q = Ensemble(args.hidden_dims, num=1).apply(first_critic, batch.obs, action)[0]", operator: NumberReplacer, reason: "JAX clamps an out-of-range index: q[1] of a one-critic ensemble is q[0]"}
   - {file: iql, line: "log_prob = (-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the terms are (batch, |A|): summing axis 1 is summing axis -1"}
+  - {file: unifloral, line: "return (-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)", operator: USub_UAdd, mutated: ".sum(+1)", reason: "every caller passes (batch, |A|) actions (the batch, the rollout states' policy, the dataset action): summing axis 1 is summing axis -1"}
   - {file: rebrac, line: "** 2).sum(", operator: USub_UAdd, mutated: ".sum(+1)", reason: "the squared action errors are (batch, |A|): summing axis 1 is summing axis -1"}
   - {file: rebrac, line: "-1", operator: USub_UAdd, mutated: "+1", reason: "the axis of the critic BC term's .sum(-1) over (batch, |A|) errors: axis 1 is axis -1"}
   # --- The package ---

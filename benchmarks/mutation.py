@@ -736,7 +736,14 @@ def test_mutants(mutants: list[Mutant], opts: Options, record=lambda m: None) ->
     if opts.selection == "coverage":
         if not (COVERAGE / "lines.json").exists():
             raise SystemExit("error: no coverage map: run `benchmarks/mutation.py --collect True`")
-        cover = json.loads((COVERAGE / "lines.json").read_text())
+        cover, gone = without_missing(json.loads((COVERAGE / "lines.json").read_text()))
+        if gone:
+            print(
+                f"[mutation] {len(gone)} tests of the map are no longer in the suite (renamed or "
+                f"removed) and are left out; --collect_tests the new ones: {', '.join(gone[:3])}"
+                + " ..."
+                * (len(gone) > 3)
+            )
     root = Path(tempfile.mkdtemp(prefix="unifloral-mutation-"))
     free = [make_workdir(root, i) for i in range(opts.workers)]
     lock, done, start = threading.Lock(), [0], time.time()
@@ -781,6 +788,35 @@ def test_mutants(mutants: list[Mutant], opts: Options, record=lambda m: None) ->
     for m in mutants:
         if m.outcome == "error":
             print(f"[mutation] harness error on {m.target}:{m.line} ({m.killed_by})")
+
+
+def collected_tests() -> set[str]:
+    """The ids of the suite's tests as it stands (pytest --collect-only)."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "tests",
+        "--collect-only",
+        "-q",
+        "-p",
+        "no:cacheprovider",
+    ]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env)
+    return {line.strip() for line in out.stdout.splitlines() if "::" in line}
+
+
+def without_missing(cover: dict, present: set[str] | None = None) -> tuple[dict, list[str]]:
+    """The map without the tests renamed or removed since it was collected (pytest would not find
+    them: a harness error instead of a verdict), and their ids."""
+    present = collected_tests() if present is None else present
+    gone = {i for i, test in enumerate(cover["tests"]) if test not in present}
+    lines = {
+        path: {at: [i for i in tests if i not in gone] for at, tests in by_line.items()}
+        for path, by_line in cover["lines"].items()
+    }
+    return {**cover, "lines": lines}, sorted(cover["tests"][i] for i in gone)
 
 
 def progress(mutant: Mutant, finished: dict, totals: dict, done: int, total: int, start: float):

@@ -95,6 +95,16 @@ def test_tests_added_to_the_map_join_the_lines_they_run():
     assert merged["slow"] == [False, False] and merged["seconds"] == [1.0, 0.5]
 
 
+def test_a_test_no_longer_in_the_suite_leaves_every_line_of_the_map():
+    """A renamed test (a docs command's id carries its line number) is dropped from the lines it
+    ran and named; the import-time marker (-1) and the tests still present stay."""
+    cover = {"tests": ["t::a", "t::old"], "seconds": [1.0, 2.0], "slow": [False, False]}
+    cover["lines"] = {"f.py": {"3": [-1, 0, 1], "4": [1]}}
+    kept, gone = mutation.without_missing(cover, {"t::a", "t::new"})
+    assert gone == ["t::old"] and kept["lines"] == {"f.py": {"3": [-1, 0], "4": []}}
+    assert kept["tests"] == cover["tests"]  # indices stay valid
+
+
 def test_results_are_read_last_line_wins_and_a_cut_last_line_is_dropped(tmp_path):
     """A results file: the count first, then a line per decided mutant; a --rerun's later line
     replaces the earlier one; a last line cut short by an interrupted write is dropped; a new run
