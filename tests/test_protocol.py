@@ -153,7 +153,7 @@ def test_bootstrap_ci_contains_the_mean_and_shrinks_with_repeats():
     assert widths[1] < widths[0] / 5
 
 
-def write_record(bc, tmp_path, algorithm, dataset, returns):
+def write_record(bc, tmp_path, algorithm, dataset, returns, **settings):
     info = DatasetInfo(
         dataset,
         gym.spec("InvertedPendulum-v5"),
@@ -163,7 +163,7 @@ def write_record(bc, tmp_path, algorithm, dataset, returns):
         100.0,
         np.array([10]),
     )
-    args = bc.Args(results_dir=str(tmp_path))
+    args = bc.Args(results_dir=str(tmp_path), **settings)
     return records.write_record(
         f"{algorithm}.py",
         args,
@@ -556,6 +556,47 @@ def test_the_printed_table_and_summary_md_hold_the_csvs_numbers(tmp_path, capsys
         for cell, pulls in zip(cells, (1, 10)):
             m, lo, hi = csv[algorithm, pulls]
             assert cell == f"{m:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def test_a_group_names_the_settings_its_policies_differ_in_and_one_policy_one_pull_runs(
+    tmp_path, capsys
+):
+    """Three policies of one group, two learning rates and one seed: the group's line names lr
+    alone. The smallest settings (one policy, one pull, one repeat, one resample) are valid."""
+    bc = load_method("bc")
+    for k, lr in enumerate((1e-3, 3e-4, 3e-4)):
+        write_record(bc, tmp_path, "bc", "ns/a-v0", [10.0 * k, 5.0], lr=lr)
+    (group,) = bandit.load_groups(tmp_path)
+    assert group.varying == ["lr"]
+    args = dict(results_dir=str(tmp_path), plots=False)
+    smallest = bandit.BanditArgs(**args, repeats=1, policies=1, max_pulls=1, bootstrap=1)
+    csv_path = bandit.run(smallest)
+    assert "arguments that vary: lr\n" in capsys.readouterr().out
+    assert [line.split(",")[3] for line in csv_path.read_text().splitlines()[1:]] == ["1"]
+
+
+def test_the_summary_figure_puts_three_panels_a_row_and_hides_the_spare_ones(tmp_path, monkeypatch):
+    """Four datasets: a 2 x 3 grid, the datasets in the first four panels (three in the top row),
+    the last two panels blank."""
+    from matplotlib.figure import Figure
+
+    drawn, save = [], Figure.savefig
+    monkeypatch.setattr(
+        Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k))
+    )
+    bc = load_method("bc")
+    datasets = [f"ns/{name}-v0" for name in "abcd"]
+    for dataset in datasets:
+        write_record(bc, tmp_path, "bc", dataset, [1.0, 2.0])
+    rows = {
+        g.dataset: [(g, np.arange(3.0), np.zeros(3), np.ones(3))]
+        for g in bandit.load_groups(tmp_path)
+    }
+    bandit.plot_summary(rows, tmp_path)
+    panels = drawn[-1].axes
+    assert [ax.get_subplotspec().get_geometry()[:2] for ax in panels] == [(2, 3)] * 6
+    assert [ax.get_title() for ax in panels[:4]] == datasets
+    assert [ax.axison for ax in panels] == [True] * 4 + [False] * 2
 
 
 def band_bounds(collection, x):

@@ -243,7 +243,7 @@ def plot_summary(rows_by_dataset, out_dir: Path) -> Path:
     rows = -(-len(datasets) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
     labels = sorted({g.label for entries in rows_by_dataset.values() for g, *_ in entries})
-    colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}
+    colours = {label: f"C{i}" for i, label in enumerate(labels)}  # CN wraps round the cycle
     for ax, dataset in zip(axes.flat, datasets):
         for group, mean, low, high in rows_by_dataset[dataset]:
             pulls = np.arange(1, len(mean) + 1)
