@@ -672,8 +672,9 @@ def run_tests(work: Path, tests: list[str], fast: bool, timeout_s: float) -> tup
         return "survived", ""
     failed = re.search(r"^(?:FAILED|ERROR) (\S+)", out.stdout, re.M)
     # 2 or 4 with an ERROR line: a test module no longer imports (a kill; 4 when a named test of
-    # it can then not be found)
-    if out.returncode not in (1, 2) and not (out.returncode == 4 and failed):
+    # it can then not be found); 3: pytest's internal error, which the unmutated copy did not
+    # have (a module that now parses the command line or exits while it is imported)
+    if out.returncode not in (1, 2, 3) and not (out.returncode == 4 and failed):
         return "error", f"pytest exit {out.returncode}: {out.stdout.strip()[-300:]}"
     return "killed", failed.group(1) if failed else f"pytest exit {out.returncode}"
 
