@@ -187,6 +187,18 @@ def exclusive(lock: Path):
         yield
 
 
+@pytest.fixture
+def drawn_figures(monkeypatch):
+    """The matplotlib figures the test saves, as drawn (each read before it is written)."""
+    from matplotlib.figure import Figure
+
+    drawn, save = [], Figure.savefig
+    monkeypatch.setattr(
+        Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k))
+    )
+    return drawn
+
+
 @pytest.fixture(scope="session")
 def pendulum_model(pendulum_random, tmp_path_factory):
     """(results_dir, checkpoint): a small ensemble trained on the random InvertedPendulum fixture

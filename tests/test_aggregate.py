@@ -162,7 +162,7 @@ def test_methods_are_compared_only_on_the_datasets_they_share():
     ]
 
 
-def test_the_figures_show_each_estimate_its_interval_and_the_profiles_grid(tmp_path, monkeypatch):
+def test_the_figures_show_each_estimate_its_interval_and_the_profiles_grid(tmp_path, drawn_figures):
     """aggregate.png: in each metric's panel, one marker row per budget at its offset inside each
     method's row, bars from the interval's low to high, '1 pull' / '10 pulls' in the legend, method
     names on the first panel only; profiles-<N>.png: the profiles over 81 thresholds from
@@ -171,12 +171,7 @@ def test_the_figures_show_each_estimate_its_interval_and_the_profiles_grid(tmp_p
     plural starts at 2."""
     import inspect
 
-    from matplotlib.figure import Figure
-
-    drawn, save = [], Figure.savefig
-    monkeypatch.setattr(
-        Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k))
-    )
+    drawn = drawn_figures
     assert aggregate.DEFAULT_PULLS == (1, 10, 100)
     defaults = inspect.signature(aggregate.aggregate).parameters
     assert [defaults[k].default for k in ("reps", "confidence", "seed", "plots")] == [

@@ -575,15 +575,12 @@ def test_a_group_names_the_settings_its_policies_differ_in_and_one_policy_one_pu
     assert [line.split(",")[3] for line in csv_path.read_text().splitlines()[1:]] == ["1"]
 
 
-def test_the_summary_figure_puts_three_panels_a_row_and_hides_the_spare_ones(tmp_path, monkeypatch):
+def test_the_summary_figure_puts_three_panels_a_row_and_hides_the_spare_ones(
+    tmp_path, drawn_figures
+):
     """Four datasets: a 2 x 3 grid, the datasets in the first four panels (three in the top row),
     the last two panels blank."""
-    from matplotlib.figure import Figure
-
-    drawn, save = [], Figure.savefig
-    monkeypatch.setattr(
-        Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k))
-    )
+    drawn = drawn_figures
     bc = load_method("bc")
     datasets = [f"ns/{name}-v0" for name in "abcd"]
     for dataset in datasets:
@@ -608,16 +605,11 @@ def band_bounds(collection, x):
     )
 
 
-def test_the_figures_plot_each_curve_its_band_and_each_policys_spread(tmp_path, monkeypatch):
+def test_the_figures_plot_each_curve_its_band_and_each_policys_spread(tmp_path, drawn_figures):
     """The summary figure: in each dataset's panel, each method's mean curve over pulls 1..N and
     its band from low to high; the ranked-policy figure: policies sorted by mean, a band of
     mean +- std, and their mean, min and max (the figures as drawn, read before they are saved)."""
-    from matplotlib.figure import Figure
-
-    drawn, save = [], Figure.savefig
-    monkeypatch.setattr(
-        Figure, "savefig", lambda fig, *a, **k: (drawn.append(fig), save(fig, *a, **k))
-    )
+    drawn = drawn_figures
     bc = load_method("bc")
     for algorithm, dataset, episodes in [
         ("bc", "ns/a-v0", [[40.0, 60.0], [10.0, 12.0], [70.0, 90.0]]),
