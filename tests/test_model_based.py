@@ -906,24 +906,26 @@ def rollout_state(module, pendulum_model, pendulum_random, **overrides):
     return args, jax.device_put(data), uni.create_state(args, 4, 1, jax.random.PRNGKey(0))
 
 
-UNPENALISED = {mopo: dict(penalty_coef=0.0), morel: dict(threshold_coef=1e6), combo: {}}
-UNPENALISED[uni] = dict(penalty_coef=0.0)
+# MOPO's penalty by the elites' disagreement (the std vanishes here), MOReL never halting
+PENALTY = dict(penalty_coef=2.5, penalty_type="ensemble_std")
+STEP_SETTINGS = {mopo: PENALTY, morel: dict(threshold_coef=1e6), combo: {}, uni: PENALTY}
 
 
-@pytest.mark.parametrize("module", list(UNPENALISED), ids=["mopo", "morel", "combo", "unifloral"])
+@pytest.mark.parametrize("module", list(STEP_SETTINGS), ids=["mopo", "morel", "combo", "unifloral"])
 def test_a_model_steps_change_and_reward_are_one_elites_and_every_elite_is_drawn(
     module, pendulum_model, pendulum_random
 ):
     """With every elite's log-variance bounded at -40 a step is its elite's mean: each stored row's
-    state change is one elite's predicted change, its reward that elite's reward column (no
-    penalty, no halt), and each of the elites steps some of the rows."""
+    state change is one elite's predicted change, its reward that elite's reward column (MOPO's
+    and unifloral's minus 2.5 x the std of the elites' predicted changes, its norm; no halt), and
+    each of the elites steps some of the rows."""
     args, data, state = rollout_state(
         module,
         pendulum_model,
         pendulum_random,
         rollout_batch_size=400,
         rollout_length=1,
-        **UNPENALISED[module],
+        **STEP_SETTINGS[module],
     )
     bounds = {"max_logvar": -40.0, "min_logvar": -40.0}
     params = {**state.model.params["params"]}
@@ -936,7 +938,10 @@ def test_a_model_steps_change_and_reward_are_one_elites_and_every_elite_is_drawn
     distance = np.abs(mean[..., :-1] - (rows.next_obs - rows.obs)).max(-1)
     elite = distance.argmin(0)
     assert len(rows.obs) == 400 and distance.min(0).max() < 1e-5
-    np.testing.assert_allclose(rows.reward, mean[elite, np.arange(400), -1], rtol=1e-5, atol=1e-6)
+    penalty = 2.5 * np.linalg.norm(mean[..., :-1].std(0), axis=-1) if module in (mopo, uni) else 0
+    assert np.all(penalty > 0) or module in (morel, combo)
+    reward = mean[elite, np.arange(400), -1] - penalty
+    np.testing.assert_allclose(rows.reward, reward, rtol=1e-5, atol=1e-5)
     assert set(elite) == set(range(len(mean)))
 
 
