@@ -124,8 +124,10 @@ def test_bad_input_is_one_clear_error(returns, kwargs, message):
 
 
 def test_fewer_policies_than_the_subsample_says_that_all_are_used():
-    with pytest.warns(UserWarning, match="only 3 policies .* uses all of them"):
+    """The warning names the caller's line, not the library's."""
+    with pytest.warns(UserWarning, match="only 3 policies .* uses all of them") as warned:
         bandit.bootstrap_bandit_trials(np.ones((3, 4)), num_repeats=5, n_bootstraps=5, max_pulls=5)
+    assert warned[0].filename == __file__
 
 
 def test_the_dataframe_has_a_row_per_record_and_a_column_per_argument(tmp_path):

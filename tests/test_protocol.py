@@ -1,5 +1,6 @@
 """The evaluation protocol: configs, the sweep runner, UCB tuning-budget curves and their CIs."""
 
+import dataclasses
 import inspect
 import json
 import shutil
@@ -571,8 +572,11 @@ def test_a_group_names_the_settings_its_policies_differ_in_and_one_policy_one_pu
     args = dict(results_dir=str(tmp_path), plots=False)
     smallest = bandit.BanditArgs(**args, repeats=1, policies=1, max_pulls=1, bootstrap=1)
     csv_path = bandit.run(smallest)
-    assert "arguments that vary: lr\n" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "arguments that vary: lr\n" in out and ", 95% bootstrap CI\n" in out
     assert [line.split(",")[3] for line in csv_path.read_text().splitlines()[1:]] == ["1"]
+    bandit.run(dataclasses.replace(smallest, confidence=0.995))
+    assert ", 99.5% bootstrap CI\n" in capsys.readouterr().out
 
 
 def test_the_summary_figure_puts_three_panels_a_row_and_hides_the_spare_ones(
@@ -594,6 +598,28 @@ def test_the_summary_figure_puts_three_panels_a_row_and_hides_the_spare_ones(
     assert [ax.get_subplotspec().get_geometry()[:2] for ax in panels] == [(2, 3)] * 6
     assert [ax.get_title() for ax in panels[:4]] == datasets
     assert [ax.axison for ax in panels] == [True] * 4 + [False] * 2
+
+
+def test_the_aggregate_lines_print_every_method_budget_and_pair(capsys):
+    """print_aggregate: the notes, then per budget one line per method with each metric's estimate
+    and interval and one line per ordered pair with P(a > b)."""
+    est = {"IQM": (41.0, 30.0, 52.5), "mean": (40.0, 29.0, 51.0)}
+    agg = {
+        "notes": ["ns/c-v0 left out: only bc has records"],
+        "datasets": ["ns/a-v0", "ns/b-v0"],
+        "estimates": {1: {"bc": est, "td3_bc": est}, 10: {"bc": est}},
+        "improvement": {1: {("td3_bc", "bc"): (0.625, 0.5, 0.75)}, 10: {}},
+    }
+    bandit.print_aggregate(agg)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "note: ns/c-v0 left out: only bc has records"
+    metrics = "IQM 41.0 [30.0, 52.5]; mean 40.0 [29.0, 51.0]"
+    assert lines[-4:] == [
+        f"  bc @ 1 pulls: {metrics}",
+        f"  td3_bc @ 1 pulls: {metrics}",
+        "  P(td3_bc > bc) @ 1 pulls: 0.62 [0.50, 0.75]",
+        f"  bc @ 10 pulls: {metrics}",
+    ]
 
 
 def band_bounds(collection, x):

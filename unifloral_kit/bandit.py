@@ -432,7 +432,7 @@ def run(args: BanditArgs):
     summary = write_summary_table(by_dataset, out_dir, iqm=iqm)
     print(
         f"UCB tuning budget: {args.repeats} repeats, K={args.policies}, alpha={args.ucb_alpha}, "
-        f"{int(args.confidence * 100)}% bootstrap CI"
+        f"{100 * args.confidence:g}% bootstrap CI"
     )
     for g, n, entries in table:
         print(f"\n{g.label} on {g.dataset} ({n} policies; {g.units})")
