@@ -739,11 +739,10 @@ def test_mutants(mutants: list[Mutant], opts: Options, record=lambda m: None) ->
             raise SystemExit("error: no coverage map: run `benchmarks/mutation.py --collect True`")
         cover, gone = without_missing(json.loads((COVERAGE / "lines.json").read_text()))
         if gone:
+            named = ", ".join(gone[:3]) + (" ..." if len(gone) > 3 else "")
             print(
                 f"[mutation] {len(gone)} tests of the map are no longer in the suite (renamed or "
-                f"removed) and are left out; --collect_tests the new ones: {', '.join(gone[:3])}"
-                + " ..."
-                * (len(gone) > 3)
+                f"removed) and are left out; --collect_tests the new ones: {named}"
             )
     root = Path(tempfile.mkdtemp(prefix="unifloral-mutation-"))
     free = [make_workdir(root, i) for i in range(opts.workers)]
@@ -805,6 +804,8 @@ def collected_tests() -> set[str]:
     ]
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env)
+    if out.returncode != 0:  # else every test of the map would read as removed
+        raise SystemExit(f"error: the suite does not collect:\n{out.stdout[-2000:]}")
     return {line.strip() for line in out.stdout.splitlines() if "::" in line}
 
 

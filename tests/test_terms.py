@@ -127,18 +127,20 @@ def the_file_or_its_config(name, unified, **values):
 
 
 def check_sac_n(method, args):
-    state, after, metrics, rng = first_update(method, args, transitions())
+    data = transitions()
+    state, after, metrics, rng = first_update(method, args, data)
     k_batch, k_critic, k_actor = jax.random.split(rng, 3)  # unifloral's first three of five
-    batch = method.sample_batch(transitions(), 16, k_batch)
+    batch = method.sample_batch(data, 16, k_batch)
     target = soft_target(state, batch, k_critic)
     check_squared_error_critic(state, after, metrics, batch, target)
     check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
 
 
 def check_edac(method, args):
-    state, after, metrics, rng = first_update(method, args, transitions())
+    data = transitions()
+    state, after, metrics, rng = first_update(method, args, data)
     k_batch, k_critic, k_actor = jax.random.split(rng, 3)
-    batch = method.sample_batch(transitions(), 16, k_batch)
+    batch = method.sample_batch(data, 16, k_batch)
     target = soft_target(state, batch, k_critic)
 
     def loss(params):
