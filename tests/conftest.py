@@ -43,7 +43,19 @@ from unifloral_kit.datasets.build import rollout_episodes, write_dataset  # noqa
 from unifloral_kit.methods import load_method  # noqa: E402,F401
 
 
+# Two tiers. The quick one (unit, equation and docs tests) is what `python -m pytest tests` runs;
+# `--slow` runs the other one (learning thresholds, end-to-end runs, sweeps, resume, packing): every
+# test marked `slow`, and every test asking for `learned`. CI runs both. An explicit `-m` expression
+# or a named test id (`file::test`) chooses by itself: a test one names runs whatever its tier.
+QUICK_LIMIT_S = 20  # a quick test over this many seconds is reported at the end of the run
+
+
 def pytest_addoption(parser):
+    parser.addoption(
+        "--slow",
+        action="store_true",
+        help="run the slow tier (learning, end-to-end, sweeps, resume, packing), not the quick",
+    )
     parser.addoption(
         "--learning_seed",
         type=int,
@@ -70,32 +82,89 @@ def learned(request, record_property):
     return seed, check
 
 
+def chosen_tier(config) -> str | None:
+    """The tier this run selects ("quick" or "slow"), or None where `-m` or a named test id
+    chooses."""
+    if config.getoption("markexpr") or any("::" in arg for arg in config.args):
+        return None
+    return "slow" if config.getoption("slow") else "quick"
+
+
+def tier_of(item) -> str:
+    return "slow" if item.get_closest_marker("slow") else "quick"
+
+
+# The quick tier compiles many small programs and runs few steps of each; most of its time is XLA
+# compiling them, many one operation each (flax's init and the tests' own arrays run eagerly). Its
+# CPU backend at -O0 compiles them in about half the time, and its older elemental emitters
+# (instead of the fusion emitters) take a third less again: 37 -> 24 ms an eager operation, DT's
+# loss test 18 -> 12 s. Their numbers differ from a default build's in the last bits; every check
+# of that tier compares two runs under the same flags (method processes inherit them) or a formula
+# with a tolerance. The learning tests' margins were measured with the default build, so the slow
+# tier keeps it, and so does a run of named tests or the benchmarks that import this file. An
+# XLA_FLAGS that sets a flag itself wins.
+QUICK_XLA_FLAGS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": "false"}
+
+
 def pytest_configure(config):
-    # The fast tier (-m "not slow") compiles many small programs and runs few steps of each: XLA's
-    # CPU backend at -O0 compiles them in about half the time. Their numbers differ from a default
-    # build's in the last bits; every check of that tier compares two runs under the same flag
-    # (method processes inherit it) or a formula with a tolerance. The learning tests' margins
-    # were measured with the default build, so a run that includes them keeps it; so do the
-    # benchmarks that import this file. An XLA_FLAGS that sets the level itself wins.
     flags = os.environ.get("XLA_FLAGS", "")
-    fast_tier = "not slow" in (config.getoption("markexpr") or "")
-    if fast_tier and "xla_backend_optimization_level" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
+    quick = chosen_tier(config) == "quick" or "not slow" in (config.getoption("markexpr") or "")
+    for flag, value in QUICK_XLA_FLAGS.items():
+        if quick and flag not in flags:
+            flags = f"{flags} --{flag}={value}".strip()
+    os.environ["XLA_FLAGS"] = flags
     from jax._src import xla_bridge
 
     assert not xla_bridge._backends, "a JAX backend started before the tests' XLA flags were set"
     config.addinivalue_line(
         "markers",
-        "slow: trains past a tiny budget (every learning test, model-based training, sweeps, "
-        "resume); `-m 'not slow'` runs the rest",
+        "slow: the slow tier (`--slow`): trains past a tiny budget (every learning test, "
+        "model-based training, sweeps, resume, packing, end-to-end runs)",
     )
 
 
+COLLECTED = pytest.StashKey[dict]()  # every collected test id -> its tier, before any selection
+SECONDS: dict = {}  # test id -> seconds of its setup, call and teardown, as reported
+
+
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """Every learning test (one that asks for `learned`) is slow."""
+    """Every learning test (one that asks for `learned`) is slow; the run keeps its chosen tier."""
     for item in items:
         if "learned" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.slow)
+    config.stash[COLLECTED] = {item.nodeid: tier_of(item) for item in items}
+    tier = chosen_tier(config)
+    if tier is None:
+        return
+    kept = selected(config.stash[COLLECTED], tier)
+    config.hook.pytest_deselected(items=[item for item in items if item.nodeid not in kept])
+    items[:] = [item for item in items if item.nodeid in kept]
+
+
+def selected(tiers: dict, tier: str) -> set:
+    """The ids a run of `tier` keeps, from {test id: its tier}."""
+    return {test for test, its in tiers.items() if its == tier}
+
+
+def pytest_runtest_logreport(report):
+    SECONDS[report.nodeid] = SECONDS.get(report.nodeid, 0.0) + report.duration
+
+
+def over_limit(seconds: dict, limit_s: float) -> list[tuple[str, float]]:
+    """(test id, seconds) of the tests over limit_s, slowest first."""
+    return sorted(((t, s) for t, s in seconds.items() if s > limit_s), key=lambda x: -x[1])
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    """The quick tier's guard: every quick test over QUICK_LIMIT_S, by name."""
+    if chosen_tier(config) != "quick":
+        return
+    slow = over_limit(SECONDS, QUICK_LIMIT_S)
+    if slow:
+        terminalreporter.write_sep("=", f"quick tests over {QUICK_LIMIT_S} s", yellow=True)
+        for test, seconds in slow:
+            terminalreporter.write_line(f"{seconds:6.1f} s  {test}")
 
 
 def pytest_xdist_auto_num_workers(config):

@@ -143,3 +143,20 @@ class Clock:
 
     def __getattr__(self, name):  # the rest of the time module as it is
         return getattr(time, name)
+
+
+def compiled(fn, *args):
+    """fn(*args) as one compiled program. Run eagerly, every operation of a test's reference
+    computation or a network's init is an XLA program of its own (tens of ms each to compile, most
+    of a quick test's time); here the arrays among args' leaves are the program's arguments and
+    every other leaf (settings, sizes) a constant of its trace."""
+    leaves, tree = jax.tree.flatten(args)
+    is_array = [isinstance(x, (jax.Array, np.ndarray)) for x in leaves]
+
+    def program(arrays):
+        given = iter(arrays)
+        return fn(
+            *jax.tree.unflatten(tree, [next(given) if a else x for x, a in zip(leaves, is_array)])
+        )
+
+    return jax.jit(program)([x for x, a in zip(leaves, is_array) if a])

@@ -670,7 +670,8 @@ def test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty(
         kept[eta] = stored(
             jax.jit(lambda s, k: mopo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(4)), 0
         )
-    np.testing.assert_array_equal(kept[0.0].next_obs, kept[2.5].next_obs)
+    # the same states to float rounding (two programs, which the quick tier's flags round apart)
+    np.testing.assert_allclose(kept[0.0].next_obs, kept[2.5].next_obs, rtol=1e-6, atol=1e-7)
     mean, std = (np.asarray(x) for x in state.model.predict(kept[0.0].obs, kept[0.0].action))
     u = (
         np.linalg.norm(std, axis=-1).max(0)
@@ -685,7 +686,7 @@ def test_the_mopo_penalty_lowers_model_rewards_by_eta_times_the_uncertainty(
     unpenalised = stored(
         jax.jit(lambda s, k: combo.rollout(args, s, data, k)[0])(state, jax.random.PRNGKey(4)), 0
     )
-    np.testing.assert_array_equal(unpenalised.reward, kept[0.0].reward)
+    np.testing.assert_allclose(unpenalised.reward, kept[0.0].reward, rtol=1e-6, atol=1e-7)
 
 
 @pytest.mark.parametrize("stat, coef", [("mean", 1.0), ("max", 0.3)])

@@ -19,7 +19,7 @@ import pytest
 from conftest import load_method
 from unifloral_kit.data import Transitions
 from test_unifloral import assert_same
-from helpers import assert_first_adam_steps, brute_force_diversity, unifloral_args
+from helpers import assert_first_adam_steps, brute_force_diversity, compiled, unifloral_args
 
 OBS, ACT = 3, 2
 GAMMA, TAU = 0.9, 0.25  # far from the defaults, so a swapped constant shows
@@ -52,8 +52,8 @@ def polyak(online, target):
 def first_update(method, args, data, distinct=("critic_target",)):
     """(state before, state after, metrics, key) of one jitted update; the fields in
     `distinct` start from other initial parameters than their online networks."""
-    state = method.create_state(args, OBS, ACT, jax.random.PRNGKey(0))
-    other = method.create_state(args, OBS, ACT, jax.random.PRNGKey(1))
+    state = compiled(method.create_state, args, OBS, ACT, jax.random.PRNGKey(0))
+    other = compiled(method.create_state, args, OBS, ACT, jax.random.PRNGKey(1))
     state = state._replace(**{name: getattr(other, name) for name in distinct})
     rng = jax.random.PRNGKey(2)
     after, metrics = jax.jit(method.make_train_step(args, data))(state, rng)
@@ -83,7 +83,9 @@ def squared_error(state, params, batch, target):
 
 def check_squared_error_critic(state, after, metrics, batch, target):
     """The critic loss sum_i mean (Q_i(s, a) - target)^2, its gradient, and the Polyak targets."""
-    loss, grads = jax.value_and_grad(squared_error, 1)(state, state.critic.params, batch, target)
+    loss, grads = compiled(
+        jax.value_and_grad(squared_error, 1), state, state.critic.params, batch, target
+    )
     np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
     assert_tree_close(gradient(after.critic), grads)
     assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
@@ -102,7 +104,8 @@ def check_sac_actor_and_alpha(state, after, metrics, batch, key, action_dim=None
         q = after.critic.apply_fn(after.critic.params, batch.obs, action).min(0)
         return (alpha * log_prob - q).mean(), log_prob.mean()
 
-    (loss, log_prob), grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor.params)
+    value_and_grad = jax.value_and_grad(actor_loss, has_aux=True)
+    (loss, log_prob), grads = compiled(value_and_grad, state.actor.params)
     np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
     assert_tree_close(gradient(after.actor), grads)
     # d/d(log alpha) of -log(alpha) (log_prob - |A|) is -(log_prob - |A|)
@@ -260,7 +263,9 @@ def check_td3_critic(method, args, data, critic_bc=0.0):
     # critic step, uses that key itself (as SAC-N's single critic key)
     k_critic = k_noise if method.ALGORITHM == "unifloral" else jax.random.split(k_noise, 1)[0]
     target = td3_target(state, batch, k_critic, critic_bc, noise)
-    loss, grads = jax.value_and_grad(squared_error, 1)(state, state.critic.params, batch, target)
+    loss, grads = compiled(
+        jax.value_and_grad(squared_error, 1), state, state.critic.params, batch, target
+    )
     np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
     assert_tree_close(gradient(after.critic), grads)
     assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
@@ -347,7 +352,9 @@ def check_iql(method, args):
     assert_tree_close(gradient(after.value), grads)
     v_next = state.value.apply_fn(state.value.params, batch.next_obs)
     target = batch.reward + GAMMA * (1 - batch.done) * v_next
-    loss, grads = jax.value_and_grad(squared_error, 1)(state, state.critic.params, batch, target)
+    loss, grads = compiled(
+        jax.value_and_grad(squared_error, 1), state, state.critic.params, batch, target
+    )
     np.testing.assert_allclose(metrics["critic_loss"], loss, rtol=1e-4)
     assert_tree_close(gradient(after.critic), grads)
     weights = jnp.minimum(
@@ -521,7 +528,7 @@ def model_based_state(method, pendulum_model, pendulum_random, **overrides):
         **overrides,
     )
     data = jax.device_put(method.load_dataset(pendulum_random)[0])
-    return args, method.create_state(args, 4, 1, jax.random.PRNGKey(0)), data
+    return args, compiled(method.create_state, args, 4, 1, jax.random.PRNGKey(0)), data
 
 
 def model_based_first_update(method, pendulum_model, pendulum_random, **overrides):
@@ -535,9 +542,13 @@ def model_based_first_update(method, pendulum_model, pendulum_random, **override
     finally:
         OBS, ACT = 3, 2
     k_batch, k_critic, k_actor, k_rollout, k_model = jax.random.split(rng, 5)
-    rolled, _ = method.rollout(args, state, data, k_rollout)
-    real = method.sample_batch(data, 8, k_batch)
-    batch = jax.tree.map(lambda *x: jnp.concatenate(x), real, rolled.buffer.sample(24, k_model))
+
+    def batch_read(state, data):  # the first update's [real; model] rows
+        rolled, _ = method.rollout(args, state, data, k_rollout)
+        real = method.sample_batch(data, 8, k_batch)
+        return jax.tree.map(lambda *x: jnp.concatenate(x), real, rolled.buffer.sample(24, k_model))
+
+    batch = compiled(batch_read, state, data)
     return args, state, after, metrics, batch, (k_critic, k_actor)
 
 
@@ -662,7 +673,8 @@ class TestCOMBO:
         theirs, _ = mopo.rollout(
             m_args, m_state._replace(actor=c_state.actor), data, jax.random.PRNGKey(5)
         )
-        np.testing.assert_array_equal(ours.buffer.data.reward, theirs.buffer.data.reward)
+        # to float rounding: two programs (the quick tier's XLA flags round them apart, 1e-7)
+        np.testing.assert_allclose(ours.buffer.data.reward, theirs.buffer.data.reward, rtol=1e-6)
 
 
 class TestDynamics:
@@ -717,15 +729,23 @@ class TestDT:
         dt = load_method("dt")
         args = dt.Args(embed_dim=16, num_layers=1, num_heads=1, context_len=4, batch_size=8)
         data = transitions(40)._replace(timestep=jnp.asarray(np.arange(40) % 7, jnp.float32))
-        state = dt.create_state(args, OBS, ACT, jax.random.PRNGKey(0))
+        state = compiled(dt.create_state, args, OBS, ACT, jax.random.PRNGKey(0))
         rng = jax.random.PRNGKey(2)
-        _, metrics = jax.jit(dt.make_train_step(args, data))(state, rng)
+        _, metrics = compiled(dt.make_train_step(args, data), state, rng)
         k_batch, k_dropout = jax.random.split(rng)
-        rtg = dt.returns_to_go(data.reward, data.timestep) * args.reward_scale
-        window = dt.sample_windows(data, rtg, dt.episode_ends(data.timestep), 8, 4, k_batch)
+
+        def windows(data):
+            rtg = dt.returns_to_go(data.reward, data.timestep) * args.reward_scale
+            return dt.sample_windows(data, rtg, dt.episode_ends(data.timestep), 8, 4, k_batch)
+
+        window = compiled(windows, data)
         assert not window[4].all()  # some padding: it must not count
-        pred = state.actor.apply_fn(
-            state.actor.params, *window, deterministic=False, rngs={"dropout": k_dropout}
+        pred = compiled(
+            lambda params, window: state.actor.apply_fn(
+                params, *window, deterministic=False, rngs={"dropout": k_dropout}
+            ),
+            state.actor.params,
+            window,
         )
         error = ((pred - window[2]) ** 2).mean(-1)
         hand = error[window[4]].mean()
