@@ -799,6 +799,8 @@ def collected_tests() -> set[str]:
         "tests",
         "--collect-only",
         "-q",
+        "-m",
+        "slow or not slow",  # both tiers (the default collects the quick one)
         "-p",
         "no:cacheprovider",
     ]

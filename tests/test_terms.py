@@ -134,7 +134,7 @@ def check_sac_n(method, args):
     state, after, metrics, rng = first_update(method, args, data)
     k_batch, k_critic, k_actor = jax.random.split(rng, 3)  # unifloral's first three of five
     batch = method.sample_batch(data, 16, k_batch)
-    target = soft_target(state, batch, k_critic)
+    target = compiled(soft_target, state, batch, k_critic)
     check_squared_error_critic(state, after, metrics, batch, target)
     check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
 
@@ -144,13 +144,13 @@ def check_edac(method, args):
     state, after, metrics, rng = first_update(method, args, data)
     k_batch, k_critic, k_actor = jax.random.split(rng, 3)
     batch = method.sample_batch(data, 16, k_batch)
-    target = soft_target(state, batch, k_critic)
+    target = compiled(soft_target, state, batch, k_critic)
 
     def loss(params):
         diversity, _ = brute_force_diversity(state.critic.apply_fn, params, batch.obs, batch.action)
         return squared_error(state, params, batch, target) + 0.7 * diversity
 
-    value, grads = jax.value_and_grad(loss)(state.critic.params)
+    value, grads = compiled(jax.value_and_grad(loss), state.critic.params)
     np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
     assert_tree_close(gradient(after.critic), grads)
     assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
@@ -181,7 +181,7 @@ class TestCQL:
         k_batch, k_critic, k_actor = jax.random.split(rng, 3)
         k_next, k_cql = jax.random.split(k_critic)
         batch = cql.sample_batch(data, 16, k_batch)
-        target = soft_target(state, batch, k_next)
+        target = compiled(soft_target, state, batch, k_next)
         k_uniform, k_pi = jax.random.split(k_cql)
         uniform = jax.random.uniform(k_uniform, (4, 16, ACT), minval=-1, maxval=1)
         mean, log_std = state.actor.apply_fn(
@@ -203,7 +203,7 @@ class TestCQL:
                 squared_error(state, params, batch, target) + per_critic * (lse - q).mean(1).sum()
             )
 
-        value, grads = jax.value_and_grad(loss)(state.critic.params)
+        value, grads = compiled(jax.value_and_grad(loss), state.critic.params)
         np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
         assert_tree_close(gradient(after.critic), grads)
         check_sac_actor_and_alpha(state, after, metrics, batch, k_actor)
@@ -225,14 +225,14 @@ class TestCQL:
         k_batch, k_critic, _ = jax.random.split(rng, 3)
         k_next, k_cql = jax.random.split(k_critic)
         batch = cql.sample_batch(data, 16, k_batch)
-        target = soft_target(state, batch, k_next)
+        target = compiled(soft_target, state, batch, k_next)
         samples, _ = cql_samples(state, batch, k_cql, 1)  # uniform, pi(s), pi(s')
 
         def loss(params):
             q, lse = released_logsumexp(state, params, batch, samples, 2.0)
             return squared_error(state, params, batch, target) + 3.0 * (lse - q).mean()
 
-        value, grads = jax.value_and_grad(loss)(state.critic.params)
+        value, grads = compiled(jax.value_and_grad(loss), state.critic.params)
         np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
         assert_tree_close(gradient(after.critic), grads)
 
@@ -287,7 +287,7 @@ class TestTD3BC:
             lmbda = jax.lax.stop_gradient(1.7 / jnp.abs(q).mean())
             return -lmbda * q.mean() + ((action - batch.action) ** 2).mean()
 
-        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+        loss, grads = compiled(jax.value_and_grad(actor_loss), state.actor.params)
         np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
         assert_tree_close(gradient(after.actor), grads)
 
@@ -303,7 +303,7 @@ def check_rebrac(method, args):
         lmbda = jax.lax.stop_gradient(1 / jnp.abs(q).mean())
         return (0.3 * ((action - batch.action) ** 2).sum(-1) - lmbda * q).mean()
 
-    loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+    loss, grads = compiled(jax.value_and_grad(actor_loss), state.actor.params)
     np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
     assert_tree_close(gradient(after.actor), grads)
 
@@ -325,7 +325,7 @@ class TestReBRAC:
             q = after.critic.apply_fn(after.critic.params, batch.obs, action).min(0)
             return (0.3 * ((action - batch.action) ** 2).sum(-1) - q).mean()
 
-        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+        loss, grads = compiled(jax.value_and_grad(actor_loss), state.actor.params)
         np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
         assert_tree_close(gradient(after.actor), grads)
 
@@ -347,7 +347,7 @@ def check_iql(method, args):
         u = q_target - state.value.apply_fn(params, batch.obs)
         return (jnp.where(u < 0, 0.2, 0.8) * u**2).mean()
 
-    loss, grads = jax.value_and_grad(value_loss)(state.value.params)
+    loss, grads = compiled(jax.value_and_grad(value_loss), state.value.params)
     np.testing.assert_allclose(metrics["value_loss"], loss, rtol=1e-4)
     assert_tree_close(gradient(after.value), grads)
     v_next = state.value.apply_fn(state.value.params, batch.next_obs)
@@ -369,7 +369,7 @@ def check_iql(method, args):
         ).sum(-1)
         return -(weights * log_prob).mean()
 
-    loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+    loss, grads = compiled(jax.value_and_grad(actor_loss), state.actor.params)
     np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
     assert_tree_close(gradient(after.actor), grads)
     assert_tree_close(after.critic_target, polyak(after.critic.params, state.critic_target))
@@ -427,7 +427,7 @@ class TestUnifloral:
             log_prob = log_normal - jnp.log(1 - batch.action**2).sum(-1)
             return (-q - 0.5 * log_prob).mean()
 
-        loss, grads = jax.value_and_grad(actor_loss)(state.actor.params)
+        loss, grads = compiled(jax.value_and_grad(actor_loss), state.actor.params)
         np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
         assert_tree_close(gradient(after.actor), grads)
 
@@ -442,7 +442,7 @@ class TestBC:
         def loss(params):
             return ((state.actor.apply_fn(params, batch.obs) - batch.action) ** 2).mean()
 
-        value, grads = jax.value_and_grad(loss)(state.actor.params)
+        value, grads = compiled(jax.value_and_grad(loss), state.actor.params)
         np.testing.assert_allclose(metrics["actor_loss"], value, rtol=1e-4)
         assert_tree_close(gradient(after.actor), grads)
         far = state.actor.apply_fn(state.actor.params, 1e4 * jnp.ones((4, OBS)))
@@ -561,7 +561,7 @@ class TestMOReL:
             morel, pendulum_model, pendulum_random, threshold_coef=0.5
         )
         assert batch.done[8:].any()  # some model rows halted: the done mask is exercised
-        target = soft_target(state, batch, k_critic)
+        target = compiled(soft_target, state, batch, k_critic)
         check_squared_error_critic(state, after, metrics, batch, target)
         check_sac_actor_and_alpha(state, after, metrics, batch, k_actor, action_dim=1)  # SAC-N's
         assert assert_first_adam_steps(state, after) == 3  # actor, critics, alpha: the released eps
@@ -598,7 +598,7 @@ class TestCOMBO:
             combo, pendulum_model, pendulum_random, cql_num_samples=3, cql_min_q_weight=2.0
         )
         k_next, k_cql = jax.random.split(k_critic)
-        target = soft_target(state, batch, k_next)
+        target = compiled(soft_target, state, batch, k_next)
         model = jax.tree.map(lambda x: x[8:], batch)
         samples, density = cql_samples(state, model, k_cql, 3, action_dim=1)
 
@@ -608,7 +608,7 @@ class TestCOMBO:
             penalty = 2.0 / args.num_critics * (lse.mean(1) - q_data.mean(1)).sum()
             return squared_error(state, params, batch, target) + penalty
 
-        value, grads = jax.value_and_grad(loss)(state.critic.params)
+        value, grads = compiled(jax.value_and_grad(loss), state.critic.params)
         np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
         assert_tree_close(gradient(after.critic), grads)
         check_sac_actor_and_alpha(state, after, metrics, batch, k_actor, action_dim=1)  # SAC-N's
@@ -630,7 +630,7 @@ class TestCOMBO:
             cql_temperature=0.5,
         )
         k_next, k_cql = jax.random.split(k_critic)
-        target = soft_target(state, batch, k_next)
+        target = compiled(soft_target, state, batch, k_next)
         samples, _ = cql_samples(state, batch, k_cql, 1, action_dim=1)
 
         def loss(params):
@@ -638,7 +638,7 @@ class TestCOMBO:
             penalty = 2.0 * (lse.mean() - q[:, :8].mean())
             return squared_error(state, params, batch, target) + penalty
 
-        value, grads = jax.value_and_grad(loss)(state.critic.params)
+        value, grads = compiled(jax.value_and_grad(loss), state.critic.params)
         np.testing.assert_allclose(metrics["critic_loss"], value, rtol=1e-4)
         assert_tree_close(gradient(after.critic), grads)
 
@@ -653,14 +653,16 @@ class TestCOMBO:
             combo, pendulum_model, pendulum_random, cql_min_q_weight=2.0, cql_push_down=False
         )
         k_next, _ = jax.random.split(k_critic)
-        target = soft_target(state, batch, k_next)
+        target = compiled(soft_target, state, batch, k_next)
 
         def gradient_of(params):
             q_data = state.critic.apply_fn(params, batch.obs[:8], batch.action[:8])
             raise_real = -2.0 / args.num_critics * q_data.mean(1).sum()
             return squared_error(state, params, batch, target) + raise_real
 
-        assert_tree_close(gradient(after.critic), jax.grad(gradient_of)(state.critic.params))
+        assert_tree_close(
+            gradient(after.critic), compiled(jax.grad(gradient_of), state.critic.params)
+        )
 
     def test_rollouts_are_unpenalised(self, pendulum_model, pendulum_random):
         """COMBO's model rewards are MOPO's with no penalty (eta = 0), key for key."""
