@@ -182,11 +182,33 @@ def check_paths(argv: list[str]):
             assert (REPO / token).exists(), f"{token} does not exist"
 
 
+PYTEST_SHORT = {"-m": "markexpr", "-n": "numprocesses", "-k": "keyword"}  # each takes a value
+
+
+def pytest_paths(args: list[str], config) -> list[str]:
+    """A pytest command line's paths, after checking that each option is one this run's pytest
+    knows (its own, a plugin's or tests/conftest.py's: getoption refuses any other)."""
+    paths, value = [], False
+    for arg in args:
+        if value:
+            value = False
+        elif arg in PYTEST_SHORT:
+            config.getoption(PYTEST_SHORT[arg])
+            value = True
+        elif arg.startswith("--"):
+            config.getoption(arg[2:].split("=")[0].replace("-", "_"))
+        else:
+            paths.append(arg)
+    return paths
+
+
 STATIC = [c for c in COMMANDS if c.argv[0] in ("python", "pip", "bash", "wandb")]
 
 
 @pytest.mark.parametrize("command", STATIC, ids=str)
-def test_every_command_of_the_docs_names_real_programs_flags_and_files(command, monkeypatch):
+def test_every_command_of_the_docs_names_real_programs_flags_and_files(
+    command, monkeypatch, request
+):
     argv = command.argv
     check_paths(argv)
     if argv[0] == "python":
@@ -199,8 +221,8 @@ def test_every_command_of_the_docs_names_real_programs_flags_and_files(command, 
             # pytest, or the copy tool (no options; running it would rewrite the method files): the
             # module exists
             args = argv[3:]
-            if argv[2] == "pytest":  # its own options: the marker expression after -m
-                args = [a for i, a in enumerate(args) if "-m" not in (a, args[i - 1 if i else 0])]
+            if argv[2] == "pytest":  # its options, this suite's among them, and their values
+                args = pytest_paths(args, request.config)
             assert importlib.util.find_spec(argv[2]) and all((REPO / a).exists() for a in args)
             return
         parse_python(argv[1:], monkeypatch)
