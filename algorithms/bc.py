@@ -29,6 +29,7 @@ class Args:
     eval_episodes: int = 10  # episodes per intermediate evaluation
     eval_workers: int = 20  # parallel evaluation environments
     eval_final_episodes: int = 1000  # episodes of the final policy saved in the result record
+    on_divergence: Literal["stop", "released"] = "stop"  # released: train on non-finite networks
     results_dir: str = "results"  # directory for result records (one file per run)
     group: str | None = None  # sweep group in the record (the bandit compares a group); wandb's too
     normalize_obs: bool = True  # standardise observations with dataset mean and std
@@ -165,8 +166,8 @@ def main(args):
     def train_chunk(state, data, rng):  # eval_interval updates in one compiled scan
         rngs = jax.random.split(rng, args.eval_interval)
         state, metrics = jax.lax.scan(make_train_step(args, data), state, rngs)
-        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves(state)]
-        return state, metrics, jnp.all(jnp.stack(finite))  # on the device: no state copied out
+        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves({**state._asdict(), "buffer": 0})]
+        return state, metrics, jnp.all(jnp.stack(finite))  # networks only, not a buffer's rows
 
     if args.wandb:
         import wandb
@@ -179,10 +180,11 @@ def main(args):
         t0, rng = time.time(), jax.random.fold_in(rng_train, chunk)
         state, metrics, finite = jax.block_until_ready(train_chunk(state, data, rng))
         trained += time.time() - t0
-        bad = first_nonfinite(metrics, finite)
-        if bad is not None:  # the record keeps the last finite policy and says where it broke
+        bad = first_nonfinite(metrics, finite) if diverged is None else None
+        if bad is not None:  # the record says where it first broke
             diverged = (chunk - 1) * args.eval_interval + bad + 1
-            print(f"[{ALGORITHM}] diverged at update {diverged}; keeping the last finite state")
+            print(f"[{ALGORITHM}] update {diverged} diverged; --on_divergence {args.on_divergence}")
+        if diverged is not None and args.on_divergence == "stop":  # the last finite policy is kept
             break
         updates = chunk * args.eval_interval
         policy["actor"] = state.actor.params

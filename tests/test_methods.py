@@ -222,7 +222,7 @@ def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
     hit = 2  # the file: one call a chunk
     rec = load_record(bc.main(args))
     assert rec.meta["diverged_at"] == 108 and len(rec.meta["history"]) == 1
-    assert "[bc] diverged at update 108; keeping the last finite state" in capsys.readouterr().out
+    assert "[bc] update 108 diverged; --on_divergence stop" in capsys.readouterr().out
     calls.clear()
     hit = 3  # the runner: one call a chunk for each policy still training
     paths = runner.run(bc, args, runner.Options(num_policies=2))
@@ -231,7 +231,45 @@ def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
     assert p1.meta["diverged_at"] is None and len(p1.meta["history"]) == 3
     assert len(calls) == 5  # chunks 1 and 2: both policies; chunk 3: policy 1 alone
     out = capsys.readouterr().out
-    assert "[bc] policy 0 (seed 0) diverged at update 108; keeping the last finite state" in out
+    assert "[bc] policy 0 (seed 0) update 108 diverged; --on_divergence stop" in out
+
+
+def test_the_released_divergence_trains_on_and_acts_zero_for_non_finite_actions(
+    pendulum_expert, tmp_path, capsys
+):
+    """--on_divergence released, the released loops': no check stops the run. A learning rate of
+    1e38 makes Adam's first step put every weight near 1e38, so the second update's loss is not
+    finite and the networks turn NaN; the run trains every chunk on, evaluates each, and its final
+    policy is evaluated as the released evaluation does (`nan_to_num` of the action: 0, the middle
+    of the action box). The default stops at the same update and keeps the last finite policy.
+    The runner writes the file's record under either."""
+    released = dataclasses.replace(
+        chunked_bc(pendulum_expert, tmp_path, 300), lr=1e38, on_divergence="released"
+    )
+    rec = load_record(bc.main(released))
+    assert "[bc] update 2 diverged; --on_divergence released" in capsys.readouterr().out
+    assert rec.meta["diverged_at"] == 2 and len(rec.meta["history"]) == 3
+    assert rec.meta["args"]["on_divergence"] == "released"  # the record says which form ran
+    assert all(np.isnan(x).all() for x in jax.tree.leaves(rec.params["actor"]))
+    _, info = bc.load_dataset(pendulum_expert)
+    zero = bc.evaluate(  # the released rule applied to this state: every action 0
+        lambda params, obs, key: np.zeros((len(obs), 1)),
+        rec.params,
+        info,
+        released.eval_final_episodes,
+        released.eval_workers,
+        bc.evaluation_seed(released.seed),
+    )
+    np.testing.assert_array_equal(rec.returns, zero)
+    stopped = load_record(bc.main(dataclasses.replace(released, on_divergence="stop")))
+    assert stopped.meta["diverged_at"] == 2 and not stopped.meta["history"]
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(stopped.params["actor"]))
+    for form, file_record in (("released", rec), ("stop", stopped)):
+        path = runner.run(bc, dataclasses.replace(released, on_divergence=form), runner.Options())
+        by_runner = load_record(path)
+        np.testing.assert_array_equal(by_runner.returns, file_record.returns)
+        assert by_runner.meta["diverged_at"] == 2
+        assert by_runner.meta["history"] == file_record.meta["history"]
 
 
 def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnormalised, tmp_path):

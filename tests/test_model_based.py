@@ -1053,3 +1053,55 @@ def test_the_log_variance_is_softly_bounded_by_the_learned_limits():
         logvar, bottom + np.logaddexp(0, upper - bottom), rtol=1e-5, atol=1e-5
     )
     assert (raw > top + 5).any() and (raw < bottom - 5).any()
+
+
+def test_a_stored_non_finite_row_trains_on_until_the_networks_turn_non_finite(
+    pendulum_model, pendulum_random, monkeypatch
+):
+    """The released rollout (its buffer, past terminals, stored non-finite steps) with one NaN
+    reward written into a stored row of every rollout batch: the buffer holds it from update 1 on,
+    yet the run trains on, chunk after chunk, as the released loop would, until a batch samples
+    the row and the networks themselves turn NaN. Only then does the default stop; --on_divergence
+    released trains on through it. Which update samples the row depends on the keys alone (every
+    row of the released buffer is sampled), so both runs diverge at the same update."""
+    real = mopo.rollout
+
+    def with_a_nan_row(args, state, data, rng):
+        state, dropped = real(args, state, data, rng)
+        data_ = state.buffer.data
+        reward = data_.reward.at[-1, 0].set(jnp.nan)  # the slot the released buffer writes
+        return state._replace(
+            buffer=state.buffer._replace(data=data_._replace(reward=reward))
+        ), dropped
+
+    monkeypatch.setattr(mopo, "rollout", with_a_nan_row)
+    _, path = pendulum_model
+    args = mopo.Args(
+        dataset=pendulum_random,
+        dynamics=str(path),
+        **{**helpers.EVAL, "eval_interval": 10, "eval_episodes": 1, "eval_workers": 1},
+        batch_size=64,
+        num_updates=100,
+        num_critics=2,
+        hidden_dims=(16, 16),
+        rollout_interval=50,
+        rollout_batch_size=500,
+        rollout_length=5,
+        real_ratio=0.5,
+        rollout_buffer="released",
+        rollout_past_terminal=True,
+        rollout_nonfinite="store",
+        results_dir=str(pendulum_model[0]),
+        seed=1,  # its keys first sample the row at update 76 (seed 0's at update 2)
+    )
+    stopped = load_record(mopo.main(args))
+    released = load_record(mopo.main(dataclasses.replace(args, on_divergence="released")))
+    diverged = stopped.meta["diverged_at"]
+    # trained on for whole chunks with the NaN row stored (a check of the buffer would have ended
+    # the run at update 10), and ended where a loss first turned NaN
+    assert diverged == 76
+    assert released.meta["diverged_at"] == diverged
+    assert len(stopped.meta["history"]) == (diverged - 1) // 10
+    assert stopped.meta["history"] == released.meta["history"][: len(stopped.meta["history"])]
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(stopped.params["actor"]))
+    assert len(released.meta["history"]) == 10  # every chunk trained and evaluated

@@ -159,7 +159,7 @@ def test_a_diverging_run_stops_and_records_its_last_finite_policy(pendulum_mixed
     assert (
         rec.meta["diverged"]
         and 1 <= rec.meta["diverged_at"] <= 1200
-        and "diverged at update" in out
+        and "diverged; --on_divergence stop" in out
     )
     assert np.isfinite(rec.returns).all() and len(rec.returns) == 6
     # the chunks before the diverging one each left an evaluation: the update is in the next chunk

@@ -13,8 +13,9 @@ and adds:
 - periodic checkpoints of the full training state and bit-identical resume (`--resume True`
   continues the newest unfinished run with the same arguments, `--resume_id` a named one);
 - SIGINT / SIGTERM: checkpoint at the end of the chunk being trained, then exit;
-- divergence: a policy whose metrics or state turn non-finite keeps its last finite state and is
-  recorded as diverged, while the others of its program train on;
+- divergence: a policy whose metrics or networks turn non-finite is recorded as diverged and keeps
+  its last finite state while the others of its program train on (`--on_divergence released`: it
+  trains on, as in the released loops);
 - `--eval_backend`: evaluation environments in this process or in subprocesses.
 
 With one policy the runner writes the record the file alone writes: the same parameters, bit for
@@ -266,8 +267,8 @@ def make_train_chunk(module, args, pack: Pack, traced: dict):
         rngs = jax.random.split(rng, args.eval_interval)
         step = module.make_train_step(replace(args, **traced), data)
         state, metrics = jax.lax.scan(step, state, rngs)
-        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves(state)]
-        return state, metrics, jnp.all(jnp.stack(finite))
+        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves({**state._asdict(), "buffer": 0})]
+        return state, metrics, jnp.all(jnp.stack(finite))  # networks only, not a buffer's rows
 
     if pack.n == 1:  # the file's own program, so a program compiled for it is reused
         return jax.jit(train_chunk)
@@ -393,17 +394,20 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
                     diverged[i] = (chunk - 1) * args.eval_interval + bad + 1
                     tag = f" policy {i} (seed {runs[i].seed})" if pack.n > 1 else ""
                     print(
-                        f"[{algorithm}]{tag} diverged at update {diverged[i]}; keeping the last "
-                        "finite state",
+                        f"[{algorithm}]{tag} update {diverged[i]} diverged; --on_divergence "
+                        f"{runs[i].on_divergence}",
                         flush=True,
                     )
-            frozen = [i for i, d in enumerate(diverged) if d is not None]
-            if frozen:  # a diverged policy keeps its last finite state
+            # --on_divergence stop: a diverged policy keeps its last finite state; released: it
+            # trains on, as in the released loops
+            stops = [i for i, a in enumerate(runs) if a.on_divergence == "stop"]
+            frozen = [i for i in stops if diverged[i] is not None]
+            if frozen:
                 state = pack.freeze(state, last_finite, frozen)
             if len(frozen) == len(runs):
                 break
             updates = chunk * args.eval_interval
-            for i in [i for i, d in enumerate(diverged) if d is None]:
+            for i in [i for i in range(len(runs)) if i not in frozen]:
                 policies[i]["actor"] = pack.policy(state, i).actor.params
                 seed = module.evaluation_seed(runs[i].seed, chunk)
                 returns = module.evaluate(
