@@ -6,8 +6,10 @@
 Two comparisons, same seeds, same data (the random InvertedPendulum fixture, whose mean return is
 the learning tests' baseline), runs interleaved:
 
-- `--rollout_buffer released` against `fifo` for MOPO, MOReL, COMBO and MoBRAC, each on a world
-  model trained with the defaults (the released recipe) at the test fixture's size;
+- the released rollout (`--rollout_buffer released --rollout_past_terminal True
+  --rollout_nonfinite store`, MoBRAC also `--rollout_clip False`; `--released buffer`: the buffer
+  flag alone) against the FIFO for MOPO, MOReL, COMBO and MoBRAC, each on a world model trained
+  with the defaults (the released recipe) at the test fixture's size;
 - MOPO on that world model against one trained with MBPO's recipe (`--activation swish
   --standardise True --member_order own --patience 10`, the fixture's settings before the
   released recipe became the default).
@@ -20,6 +22,7 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -60,6 +63,12 @@ class Options:
     methods: tuple[str, ...] = ("mopo", "morel", "combo", "mobrac")  # model-based methods
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)  # one run per seed and form
     world_model: bool = True  # also MOPO on the released world model against MBPO's
+    # rollout: the released rollout, every flag (its buffer, past terminals, stored non-finite
+    # steps; MoBRAC's unclipped actions too); buffer: --rollout_buffer released alone
+    released: Literal["rollout", "buffer"] = "rollout"
+
+
+RELEASED_ROLLOUT = dict(rollout_past_terminal=True, rollout_nonfinite="store")
 
 
 def run(name: str, seed: int, dataset: str, model: Path, results: str, **flags) -> float:
@@ -72,6 +81,13 @@ def run(name: str, seed: int, dataset: str, model: Path, results: str, **flags) 
         module = load_method(name)
         args = module.Args(**SETTINGS[name], **common, **flags)
     return float(load_record(module.main(args)).returns.mean())
+
+
+def released_flags(name: str, released: str) -> dict:
+    """What besides --rollout_buffer released gives the released form of `name`'s rollouts."""
+    if released == "buffer":
+        return {}
+    return {**RELEASED_ROLLOUT, **({"rollout_clip": False} if name == "mobrac" else {})}
 
 
 def table(title: str, rows: dict, baseline: float, seeds) -> None:
@@ -96,7 +112,8 @@ def main(opts: Options) -> None:
         for seed in opts.seeds:
             for name in opts.methods:
                 for form in ("fifo", "released"):  # interleaved: same seed, both buffers
-                    ret = run(name, seed, dataset, released, tmp, rollout_buffer=form)
+                    flags = released_flags(name, opts.released) if form == "released" else {}
+                    ret = run(name, seed, dataset, released, tmp, rollout_buffer=form, **flags)
                     buffers.setdefault((name, form), []).append(ret)
             if opts.world_model:
                 models.setdefault(("mopo", "released recipe"), []).append(
