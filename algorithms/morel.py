@@ -314,9 +314,8 @@ ALGORITHM = Path(__file__).stem
 
 def normalise(data, normalize_obs: bool):
     """Observations standardised with the dataset's mean and std (or left as they are)."""
-    dim = data.obs.shape[1]
-    mean = data.obs.mean(0) if normalize_obs else np.zeros(dim, np.float32)
-    std = data.obs.std(0) + 1e-3 if normalize_obs else np.ones(dim, np.float32)
+    mean = data.obs.mean(0) if normalize_obs else np.zeros(data.obs.shape[1], np.float32)
+    std = data.obs.std(0) + 1e-3 if normalize_obs else np.ones(data.obs.shape[1], np.float32)
     data = data._replace(obs=(data.obs - mean) / std, next_obs=(data.next_obs - mean) / std)
     return jax.device_put(data), mean, std
 

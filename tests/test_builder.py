@@ -153,3 +153,14 @@ def test_two_processes_asking_for_one_local_dataset_build_it_once(tmp_path):
         and printed.count("built by another process meanwhile") == 1
     )
     assert minari.load_dataset(did).total_steps >= 500
+
+
+def test_the_builder_finds_the_shipped_policies_from_any_folder(tmp_path, monkeypatch):
+    """The default weights folder is the package's own, not one relative to the working folder: a
+    local id asked for from elsewhere is rebuilt from the policies the package ships."""
+    from unifloral_kit.datasets.build import from_dataset_id
+
+    monkeypatch.chdir(tmp_path)
+    args = from_dataset_id(Args(dataset_id="unifloral-local/hopper/medium-v0"))
+    assert args.from_weights == str(REPO / "unifloral_kit/datasets/weights/hopper-v5")
+    assert (args.env_id, args.levels) == ("Hopper-v5", ("medium",))

@@ -300,3 +300,19 @@ def test_a_score_needs_both_reference_scores():
     info = kit.DatasetInfo("x", None, None, None, 5.0, None, np.zeros(1))
     assert info.score(np.array([1.0])) is None
     assert info._replace(ref_min_score=None, ref_max_score=5.0).score(np.array([1.0])) is None
+
+
+def test_the_download_probe_asks_the_datasets_host_on_443_within_5_s(monkeypatch):
+    """Before a download, one connection to Minari's host decides in seconds whether there is a
+    network (a download without one retries for minutes): its host, port and timeout, read through
+    a connection that refuses."""
+    asked = []
+
+    def refuse(address, timeout):
+        asked.append((address, timeout))
+        raise OSError("refused by the test")
+
+    monkeypatch.setattr(kit.socket, "create_connection", refuse)
+    with pytest.raises(SystemExit, match=r"cannot be downloaded \(no network: refused by the test"):
+        kit.download("mujoco/hopper/medium-v0", "hopper-medium")
+    assert asked == [(("huggingface.co", 443), 5)]

@@ -3,6 +3,8 @@ worker still owes episodes, with the returns the vector-environment evaluation g
 
 import dataclasses
 import functools
+import subprocess
+import sys
 
 import gymnasium as gym
 import jax
@@ -165,6 +167,40 @@ def test_actions_are_clipped_to_the_unit_box_and_non_finite_ones_become_zero():
     np.testing.assert_array_equal(obs[0], obs[1])
     np.testing.assert_array_equal(obs[2], obs[3])
     assert not np.array_equal(obs[0], obs[3])
+
+
+def test_an_unclosed_async_evaluation_does_not_hang_the_exit():
+    """An exception in an evaluation (or Ctrl-C) leaves its environment subprocesses unclosed: they
+    are daemons, so the interpreter still exits at once (non-daemon workers keep it waiting on
+    them forever)."""
+    script = (
+        "import gymnasium as gym, numpy as np\n"
+        "from unifloral_kit.eval_envs import EvalEnvs\n"
+        "envs = EvalEnvs(gym.spec('InvertedPendulum-v5'), 2, -np.ones(1), np.ones(1), 'async')\n"
+        "envs.reset(seed=[0, 1])\n"
+        "raise RuntimeError('an evaluation that fails midway')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 1 and "an evaluation that fails midway" in out.stderr
+
+
+@pytest.mark.parametrize("past", [1.5, -1.5])
+def test_an_action_past_the_box_is_charged_as_the_action_at_its_edge(past):
+    """MuJoCo clamps Hopper's control, but Hopper charges its control cost on the action it is
+    given: a sampled action past the box (a Gaussian's tail) must step, and be rewarded, as the
+    action at the edge, from copies reset alike."""
+    spec = gym.spec("Hopper-v5")
+    envs = EvalEnvs(spec, 2, -np.ones(3, np.float32), np.ones(3, np.float32))
+    envs.reset(seed=[7, 7])
+    obs, reward, *_ = envs.step(np.array([[past] * 3, [np.sign(past)] * 3]))
+    envs.close()
+    np.testing.assert_array_equal(obs[0], obs[1])
+    assert reward[0] == reward[1]
+    unclipped = gym.make("Hopper-v5")  # not vacuous: unclipped, the control cost differs
+    unclipped.reset(seed=7)
+    assert unclipped.step(np.full(3, past))[1] != reward[1]
 
 
 def test_every_evaluation_step_past_the_first_1024_gets_its_own_key(pendulum_random):

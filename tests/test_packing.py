@@ -214,3 +214,26 @@ def test_the_runner_splits_its_flags_from_the_methods_and_refuses_unknown_ones(c
             parse(bad)
         assert e.value.code not in (0, None)
     assert "no_such_flag" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "backend, cores, episodes, expected",
+    [
+        ("sync", 16, 1000, "sync"),  # as asked, whatever the machine
+        ("async", 1, 1, "async"),
+        ("auto", 3, 100, "async"),  # subprocesses pay back: 100+ episodes on more than 2 cores
+        ("auto", 2, 1000, "sync"),
+        ("auto", 3, 99, "sync"),
+        ("auto", None, 1000, "sync"),  # an unknown core count counts as one
+    ],
+)
+def test_eval_backend_runs_the_environments_where_asked(
+    backend, cores, episodes, expected, monkeypatch
+):
+    from unifloral_kit import run
+    from unifloral_kit.data import DatasetInfo
+
+    monkeypatch.setattr(run.os, "cpu_count", lambda: cores)
+    info = DatasetInfo(*[None] * 7, vector_backend="neither")
+    chosen = run.backend_info(info, run.Options(eval_backend=backend), episodes)
+    assert chosen.vector_backend == expected

@@ -3,6 +3,7 @@
 import dataclasses
 import inspect
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -187,6 +188,27 @@ def test_a_record_whose_episodes_disagree_with_its_meta_is_refused(tmp_path):
     np.savez(tmp_path / "bad.npz", **arrays)
     with pytest.raises(ValueError, match="inconsistent"):
         records.load_record(tmp_path / "bad.npz")
+
+
+def test_a_standalone_record_id_has_the_runners_form(tmp_path):
+    """<algorithm>-<date>-<time>-<8 hex characters>, as the runner names its runs: one form for
+    every record, whichever wrote it."""
+    path = write_record(load_method("bc"), tmp_path, "bc", "ns/env/level-v0", [1.0, 2.0])
+    run_id = records.load_record(path).meta["run_id"]
+    assert re.fullmatch(r"bc-\d{8}-\d{6}-[0-9a-f]{8}", run_id), run_id
+    runner = inspect.getsource(__import__("unifloral_kit.run").run.run)
+    assert "uuid.uuid4().hex[:8]" in runner  # the runner's own ids: the same 8 characters
+
+
+def test_a_skipped_record_is_named_at_the_line_that_reads_the_records(tmp_path):
+    """iter_records' warning points at its caller's line (a generator: the loop that reads it),
+    not at records.py."""
+    (tmp_path / "truncated.npz").write_bytes(b"PK")
+    with pytest.warns(UserWarning, match="skipping") as caught:
+        line = inspect.currentframe().f_lineno + 1
+        found = list(iter_records(tmp_path))
+    assert found == []
+    assert (caught[0].filename, caught[0].lineno) == (__file__, line)
 
 
 def test_flax_frozen_parameters_flatten_like_plain_dicts():

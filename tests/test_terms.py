@@ -291,6 +291,40 @@ class TestTD3BC:
         np.testing.assert_allclose(metrics["actor_loss"], loss, rtol=1e-4)
         assert_tree_close(gradient(after.actor), grads)
 
+    @pytest.mark.parametrize("q_value", [1e-7, 2e-8])
+    def test_lambda_is_guarded_where_mean_q_is_at_or_below_1e_7(self, q_value):
+        """lambda = alpha / (mean|Q_1| + 1e-7): finite at mean|Q| = 1e-7 and positive below it (a
+        guard of the wrong sign divides by zero there, and turns lambda negative below)."""
+        td3_bc = load_method("td3_bc")
+        args = td3_bc.Args(**TD3_ARGS, td3_alpha=1.7)
+        loss, batch, action = actor_loss_at_a_tiny_q(td3_bc, args, q_value)
+        lmbda = 1.7 / (np.float32(q_value) + np.float32(1e-7))
+        bc = ((action - batch.action) ** 2).mean()
+        np.testing.assert_allclose(loss, -lmbda * np.float32(q_value) + bc, rtol=1e-5)
+
+
+def actor_loss_at_a_tiny_q(method, args, q_value):
+    """(the file's actor loss, the batch, the actor's actions before its step) of one update with
+    a critic that is q_value everywhere (every weight 0, the output bias q_value) on data whose
+    every row is terminal with reward q_value: the critic's step leaves it as it is, so the actor's
+    lambda reads mean|Q| = q_value, where the 1e-7 of lambda's denominator guards the division."""
+    data = transitions()._replace(reward=jnp.full(48, q_value), done=jnp.ones(48))
+    state = compiled(method.create_state, args, OBS, ACT, jax.random.PRNGKey(0))
+    out = f"Dense_{len(args.hidden_dims)}"
+
+    def constant(path, p):
+        named = "/".join(str(getattr(k, "key", k)) for k in path)
+        return jnp.full_like(p, q_value) if out in named and "bias" in named else p * 0
+
+    critic = jax.tree_util.tree_map_with_path(constant, state.critic.params)
+    state = state._replace(critic=state.critic.replace(params=critic), critic_target=critic)
+    rng = jax.random.PRNGKey(2)
+    after, metrics = compiled(method.make_train_step(args, data), state, rng)
+    assert_tree_close(after.critic.params, critic, rtol=0)  # the critic's step changed nothing
+    batch = method.sample_batch(data, 16, jax.random.split(rng)[0])
+    action = state.actor.apply_fn(state.actor.params, batch.obs)
+    return metrics["actor_loss"], batch, action
+
 
 def check_rebrac(method, args):
     """ReBRAC: the critic's target subtracts beta_2 ||a' - a'_data||^2; the actor minimises
@@ -311,6 +345,17 @@ def check_rebrac(method, args):
 class TestReBRAC:
     def test_critic_actor_and_targets_are_the_equations(self):
         check_rebrac(*the_file_or_its_config("rebrac", False, **REBRAC_ARGS))
+
+    @pytest.mark.parametrize("q_value", [1e-7, 2e-8])
+    def test_lambda_is_guarded_where_mean_q_is_at_or_below_1e_7(self, q_value):
+        """lambda = 1 / (mean|Q| + 1e-7): finite at mean|Q| = 1e-7 and positive below it (a
+        guard of the wrong sign divides by zero there, and turns lambda negative below)."""
+        rebrac = load_method("rebrac")
+        args = rebrac.Args(**REBRAC_ARGS)
+        loss, batch, action = actor_loss_at_a_tiny_q(rebrac, args, q_value)
+        lmbda = 1 / (np.float32(q_value) + np.float32(1e-7))
+        bc = 0.3 * ((action - batch.action) ** 2).sum(-1)
+        np.testing.assert_allclose(loss, (bc - lmbda * np.float32(q_value)).mean(), rtol=1e-5)
 
     def test_noisy_target_actions_are_clipped_and_q_can_stay_unnormalised(self):
         """Noise large enough that pi'(s') + eps leaves [-1, 1] on both sides (the target's clip

@@ -23,7 +23,6 @@ import io
 import socket
 import subprocess
 import sys
-from pathlib import Path
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -37,7 +36,6 @@ from unifloral_kit.eval_envs import Episodes, EvalEnvs
 with contextlib.redirect_stderr(io.StringIO()) as ROBOTICS_NOTICE:
     import gymnasium_robotics  # noqa: F401 (registers the robotics environments)
 
-REPO = Path(__file__).resolve().parents[1]
 LOCAL_NAMESPACE = (
     "unifloral-local"  # datasets built by unifloral_kit.datasets.build (never official ids)
 )
@@ -120,7 +118,7 @@ def build_local(dataset_id: str, name: str) -> minari.MinariDataset:
     """Our namespace: the builder makes it offline from saved weights (once, under a file lock), or
     says why not."""
     command = [sys.executable, "-m", "unifloral_kit.datasets.build", "--dataset_id", dataset_id]
-    out = subprocess.run(command, cwd=REPO, stderr=subprocess.PIPE, text=True)
+    out = subprocess.run(command, stderr=subprocess.PIPE, text=True)  # from the caller's folder
     if out.returncode:
         lines = out.stderr.strip().splitlines() or ["the local builder failed"]
         raise dataset_error(name, lines[-1].removeprefix("error: "))

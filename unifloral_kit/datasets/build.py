@@ -38,6 +38,11 @@ LEVELS = ("random", "medium", "expert", "medium-replay", "medium-expert")
 KNOWN_ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 
 
+# The behaviour policies the package ships (the embedded dataset's), found from the package itself,
+# so the builder finds them from any working folder.
+WEIGHTS = Path(__file__).resolve().parent / "weights"
+
+
 @dataclass
 class Args:
     env_id: str = "Hopper-v5"  # gymnasium environment with Box observations and actions
@@ -50,9 +55,7 @@ class Args:
     ref_episodes: int = 100  # episodes for ref_min_score (random) and ref_max_score (expert)
     levels: tuple[str, ...] = LEVELS  # datasets to write
     from_weights: str | None = None  # folder of saved behaviour policies: collect without training
-    weights_dir: str = (
-        "unifloral_kit/datasets/weights"  # where trained behaviour policies are saved
-    )
+    weights_dir: str = str(WEIGHTS)  # where behaviour policies are found and trained ones saved
     version: int = 0  # dataset version suffix (-v0)
     overwrite: bool = False  # replace existing local datasets of the same id
     dataset_id: str | None = (
