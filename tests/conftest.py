@@ -29,7 +29,7 @@ os.environ.setdefault("WANDB_SILENT", "true")
 # a run-wide on-disk cache of compiled programs (the same executable on a hit, so the same
 # numbers) saves most of that time. The first test process creates it and the processes
 # pytest-xdist starts inherit it; a JAX_COMPILATION_CACHE_DIR the caller names is used instead and
-# kept between runs (benchmarks/mutation.py: one per worker, across its mutants).
+# kept between runs (mutation/mutation.py: one per worker, across its mutants).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="unifloral-jax-cache-"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")

@@ -37,7 +37,15 @@ from unifloral_kit.shared_blocks import extract_blocks
 
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 FENCE = re.compile(r"^```(\w+)([^\n]*)\n(.*?)^```", re.S | re.M)
-SOURCE_DIRS = ("algorithms/", "configs/", "benchmarks/", "unifloral_kit/", "docs/", "tests/")
+SOURCE_DIRS = (
+    "algorithms/",
+    "configs/",
+    "benchmarks/",
+    "mutation/",
+    "unifloral_kit/",
+    "docs/",
+    "tests/",
+)
 TINY = [
     "--num_updates",
     "4",

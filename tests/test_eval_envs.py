@@ -203,6 +203,15 @@ def test_an_action_past_the_box_is_charged_as_the_action_at_its_edge(past):
     assert unclipped.step(np.full(3, past))[1] != reward[1]
 
 
+def test_a_split_key_does_not_depend_on_how_many_keys_are_split():
+    """Partitionable threefry (JAX's default from 0.5, the floor pyproject.toml pins): key i of a
+    split of n is the same for every n > i, so a block of step keys of another size gives the
+    same keys for the steps it covers."""
+    key = jax.random.PRNGKey(3)
+    assert jax.config.jax_threefry_partitionable
+    np.testing.assert_array_equal(jax.random.split(key, 1024), jax.random.split(key, 1025)[:1024])
+
+
 def test_every_evaluation_step_past_the_first_1024_gets_its_own_key(pendulum_random):
     """The shared `evaluate` splits 1024 keys at a time: step t gets key t % 1024 of the split of
     fold_in(PRNGKey(seed), t - t % 1024). Six episodes of a balancing policy at the 200-step limit

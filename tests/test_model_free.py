@@ -493,3 +493,19 @@ def test_the_heads_start_within_the_released_bounds(name):
         assert all(1e-4 < np.abs(h).max() <= bound for h in heads), name
     np.testing.assert_array_equal(actor["Dense_0"]["bias"], np.float32(0.1))
     np.testing.assert_array_equal(critic["Dense_0"]["bias"], np.float32(0.1))
+
+
+@pytest.mark.parametrize("name", ["sac_n", "edac", "cql", "mopo", "morel", "combo"])
+def test_the_critic_scores_several_actions_per_state_in_one_call(name):
+    """Each file's Critic promises that leading axes of `action` are several actions for the same
+    states: its Q for (K, batch, |A|) actions is K calls of one (batch, |A|) each."""
+    critic = load_method(name).Critic((8,))
+    r = np.random.default_rng(0)
+    obs = jnp.asarray(r.normal(size=(5, 3)), jnp.float32)
+    actions = jnp.asarray(r.uniform(-1, 1, (4, 5, 2)), jnp.float32)
+    params = critic.init(jax.random.PRNGKey(0), obs, actions[0])
+    together = jax.jit(critic.apply)(params, obs, actions)
+    assert together.shape == (4, 5)
+    for k in range(4):
+        one = jax.jit(critic.apply)(params, obs, actions[k])
+        np.testing.assert_allclose(together[k], one, rtol=1e-6, atol=1e-7)

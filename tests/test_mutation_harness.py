@@ -1,4 +1,4 @@
-"""benchmarks/mutation.py's own arithmetic: the sample, its interval, shared-block mutants and which
+"""mutation/mutation.py's own arithmetic: the sample, its interval, shared-block mutants and which
 tests a mutant runs."""
 
 import sys
@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO / "mutation"))
 
 import mutation  # noqa: E402
 
@@ -147,7 +147,7 @@ def test_a_run_killed_midway_resumes_and_loses_only_the_mutants_in_flight(tmp_pa
 
     out = tmp_path / "results"
     test = "tests/test_protocol.py::test_a_record_whose_episodes_disagree_with_its_meta_is_refused"
-    cmd = [sys.executable, "benchmarks/mutation.py", "--kind", "catalogue"]
+    cmd = [sys.executable, "mutation/mutation.py", "--kind", "catalogue"]
     cmd += ["--targets", "kit.records", "--selection", "given", "--tests", test]
     cmd += ["--workers", "1", "--out", str(out), "--table", "False"]
     paths = [out / "kit.records-catalogue.jsonl"]
@@ -211,3 +211,26 @@ def test_a_mutant_that_does_not_compile_is_killed_without_running_tests(tmp_path
     error tried again on every rerun)."""
     assert mutation.not_compiling({"a.py": "x = {*({}), 'k': 1}\n"})
     assert not mutation.not_compiling({"notes.md": "{*", "a.py": "x = {**({}), 'k': 1}\n"})
+
+
+def test_every_equivalence_entry_names_one_saved_survivor_and_every_catalogue_entry_a_line():
+    """mutants.yaml's `equivalent` entries each name a survivor in mutation/results exactly (none
+    matches no mutant), and each catalogue entry finds its text on exactly one line of its
+    target as the code stands."""
+    results = mutation.load(REPO / "mutation" / "results")
+    assert mutation.unmatched_entries(results) == []
+    keys = list(mutation.listed("equivalent"))
+    assert keys and len(keys) == len(set(keys)) and all("*" not in k[0] for k in keys)
+    for target in mutation.TARGETS:
+        mutation.catalogue_mutants(target)  # raises if an entry's text is not on exactly one line
+
+
+def test_a_survivor_is_excused_only_after_every_test_covering_its_line():
+    (key, entry), *_ = mutation.listed("equivalent").items()
+    target, original, models, mutated = key
+    survivor = mutation.Mutant(target, "tool", 1, original, mutated, models)
+    for tests, excused in (("3/3", True), ("2/3", False), ("0/1", False)):
+        survivor.tests = tests
+        assert (mutation.equivalent_reason(survivor) == entry["reason"]) == excused, tests
+    survivor.mutated += " "  # another mutant of the same line: not this entry's
+    assert mutation.equivalent_reason(survivor) is None

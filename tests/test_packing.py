@@ -5,6 +5,7 @@ import dataclasses
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -237,3 +238,30 @@ def test_eval_backend_runs_the_environments_where_asked(
     info = DatasetInfo(*[None] * 7, vector_backend="neither")
     chosen = run.backend_info(info, run.Options(eval_backend=backend), episodes)
     assert chosen.vector_backend == expected
+
+
+def test_the_runners_lines_reach_a_pipe_as_printed_and_survive_a_kill(pendulum_expert, tmp_path):
+    """Under a pipe (a SLURM log, `tee`) stdout is block-buffered: the runner flushes its start
+    line and each progress line, so they arrive while it runs and are kept after a SIGKILL."""
+    cmd = [sys.executable, "-m", "unifloral_kit.run", "algorithms/bc.py"]
+    cmd += ["--dataset", pendulum_expert, "--results_dir", str(tmp_path)]
+    cmd += ["--num_updates", "1000000", "--eval_interval", "100", "--eval_episodes", "1"]
+    cmd += ["--eval_workers", "1", "--batch_size", "16", "--hidden_dims", "8"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
+    lines, seen = [], threading.Event()
+
+    def read():
+        for line in proc.stdout:
+            lines.append(line)
+            if " updates, " in line:
+                seen.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    arrived = seen.wait(timeout=120)  # a buffered line would arrive only after 4 KB of others
+    proc.kill()
+    proc.wait()
+    reader.join(timeout=10)
+    assert arrived, "".join(lines)
+    assert any(" transitions, env InvertedPendulum-v5" in line for line in lines)
+    assert any(line.startswith("[bc] 100/1000000 updates, ") for line in lines)

@@ -6,7 +6,7 @@ shows). The method's losses must equal the hand-written ones, and its gradients 
 first step the first moment is exactly 0.1 x the gradient, so the gradient each network was
 trained with is read back from its optimiser state. The target networks must be the Polyak average
 of the old targets and the new online networks. These are the tests that reject the mistakes in
-benchmarks/mutants.yaml (docs/testing.md).
+mutation/mutants.yaml (docs/testing.md).
 """
 
 import dataclasses

@@ -1,4 +1,4 @@
-"""pytest plugin of a coverage run (benchmarks/mutation.py --collect): each test's lines under its
+"""pytest plugin of a coverage run (mutation/mutation.py --collect): each test's lines under its
 node id, and each test's duration and tier in a JSON-lines file."""
 
 import json

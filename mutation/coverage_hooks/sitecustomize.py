@@ -1,4 +1,4 @@
-"""Imported by every Python process of a coverage run (benchmarks/mutation.py --collect puts this
+"""Imported by every Python process of a coverage run (mutation/mutation.py --collect puts this
 folder on PYTHONPATH): line coverage of the repository's own files, labelled with the test that
 runs them. A process a test starts inherits the test's id from pytest (PYTEST_CURRENT_TEST)."""
 

@@ -2,10 +2,10 @@
 reject.
 
     pip install -e ".[mutation]"
-    python benchmarks/mutation.py --collect True      # which test runs which line (once, 40 min)
-    python benchmarks/mutation.py --kind catalogue    # every target's known mistakes
-    python benchmarks/mutation.py --kind tool --targets sac_n kit.bandit --workers 2
-    python benchmarks/mutation.py --table_only True   # rewrite docs/testing.md's table
+    python mutation/mutation.py --collect True      # which test runs which line (once, 40 min)
+    python mutation/mutation.py --kind catalogue    # every target's known mistakes
+    python mutation/mutation.py --kind tool --targets sac_n kit.bandit --workers 2
+    python mutation/mutation.py --table_only True   # rewrite docs/testing.md's table
 
 Targets: the thirteen method files (their own lines: outside the shared blocks and outside the
 experiment and logging settings of their Args), the package modules (kit.data is
@@ -13,7 +13,7 @@ unifloral_kit/data.py, all its lines) and the shared blocks (shared.evaluation,
 shared.training_loop: one mutant is written into every method file that holds the block, since
 they must stay identical). Two kinds of mutant:
 - catalogue: the mistakes offline RL code has shipped with, written as edits of our own lines in
-  benchmarks/mutants.yaml (target, the line's text, its mutated text, what the mistake models).
+  mutation/mutants.yaml (target, the line's text, its mutated text, what the mistake models).
 - tool: cosmic-ray's operators (why cosmic-ray: it mutates any file by path and exposes one mutant
   as a function of the source, so restricting it to a target's own lines is ours; mutmut 3 needs
   an importable package, rewrites every function into a trampoline and forks a process that has
@@ -289,7 +289,7 @@ class Options:
     learning_tests: bool = False  # also the slow tests that run the line (after the fast ones)
     sample: int = 150  # tool mutants of a target tested at most (0: all)
     seed: int = 0  # the sample's seed
-    out: str = "benchmarks/mutation-results"  # one JSON file per (target, kind)
+    out: str = "mutation/results"  # one JSON file per (target, kind)
     table_only: bool = False  # only rebuild docs/testing.md's table from the saved results
     table: bool = True  # rewrite docs/testing.md's table from --out's results at the end
     rerun: str | None = None  # only mutants saved in this results folder whose outcome ...
@@ -486,14 +486,36 @@ def stratified_sample(mutants: list[Mutant], n: int, seed: int) -> list[Mutant]:
     return [m for m in mutants if id(m) in chosen]
 
 
+def entry_key(entry: dict) -> tuple:
+    """The one mutant a mutants.yaml entry names: target, original line, operator, mutated line."""
+    return entry["file"], entry["line"], entry["operator"], entry["mutated"]
+
+
+def listed(section: str) -> dict[tuple, dict]:
+    """mutants.yaml's `equivalent` or `survivors` entries by the mutant each names."""
+    return {entry_key(e): e for e in yaml.safe_load(CATALOGUE.read_text()).get(section) or []}
+
+
 def equivalent_reason(mutant: Mutant) -> str | None:
-    """The reason mutants.yaml gives for a survivor that cannot change any output."""
-    for entry in yaml.safe_load(CATALOGUE.read_text()).get("equivalent", []):
-        if entry["file"] in (mutant.target, "*") and entry["line"] in mutant.original:
-            if entry.get("operator", mutant.models) in mutant.models:
-                if entry.get("mutated", mutant.mutated) in mutant.mutated:
-                    return entry["reason"]
-    return None
+    """The reason mutants.yaml gives for a survivor that cannot change any output: the entry that
+    names this mutant exactly, once the mutant has run against every test covering its line (its
+    `tests`, ran/covering; a survivor that ran fewer is rerun, not excused)."""
+    ran, _, covering = (mutant.tests or "").partition("/")
+    entry = listed("equivalent").get(
+        (mutant.target, mutant.original, mutant.models, mutant.mutated)
+    )
+    return entry["reason"] if entry and ran == covering else None
+
+
+def unmatched_entries(results: dict) -> list[dict]:
+    """mutants.yaml's equivalence entries that name no saved survivor."""
+    survivors = {
+        (r["target"], r["original"], r["models"], r["mutated"])
+        for saved in results.values()
+        for r in saved["rows"]
+        if r["outcome"] == "survived"
+    }
+    return [e for key, e in listed("equivalent").items() if key not in survivors]
 
 
 def collect(workers: int, only: tuple[str, ...] = ()) -> None:
@@ -736,7 +758,7 @@ def test_mutants(mutants: list[Mutant], opts: Options, record=lambda m: None) ->
     cover = {} if opts.selection == "given" else None
     if opts.selection == "coverage":
         if not (COVERAGE / "lines.json").exists():
-            raise SystemExit("error: no coverage map: run `benchmarks/mutation.py --collect True`")
+            raise SystemExit("error: no coverage map: run `mutation/mutation.py --collect True`")
         cover, gone = without_missing(json.loads((COVERAGE / "lines.json").read_text()))
         if gone:
             named = ", ".join(gone[:3]) + (" ..." if len(gone) > 3 else "")
@@ -1018,13 +1040,23 @@ def table(out: Path) -> str:
             if r["outcome"] != "survived":
                 continue
             mutated = cell(r["mutated"])
-            reason = r.get("equivalent") or f"**unexplained** {r['killed_by']}".strip()
+            note = listed("survivors").get((target, r["original"], r["models"], r["mutated"]))
+            reason = r.get("equivalent") or (
+                f"**survived**: {note['note']}"
+                if note
+                else f"**unexplained** {r['killed_by']} (tests run: {r['tests']})".strip()
+            )
             lines.append(f"| {target}:{r['line']} | {r['models']} | `{mutated}` | {reason} |")
     return "\n".join(lines)
 
 
 def write_table(out: Path) -> None:
-    """Replace the table between docs/testing.md's markers with the saved results' table."""
+    """Replace the table between docs/testing.md's markers with the saved results' table; name
+    every equivalence entry that matches no survivor."""
+    for entry in unmatched_entries(load(out)):
+        print(
+            f"[mutation] mutants.yaml entry matches no survivor: {entry['file']}: {entry['line']}"
+        )
     begin, end = "<!-- mutation table: begin -->", "<!-- mutation table: end -->"
     text = DOCS.read_text()
     head, rest = text.split(begin)
