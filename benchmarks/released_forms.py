@@ -7,9 +7,10 @@ Two comparisons, same seeds, same data (the random InvertedPendulum fixture, who
 the learning tests' baseline), runs interleaved:
 
 - the released rollout (`--rollout_buffer released --rollout_past_terminal True
-  --rollout_nonfinite store`, MoBRAC also `--rollout_clip False`; `--released buffer`: the buffer
-  flag alone) against the FIFO for MOPO, MOReL, COMBO and MoBRAC, each on a world model trained
-  with the defaults (the released recipe) at the test fixture's size;
+  --rollout_nonfinite store`, MoBRAC also `--rollout_clip False`, on a world model with the
+  released termination rules; `--released buffer`: the buffer flag alone) against ours for MOPO,
+  MOReL, COMBO and MoBRAC, each world model trained with the defaults otherwise (the released
+  recipe) at the test fixture's size;
 - MOPO on that world model against one trained with MBPO's recipe (`--activation swish
   --standardise True --member_order own --patience 10`, the fixture's settings before the
   released recipe became the default).
@@ -107,13 +108,17 @@ def main(opts: Options) -> None:
     buffers, models = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         released = dynamics.main(dynamics.Args(dataset=dataset, results_dir=tmp, **MODEL))
+        # the released rollout steps a world model with the released termination rules
+        rules = dict(termination="released") if opts.released == "rollout" else {}
+        stepped = dynamics.main(dynamics.Args(dataset=dataset, results_dir=tmp, **MODEL, **rules))
         if opts.world_model:
             mbpo = dynamics.main(dynamics.Args(dataset=dataset, results_dir=tmp, **MODEL, **MBPO))
         for seed in opts.seeds:
             for name in opts.methods:
                 for form in ("fifo", "released"):  # interleaved: same seed, both buffers
                     flags = released_flags(name, opts.released) if form == "released" else {}
-                    ret = run(name, seed, dataset, released, tmp, rollout_buffer=form, **flags)
+                    model = stepped if form == "released" else released
+                    ret = run(name, seed, dataset, model, tmp, rollout_buffer=form, **flags)
                     buffers.setdefault((name, form), []).append(ret)
             if opts.world_model:
                 models.setdefault(("mopo", "released recipe"), []).append(
