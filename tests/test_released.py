@@ -124,13 +124,17 @@ def test_released_rollout_steps_on_past_terminal_states_and_stores_every_step(
         assert halted[:-1].any()
 
 
-def test_released_rollout_stores_non_finite_steps_and_counts_them(pendulum_model, pendulum_random):
-    """--rollout_nonfinite store (the released rollout stores whatever the model predicts): a model
-    whose predictions overflow stores every step, each counted; by default they are dropped
-    (test_model_based.py)."""
+@pytest.mark.parametrize("name", ["mopo", "morel", "combo", "unifloral"])
+def test_released_rollout_stores_non_finite_steps_and_counts_them(
+    name, pendulum_model, pendulum_random
+):
+    """--rollout_nonfinite store (the released rollout stores whatever the model predicts), in every
+    file that carries the flag: a model whose predictions overflow stores every step, each counted;
+    by default they are dropped (test_model_based.py)."""
     settings = dict(rollout_nonfinite="store", rollout_past_terminal=True, rollout_length=3)
-    module, args, data, state = released_state("mopo", pendulum_model, pendulum_random, **settings)
-    broken = state._replace(model=state.model.replace(out_std=state.model.out_std * 1e38))
+    module, args, data, state = released_state(name, pendulum_model, pendulum_random, **settings)
+    # every predicted change and reward infinite (or NaN where the network's output is 0)
+    broken = state._replace(model=state.model.replace(out_std=state.model.out_std * np.inf))
     after, nonfinite = jax.jit(lambda s, k: module.rollout(args, s, data, k))(
         broken, jax.random.PRNGKey(6)
     )
