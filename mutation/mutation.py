@@ -492,8 +492,14 @@ def entry_key(entry: dict) -> tuple:
 
 
 def listed(section: str) -> dict[tuple, dict]:
-    """mutants.yaml's `equivalent` or `survivors` entries by the mutant each names."""
-    return {entry_key(e): e for e in yaml.safe_load(CATALOGUE.read_text()).get(section) or []}
+    """mutants.yaml's `equivalent` or `survivors` entries (as the file stands) by the mutant each
+    names."""
+    return parsed_entries(CATALOGUE.read_text(), section)
+
+
+@functools.cache
+def parsed_entries(text: str, section: str) -> dict[tuple, dict]:
+    return {entry_key(e): e for e in yaml.safe_load(text).get(section) or []}
 
 
 def equivalent_reason(mutant: Mutant) -> str | None:

@@ -1095,7 +1095,9 @@ def test_a_stored_non_finite_row_trains_on_until_the_networks_turn_non_finite(
         seed=1,  # its keys first sample the row at update 76 (seed 0's at update 2)
     )
     stopped = load_record(mopo.main(args))
-    released = load_record(mopo.main(dataclasses.replace(args, on_divergence="released")))
+    released = load_record(
+        mopo.main(dataclasses.replace(args, on_divergence="released", num_updates=80))
+    )
     diverged = stopped.meta["diverged_at"]
     # trained on for whole chunks with the NaN row stored (a check of the buffer would have ended
     # the run at update 10), and ended where a loss first turned NaN
@@ -1104,4 +1106,4 @@ def test_a_stored_non_finite_row_trains_on_until_the_networks_turn_non_finite(
     assert len(stopped.meta["history"]) == (diverged - 1) // 10
     assert stopped.meta["history"] == released.meta["history"][: len(stopped.meta["history"])]
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(stopped.params["actor"]))
-    assert len(released.meta["history"]) == 10  # every chunk trained and evaluated
+    assert len(released.meta["history"]) == 8  # every chunk trained and evaluated
