@@ -610,7 +610,7 @@ class Plan:
     fast: list[str]
     slow: list[str]
     estimate: tuple[float, float]  # their measured seconds
-    covering: int  # tests that execute the mutated line
+    covering: int  # tests that execute the mutated line (-1: unknown, --selection given)
     note: str = ""  # why no test runs
 
 
@@ -656,8 +656,8 @@ def import_time_lines(source: str) -> frozenset[int]:
 
 
 def plan(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> Plan:
-    if opts.selection == "given":  # --tests, as they are
-        return Plan([], list(opts.tests), (0.0, 0.0), len(opts.tests))
+    if opts.selection == "given":  # --tests, as they are: the tests covering the line unknown
+        return Plan([], list(opts.tests), (0.0, 0.0), -1)
     if cover is None:  # --selection curated: one run of TESTS, in its own order
         return Plan([], curated(mutant.target, work, opts.learning_tests), (0.0, 0.0), 0)
     found = set()
@@ -722,7 +722,8 @@ def not_compiling(edits: dict[str, str]) -> bool:
 def test_mutant(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> None:
     """Write the mutant into the copy, run its plan, restore the copy."""
     t0, p = time.time(), plan(mutant, cover, opts, work)
-    mutant.tests = f"{len(p.fast) + len(p.slow)}/{p.covering}"
+    # ran / covering ("?" under --selection given: a survivor of it is not excused)
+    mutant.tests = f"{len(p.fast) + len(p.slow)}/{p.covering if p.covering >= 0 else '?'}"
     if p.note:
         mutant.outcome, mutant.killed_by = "survived", p.note
         return

@@ -226,10 +226,12 @@ def test_every_equivalence_entry_names_one_saved_survivor_and_every_catalogue_en
 
 
 def test_a_survivor_is_excused_only_after_every_test_covering_its_line():
+    """ran/covering whole; under --selection given the covering tests are unknown ("?"): not
+    excused, however many given tests it survived."""
     (key, entry), *_ = mutation.listed("equivalent").items()
     target, original, models, mutated = key
     survivor = mutation.Mutant(target, "tool", 1, original, mutated, models)
-    for tests, excused in (("3/3", True), ("2/3", False), ("0/1", False)):
+    for tests, excused in (("3/3", True), ("2/3", False), ("0/1", False), ("2/?", False)):
         survivor.tests = tests
         assert (mutation.equivalent_reason(survivor) == entry["reason"]) == excused, tests
     survivor.mutated += " "  # another mutant of the same line: not this entry's
