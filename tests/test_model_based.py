@@ -230,11 +230,16 @@ def test_environment_without_a_rule_is_refused():
         dyn.termination_rule(gym.spec("Pusher-v5"))
 
 
-def model_state(module, pendulum_model, pendulum_random, **overrides):
+def model_args(module, pendulum_model, pendulum_random, **overrides):
+    """A model-based file's Args on the pendulum world model at the learning tests' budget."""
     results, path = pendulum_model
     # MOReL's 0.01 of a 64-row batch would be no real row
     real = {"real_ratio": 0.05} if module is morel else {}
-    args = module.Args(dataset=pendulum_random, dynamics=str(path), **{**FAST, **real, **overrides})
+    return module.Args(dataset=pendulum_random, dynamics=str(path), **{**FAST, **real, **overrides})
+
+
+def model_state(module, pendulum_model, pendulum_random, **overrides):
+    args = model_args(module, pendulum_model, pendulum_random, **overrides)
     data, _ = module.load_dataset(pendulum_random)
     return args, jax.device_put(data), module.create_state(args, 4, 1, jax.random.PRNGKey(0))
 
@@ -1075,22 +1080,20 @@ def test_a_stored_non_finite_row_trains_on_until_the_networks_turn_non_finite(
         ), dropped
 
     monkeypatch.setattr(mopo, "rollout", with_a_nan_row)
-    _, path = pendulum_model
-    args = mopo.Args(
-        dataset=pendulum_random,
-        dynamics=str(path),
-        **{**helpers.EVAL, "eval_interval": 10, "eval_episodes": 1, "eval_workers": 1},
-        batch_size=64,
+    released_rollout = dict(rollout_buffer="released", rollout_past_terminal=True)
+    args = model_args(
+        mopo,
+        pendulum_model,
+        pendulum_random,
+        **{"eval_interval": 10, "eval_episodes": 1, "eval_workers": 1, "hidden_dims": (16, 16)},
+        **released_rollout,
+        rollout_nonfinite="store",
         num_updates=100,
         num_critics=2,
-        hidden_dims=(16, 16),
         rollout_interval=50,
         rollout_batch_size=500,
         rollout_length=5,
         real_ratio=0.5,
-        rollout_buffer="released",
-        rollout_past_terminal=True,
-        rollout_nonfinite="store",
         results_dir=str(pendulum_model[0]),
         seed=1,  # its keys first sample the row at update 76 (seed 0's at update 2)
     )
