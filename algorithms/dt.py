@@ -31,7 +31,7 @@ class Args:
     eval_episodes: int = 10  # episodes per intermediate evaluation
     eval_workers: int = 20  # parallel evaluation environments, each with its own context
     eval_final_episodes: int = 1000  # episodes of the final policy saved in the result record
-    on_divergence: Literal["stop", "released"] = "stop"  # released: train on non-finite networks
+    on_divergence: Literal["released", "stop"] = "released"  # stop: keep the last chunk's policy
     results_dir: str = "results"  # directory for result records (one file per run)
     group: str | None = None  # sweep group in the record (the bandit compares a group); wandb's too
     normalize_obs: bool = True  # standardise observations with dataset mean and std
@@ -328,12 +328,11 @@ def evaluation_seed(seed: int, chunk: int = 0) -> int:
     return seed * 100_003 + chunk
 
 
-def first_nonfinite(metrics, state_finite) -> int | None:
-    """The chunk's first update whose metrics are not finite (its last if only the state is not)."""
-    finite = np.all([np.isfinite(v).reshape(len(v), -1).all(1) for v in metrics.values()], 0)
-    if not finite.all():
-        return int(np.argmin(finite))
-    return None if state_finite else len(finite) - 1
+def first_nonfinite(metrics, networks_finite) -> int | None:
+    """The chunk's first update whose losses are not finite (its last if the networks are not)."""
+    finite = np.all([np.isfinite(v) for k, v in metrics.items() if k.endswith("_loss")], 0)
+    finite[-1] &= networks_finite  # the networks are read once, at the chunk's end
+    return None if finite.all() else int(np.argmin(finite))
 
 
 def history_entry(updates: int, returns, info, metrics) -> dict:
@@ -363,8 +362,9 @@ def main(args):
     def train_chunk(state, data, rng):  # eval_interval updates in one compiled scan
         rngs = jax.random.split(rng, args.eval_interval)
         state, metrics = jax.lax.scan(make_train_step(args, data), state, rngs)
-        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves({**state._asdict(), "buffer": 0})]
-        return state, metrics, jnp.all(jnp.stack(finite))  # networks only, not a buffer's rows
+        trained = [x for k, x in state._asdict().items() if k not in ("hyper", "model", "buffer")]
+        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves(trained)]
+        return state, metrics, jnp.all(jnp.stack(finite))  # not a constant, not a rollout buffer
 
     if args.wandb:
         import wandb
@@ -381,7 +381,7 @@ def main(args):
         if bad is not None:  # the record says where it first broke
             diverged = (chunk - 1) * args.eval_interval + bad + 1
             print(f"[{ALGORITHM}] update {diverged} diverged; --on_divergence {args.on_divergence}")
-        if diverged is not None and args.on_divergence == "stop":  # the last finite policy is kept
+        if diverged is not None and args.on_divergence == "stop":  # the previous chunk's policy
             break
         updates = chunk * args.eval_interval
         policy["actor"] = state.actor.params

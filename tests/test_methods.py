@@ -208,9 +208,10 @@ def test_the_runners_progress_lines_print_each_policys_rate_and_eta(
 def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
     pendulum_expert, tmp_path, monkeypatch, capsys
 ):
-    """The loops' arithmetic when the first non-finite metric is update 7 (0-based) of chunk 2 of
-    100 updates: the run diverged at update 100 + 7 + 1 and keeps chunk 1's policy and evaluation.
-    In the runner with two packed policies, policy 0 diverges there and policy 1 trains on."""
+    """The loops' arithmetic when the first non-finite loss is update 7 (0-based) of chunk 2 of
+    100 updates: the run diverged at update 100 + 7 + 1 and, under --on_divergence stop, keeps
+    chunk 1's policy and evaluation. In the runner with two packed policies, policy 0 diverges
+    there and policy 1 trains on."""
     real, calls = bc.first_nonfinite, []
 
     def seventh_of_the_second_chunk(metrics, finite):
@@ -218,7 +219,7 @@ def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
         return 7 if len(calls) == hit else calls[-1]
 
     monkeypatch.setattr(bc, "first_nonfinite", seventh_of_the_second_chunk)
-    args = chunked_bc(pendulum_expert, tmp_path, 300)
+    args = dataclasses.replace(chunked_bc(pendulum_expert, tmp_path, 300), on_divergence="stop")
     hit = 2  # the file: one call a chunk
     rec = load_record(bc.main(args))
     assert rec.meta["diverged_at"] == 108 and len(rec.meta["history"]) == 1
@@ -237,15 +238,15 @@ def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
 def test_the_released_divergence_trains_on_and_acts_zero_for_non_finite_actions(
     pendulum_expert, tmp_path, capsys
 ):
-    """--on_divergence released, the released loops': no check stops the run. A learning rate of
-    1e38 makes Adam's first step put every weight near 1e38, so the second update's loss is not
-    finite and the networks turn NaN; the run trains every chunk on, evaluates each, and its final
-    policy is evaluated as the released evaluation does (`nan_to_num` of the action: 0, the middle
-    of the action box). The default stops at the same update and keeps the last finite policy.
+    """--on_divergence released, the default and the released loops': no check stops the run. A
+    learning rate of 1e38 makes Adam's first step put every weight near 1e38, so the second
+    update's loss is not finite and the networks turn NaN; the run trains every chunk on,
+    evaluates each, and its final policy is evaluated as the released evaluation does
+    (`nan_to_num` of the action: 0, the middle of the action box). --on_divergence stop stops at
+    the same update and keeps the policy of the previous chunk boundary (here the initial one).
     The runner writes the file's record under either."""
-    released = dataclasses.replace(
-        chunked_bc(pendulum_expert, tmp_path, 300), lr=1e38, on_divergence="released"
-    )
+    released = dataclasses.replace(chunked_bc(pendulum_expert, tmp_path, 300), lr=1e38)
+    assert released.on_divergence == "released"  # the default
     rec = load_record(bc.main(released))
     assert "[bc] update 2 diverged; --on_divergence released" in capsys.readouterr().out
     assert rec.meta["diverged_at"] == 2 and len(rec.meta["history"]) == 3
@@ -270,6 +271,51 @@ def test_the_released_divergence_trains_on_and_acts_zero_for_non_finite_actions(
         np.testing.assert_array_equal(by_runner.returns, file_record.returns)
         assert by_runner.meta["diverged_at"] == 2
         assert by_runner.meta["history"] == file_record.meta["history"]
+
+
+def test_the_divergence_check_reads_the_losses_not_the_other_metrics():
+    """A non-finite entropy or count is no divergence; a non-finite loss is, at its update; finite
+    losses with non-finite networks (read once, at the chunk's end) are the chunk's last update."""
+    finite = {"actor_loss": np.ones(5), "critic_loss": np.ones(5)}
+    other = {**finite, "entropy": np.full(5, -np.inf), "alpha": np.full(5, np.nan)}
+    assert bc.first_nonfinite(other, True) is None
+    nan_loss = {**other, "critic_loss": np.array([1.0, 1.0, 1.0, np.nan, 1.0])}
+    assert bc.first_nonfinite(nan_loss, True) == 3 and bc.first_nonfinite(nan_loss, False) == 3
+    assert bc.first_nonfinite(finite, False) == 4
+
+
+@pytest.mark.parametrize("method", [f.stem for f in method_files()])
+def test_the_divergence_check_reads_every_network_target_and_optimiser_and_no_constant(method):
+    """The fields train_chunk checks (every field but the unified file's traced hyperparameters,
+    a world model and a rollout buffer) are exactly the state's TrainStates and target networks."""
+    module = load_method(method)
+    fields = module.State.__annotations__
+    checked = {k for k in fields if k not in ("hyper", "model", "buffer")}
+    trained = {k for k, v in fields.items() if v is module.TrainState or k.endswith("_target")}
+    assert checked == trained and {"hyper", "model", "buffer"} >= set(fields) - trained
+
+
+def test_an_infinite_setting_is_no_divergence(pendulum_expert, tmp_path, capsys):
+    """Unifloral's traced hyperparameters travel in the training state: with "no clip" as A_max
+    and as TD3's noise clip, a healthy run trains to its end with no divergence recorded, in the
+    file and in the runner."""
+    uni = load_method("unifloral")
+    small = dict(actor_hidden_dims=(8,), critic_hidden_dims=(8,), batch_size=8)
+    args = uni.Args(
+        dataset=pendulum_expert,
+        num_updates=200,
+        eval_interval=100,
+        eval_episodes=1,
+        eval_workers=1,
+        eval_final_episodes=1,
+        results_dir=str(tmp_path),
+        awr_exp_adv_clip=float("inf"),
+        noise_clip=float("inf"),
+        **small,
+    )
+    for rec in (load_record(uni.main(args)), load_record(runner.run(uni, args, runner.Options()))):
+        assert rec.meta["diverged_at"] is None and len(rec.meta["history"]) == 2
+    assert "diverged" not in capsys.readouterr().out
 
 
 def test_dataset_without_ref_scores_gives_an_unnormalised_record(pendulum_unnormalised, tmp_path):

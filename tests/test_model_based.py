@@ -1060,14 +1060,43 @@ def test_the_log_variance_is_softly_bounded_by_the_learned_limits():
     assert (raw > top + 5).any() and (raw < bottom - 5).any()
 
 
+def test_a_non_finite_constant_of_the_world_model_is_no_divergence(
+    pendulum_model, pendulum_random, monkeypatch, tmp_path
+):
+    """The world model travels in MOPO's training state but is never trained: a statistic MOPO
+    does not read set to inf (and the smallest reward, which MOReL's halts read, to NaN) leaves a
+    healthy run with no divergence recorded."""
+    real = mopo.load_for
+
+    def non_finite_constants(args, obs_dim, action_dim):
+        model = real(args, obs_dim, action_dim)
+        return model.replace(max_disagreement=jnp.inf, min_reward=jnp.nan)
+
+    monkeypatch.setattr(mopo, "load_for", non_finite_constants)
+    small = {"eval_interval": 50, "eval_episodes": 1, "eval_workers": 1, "hidden_dims": (16, 16)}
+    args = model_args(
+        mopo,
+        pendulum_model,
+        pendulum_random,
+        **small,
+        num_updates=100,
+        num_critics=2,
+        rollout_interval=50,
+        rollout_batch_size=64,
+        results_dir=str(tmp_path),
+    )
+    rec = load_record(mopo.main(args))
+    assert rec.meta["diverged_at"] is None and len(rec.meta["history"]) == 2
+
+
 def test_a_stored_non_finite_row_trains_on_until_the_networks_turn_non_finite(
     pendulum_model, pendulum_random, monkeypatch
 ):
     """The released rollout (its buffer, past terminals, stored non-finite steps) with one NaN
     reward written into a stored row of every rollout batch: the buffer holds it from update 1 on,
     yet the run trains on, chunk after chunk, as the released loop would, until a batch samples
-    the row and the networks themselves turn NaN. Only then does the default stop; --on_divergence
-    released trains on through it. Which update samples the row depends on the keys alone (every
+    the row and the networks themselves turn NaN. Only then does --on_divergence stop stop; the
+    default (released) trains on through it. Which update samples the row depends on the keys alone (every
     row of the released buffer is sampled), so both runs diverge at the same update."""
     real = mopo.rollout
 
@@ -1097,10 +1126,8 @@ def test_a_stored_non_finite_row_trains_on_until_the_networks_turn_non_finite(
         results_dir=str(pendulum_model[0]),
         seed=1,  # its keys first sample the row at update 76 (seed 0's at update 2)
     )
-    stopped = load_record(mopo.main(args))
-    released = load_record(
-        mopo.main(dataclasses.replace(args, on_divergence="released", num_updates=80))
-    )
+    stopped = load_record(mopo.main(dataclasses.replace(args, on_divergence="stop")))
+    released = load_record(mopo.main(dataclasses.replace(args, num_updates=80)))
     diverged = stopped.meta["diverged_at"]
     # trained on for whole chunks with the NaN row stored (a check of the buffer would have ended
     # the run at update 10), and ended where a loss first turned NaN

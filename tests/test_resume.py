@@ -153,7 +153,9 @@ def test_resume_refuses_other_arguments_and_corrupt_checkpoints(pendulum_mixed, 
 
 @pytest.mark.slow
 def test_a_diverging_run_stops_and_records_its_last_finite_policy(pendulum_mixed, tmp_path, capsys):
-    args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), lr=1e4, **RUN)
+    args = td3_bc.Args(
+        dataset=pendulum_mixed, results_dir=str(tmp_path), lr=1e4, on_divergence="stop", **RUN
+    )
     rec = load_record(td3_bc.main(args))
     out = capsys.readouterr().out
     assert (
@@ -178,8 +180,10 @@ def test_a_diverging_run_stops_and_records_its_last_finite_policy(pendulum_mixed
 @pytest.mark.slow
 def test_a_diverging_packed_policy_is_frozen_while_the_other_trains_on(pendulum_mixed, tmp_path):
     """An infinite td3_alpha makes policy 1's actor loss infinite and its Adam moments NaN at the
-    first update; policy 0 (alpha 2.5) trains on and is the run started alone."""
-    args = td3_bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path / "packed"), **RUN)
+    first update; under --on_divergence stop it is frozen, while policy 0 (alpha 2.5) trains on and
+    is the run started alone."""
+    packed_dir = str(tmp_path / "packed")
+    args = td3_bc.Args(dataset=pendulum_mixed, results_dir=packed_dir, on_divergence="stop", **RUN)
     packed = [
         load_record(p)
         for p in run(td3_bc, args, Options(num_policies=2), {"td3_alpha": [2.5, float("inf")]})

@@ -13,9 +13,9 @@ and adds:
 - periodic checkpoints of the full training state and bit-identical resume (`--resume True`
   continues the newest unfinished run with the same arguments, `--resume_id` a named one);
 - SIGINT / SIGTERM: checkpoint at the end of the chunk being trained, then exit;
-- divergence: a policy whose metrics or networks turn non-finite is recorded as diverged and keeps
-  its last finite state while the others of its program train on (`--on_divergence released`: it
-  trains on, as in the released loops);
+- divergence: a policy whose losses or networks turn non-finite is recorded as diverged and trains
+  on, as in the released loops (`--on_divergence stop`: it keeps its state of the previous chunk
+  boundary while the others of its program train on);
 - `--eval_backend`: evaluation environments in this process or in subprocesses.
 
 With one policy the runner writes the record the file alone writes: the same parameters, bit for
@@ -267,8 +267,9 @@ def make_train_chunk(module, args, pack: Pack, traced: dict):
         rngs = jax.random.split(rng, args.eval_interval)
         step = module.make_train_step(replace(args, **traced), data)
         state, metrics = jax.lax.scan(step, state, rngs)
-        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves({**state._asdict(), "buffer": 0})]
-        return state, metrics, jnp.all(jnp.stack(finite))  # networks only, not a buffer's rows
+        trained = [x for k, x in state._asdict().items() if k not in ("hyper", "model", "buffer")]
+        finite = [jnp.isfinite(x).all() for x in jax.tree.leaves(trained)]
+        return state, metrics, jnp.all(jnp.stack(finite))  # not a constant, not a rollout buffer
 
     if pack.n == 1:  # the file's own program, so a program compiled for it is reused
         return jax.jit(train_chunk)
@@ -398,8 +399,8 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
                         f"{runs[i].on_divergence}",
                         flush=True,
                     )
-            # --on_divergence stop: a diverged policy keeps its last finite state; released: it
-            # trains on, as in the released loops
+            # --on_divergence released: a diverged policy trains on, as in the released loops; stop:
+            # it keeps its state of the previous chunk boundary
             stops = [i for i, a in enumerate(runs) if a.on_divergence == "stop"]
             frozen = [i for i in stops if diverged[i] is not None]
             if frozen:
