@@ -5,9 +5,7 @@ and keep their model rollouts in its RolloutBuffer.
 """
 
 import functools
-import hashlib
 import json
-import os
 import time
 import uuid
 from dataclasses import asdict, dataclass
@@ -21,15 +19,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import tyro
-from flax import serialization, struct
+from flax import struct
 from flax.training.train_state import TrainState
 
+from unifloral_kit.checkpoints import FORMAT_VERSION, format_1_notice, newest_checkpoint
+from unifloral_kit.checkpoints import read_header, read_payload, write_checkpoint
 from unifloral_kit.data import D4RL_TO_MINARI, Transitions, load_dataset
-
-NORM = ("in_mean", "in_std", "out_mean", "out_std")  # the payload's normalisation arrays
-FORMAT_VERSION = 1  # of the checkpoint file; a reader refuses newer ones
-# first line of every checkpoint; then one JSON header line; then the msgpack payload
-MAGIC = b"unifloral-dynamics\n"
 
 
 @dataclass
@@ -50,6 +45,7 @@ class Args:
     logvar_bounds: Literal["shared", "member"] = "shared"  # one learned pair (released), or each's
     disagreement_reward: bool = True  # MOReL's disagreement with the reward column (released)
     termination: Literal["env", "released"] = "env"  # released: termination_fns.py's, by name
+    transitions: Literal["episode", "released"] = "episode"  # released: D4RL's qlearning_dataset
     # --- Optimisation ---
     lr: float = 1e-3  # AdamW learning rate
     weight_decay: float = 2.5e-5  # AdamW weight decay
@@ -181,9 +177,6 @@ class RolloutBuffer(NamedTuple):
 # would end it. Each rule mirrors gymnasium v5's check, with the ranges of the environment instance.
 RULES = {"Hopper-v5": "hopper", "Walker2d-v5": "walker2d", "Ant-v5": "ant"}
 RULES |= {"HalfCheetah-v5": "never", "InvertedPendulum-v5": "inverted_pendulum"}
-BODY = ("z_index", "z_range", "angle_range", "state_range")  # each rule's parameters
-RULE_FIELDS = {"never": (), "inverted_pendulum": (), "ant": BODY[:2]}
-RULE_FIELDS |= {"hopper": BODY, "walker2d": BODY}
 
 
 # `--termination released`: the released termination_fns.py's rules, as parameters of ours (z at 0,
@@ -445,180 +438,17 @@ def resolve_dataset_id(name: str) -> str:
     return "+".join((ids,) if isinstance(ids, str) else ids)
 
 
-def write_checkpoint(path: Path, header: dict, payload: dict, overwrite: bool):
-    """MAGIC, one JSON header line, then the msgpack payload; written to a temporary file first, and
-    never over an existing file unless overwrite."""
-    blob = serialization.msgpack_serialize(payload)
-    digest = hashlib.sha256(blob).hexdigest()
-    header = {**header, "payload_bytes": len(blob), "payload_sha256": digest}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(MAGIC + json.dumps(header).encode() + b"\n" + blob)
-        f.flush()
-        os.fsync(f.fileno())
-    try:
-        os.replace(tmp, path) if overwrite else os.link(tmp, path)
-    except FileExistsError:
-        raise SystemExit(
-            f"error: {path} exists; choose another --checkpoint or pass --overwrite True"
-        ) from None
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def is_num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def is_range(v) -> bool:
-    return isinstance(v, list) and len(v) == 2 and all(map(is_num, v))
-
-
-HEADER_TYPES = {  # every field a reader relies on, and its check
-    **dict.fromkeys(("format", "obs_dim", "action_dim", "num_members", "payload_bytes"), is_int),
-    **dict.fromkeys(("dataset_id", "payload_sha256"), lambda v: isinstance(v, str)),
-    **dict.fromkeys(("mean_disagreement", "min_reward"), is_num),
-    "termination": lambda v: isinstance(v, dict),
-    "elites": lambda v: isinstance(v, list) and all(map(is_int, v)),
-    "member": lambda v: isinstance(v, list),
-}
-
-
-def rule_problem(rule: dict) -> bool:
-    """True when a termination rule is not one this code knows, with its ranges."""
-    fields = RULE_FIELDS.get(rule.get("name"))
-    if fields is None or not set(fields) <= set(rule):
-        return True
-    ranges = [
-        rule[k] for k in fields if k != "z_index" and not (k == "state_range" and rule[k] is None)
-    ]
-    return bool(fields) and not (is_int(rule["z_index"]) and all(map(is_range, ranges)))
-
-
-def header_problem(header) -> str | None:
-    """What makes a parsed header unusable (wrong types, out-of-range or repeated elites, an unknown
-    activation or termination rule), or None."""
-    if not isinstance(header, dict):
-        return "fields missing: all"
-    missing = sorted(set(HEADER_TYPES) - set(header))
-    if missing:
-        return f"fields missing: {', '.join(missing)}"
-    wrong = [f"{k}={header[k]!r}" for k, ok in HEADER_TYPES.items() if not ok(header[k])]
-    if wrong:
-        return f"fields of the wrong type: {', '.join(wrong)}"
-    elites, n, member = header["elites"], header["num_members"], header["member"]
-    if len(elites) < 2 or len(set(elites)) != len(elites) or not all(0 <= e < n for e in elites):
-        return f"elites {elites} must be at least 2 distinct members in [0, {n})"
-    layers_ok = len(member) == 3 and all(is_int(v) and v > 0 for v in member[:2])
-    if not layers_ok or member[2] not in ("swish", "relu"):
-        return f"member {member!r} must be [layers, width, 'swish' or 'relu']"
-    dims_ok = header["obs_dim"] > 0 and header["action_dim"] > 0
-    optional = [header.get(k, 0.0) for k in ("max_disagreement", "cross_disagreement")]
-    if not dims_ok or not all(map(is_num, optional)):
-        return "obs_dim and action_dim must be positive and the disagreements numbers"
-    if rule_problem(header["termination"]):
-        rule = header["termination"]
-        return (
-            f"termination rule {rule!r} is not one this code knows "
-            f"({', '.join(RULE_FIELDS)}, with their ranges)"
-        )
-    return None
-
-
-def read_header(path: Path, check_payload: bool = True) -> tuple[dict, bytes]:
-    """(header, payload bytes), or one line saying why the file is not a readable checkpoint;
-    without check_payload only the header is read."""
-    try:
-        with open(path, "rb") as f:
-            magic, first = f.read(len(MAGIC)), f.readline(1 << 20)
-            rest = f.read() if check_payload else b""
-    except OSError as e:
-        raise SystemExit(
-            f"error: dynamics checkpoint {path} cannot be read ({e.strerror})"
-        ) from None
-    try:
-        header = json.loads(first) if magic == MAGIC else None
-    except ValueError:
-        header = None
-    if header is None:
-        raise SystemExit(
-            f"error: {path} is not a unifloral dynamics checkpoint (train one with python "
-            "algorithms/dynamics.py)"
-        ) from None
-    version = header.get("format") if isinstance(header, dict) else None
-    if is_int(version) and version > FORMAT_VERSION:
-        raise SystemExit(
-            f"error: {path} has checkpoint format {header['format']}, newer than this code's "
-            f"{FORMAT_VERSION}; update unifloral or retrain it"
-        )
-    problem = header_problem(header)
-    if problem:
-        raise SystemExit(
-            f"error: dynamics checkpoint {path} has an invalid header ({problem}); retrain it"
-        )
-    intact = (
-        len(rest) == header["payload_bytes"]
-        and hashlib.sha256(rest).hexdigest() == header["payload_sha256"]
-    )
-    if check_payload and not intact:
-        raise SystemExit(
-            f"error: dynamics checkpoint {path} is corrupt or truncated ({len(rest)} of "
-            f"{header['payload_bytes']} payload bytes, checksum mismatch); retrain it"
-        )
-    return header, rest
-
-
-def newest_checkpoint(results_dir: str, dataset_id: str) -> Path:
-    """The newest checkpoint for the dataset, from the headers alone; a file that cannot be read is
-    named and skipped."""
-    found = []
-    for path in Path(results_dir, "dynamics").glob("*.dynamics"):
-        try:
-            if read_header(path, check_payload=False)[0]["dataset_id"] == dataset_id:
-                found.append(path)
-        except SystemExit as e:
-            print(f"[dynamics] skipping {path}: {str(e).removeprefix('error: ')}")
-    if not found:
-        raise SystemExit(
-            f"error: no dynamics checkpoint for '{dataset_id}' in "
-            f"{Path(results_dir, 'dynamics')}; train "
-            f"one with: python algorithms/dynamics.py --dataset {dataset_id} --results_dir "
-            f"{results_dir}"
-        )
-    return max(found, key=os.path.getmtime)
-
-
-def read_payload(path: Path, blob: bytes, template, shapes: list):
-    """(member parameters, normalisation arrays), or one line when they do not match the header."""
-    try:
-        payload = serialization.msgpack_restore(blob)
-        params = serialization.from_state_dict(template, payload["params"])
-        norm = [np.asarray(payload[k], np.float32) for k in NORM]
-        same = jax.tree.map(np.shape, params) == jax.tree.map(np.shape, template)
-        if not same or [x.shape for x in norm] != shapes:
-            raise ValueError("arrays of other shapes than the header's")
-    except Exception as e:  # msgpack garbage, missing arrays, or arrays of other shapes
-        raise SystemExit(
-            f"error: dynamics checkpoint {path} has a payload that does not match its header "
-            f"({type(e).__name__}: {str(e)[:100]}); retrain it"
-        ) from None
-    return params, norm
-
-
 def load_world_model(
-    path: str | None, results_dir: str, dataset: str, obs_dim: int, action_dim: int
+    path: str | None, results_dir: str, dataset: str, obs_dim: int, action_dim: int, **needs
 ):
     """The checkpoint at `path` (default: the newest for this dataset under
     <results_dir>/dynamics/), checked against the dataset and its dimensions; every refusal is one
-    line."""
+    line. A format-1 file loads with one notice, and is refused with `released_statistic=True`."""
     dataset_id = resolve_dataset_id(dataset)
     path = Path(path) if path else newest_checkpoint(results_dir, dataset_id)
     header, blob = read_header(path)
+    if header["format"] == 1:
+        print(format_1_notice(path, header, needs.get("released_statistic", False)))
     this_run = {"dataset_id": dataset_id, "obs_dim": obs_dim, "action_dim": action_dim}
     mismatch = [
         f"{k} {header[k]!r} (this run: {v!r})" for k, v in this_run.items() if header[k] != v
@@ -643,9 +473,9 @@ def load_world_model(
         *(jnp.asarray(x, jnp.float32) for x in stats),
         member,
         json.dumps(header["termination"]),
-        bool(header.get("disagreement_reward", False)),  # absent: written before the choice
+        bool(header.get("disagreement_reward", False)),  # absent (format 1): before the choice
     )
-    if not set(names) <= set(header):  # written before every statistic was recorded: measure them
+    if not set(names) <= set(header):  # format 1 before every statistic was recorded: measure them
         print("[dynamics] the checkpoint predates the recorded disagreement statistics; measuring")
         measured = dataset_statistics(model, load_dataset(dataset)[0])
         model = model.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in zip(names, measured)})
@@ -666,7 +496,9 @@ def load_for(args, obs_dim: int, action_dim: int) -> WorldModel:
         bad.append("--normalize_obs True is not supported (the world model steps raw observations)")
     if bad:
         raise SystemExit("error: " + "; ".join(bad))
-    return load_world_model(args.dynamics, args.results_dir, args.dataset, obs_dim, action_dim)
+    released = getattr(args, "threshold_stat", None) == "released"  # MOReL's: the rows recorded
+    paths = (args.dynamics, args.results_dir, args.dataset)
+    return load_world_model(*paths, obs_dim, action_dim, released_statistic=released)
 
 
 def check_args(args):
@@ -692,12 +524,27 @@ def check_args(args):
         raise SystemExit("error: " + "; ".join(problems))
 
 
+def released_transitions(data: Transitions) -> Transitions:
+    """D4RL's qlearning_dataset of the same steps, the released world model's data: the next
+    observation is the next row's, so a terminal step's is the next episode's first state, and
+    every time-limit step (an episode's last that did not terminate) and the last are dropped."""
+    last_of_episode = np.append(data.timestep[1:] == 0, True)
+    keep = ~(last_of_episode & (data.done == 0))
+    keep[-1] = False
+    data = data._replace(next_obs=np.roll(data.obs, -1, axis=0))
+    return Transitions(*(x[keep] for x in data))
+
+
 def main(args) -> Path:
     check_args(args)
     data, info = load_dataset(args.dataset)
+    data = released_transitions(data) if args.transitions == "released" else data
     released_for = info.dataset_id if args.termination == "released" else None
     rule = termination_rule(info.env_spec, released_for)  # refuses a dataset without one, at once
-    print(f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions, termination {rule}")
+    print(
+        f"[dynamics] {info.dataset_id}: {len(data.obs)} transitions ({args.transitions}), "
+        f"termination {rule}"
+    )
     start = time.time()
     params, norm, errors, elites, epochs = train(args, data)
     member = Member(data.obs.shape[1] + 1, args.num_layers, args.layer_size, args.activation)
@@ -718,6 +565,8 @@ def main(args) -> Path:
         "holdout_errors": errors.tolist(),
         "member": [args.num_layers, args.layer_size, args.activation],
         "disagreement_reward": args.disagreement_reward,
+        "transitions": args.transitions,
+        "statistic_rows": len(released_rows(len(data.obs), args.seed)),
         **dict(zip(names, statistics)),
         "epochs": epochs,
         "train_time_s": time.time() - start,

@@ -273,17 +273,6 @@ def test_the_released_divergence_trains_on_and_acts_zero_for_non_finite_actions(
         assert by_runner.meta["history"] == file_record.meta["history"]
 
 
-def test_the_divergence_check_reads_the_losses_not_the_other_metrics():
-    """A non-finite entropy or count is no divergence; a non-finite loss is, at its update; finite
-    losses with non-finite networks (read once, at the chunk's end) are the chunk's last update."""
-    finite = {"actor_loss": np.ones(5), "critic_loss": np.ones(5)}
-    other = {**finite, "entropy": np.full(5, -np.inf), "alpha": np.full(5, np.nan)}
-    assert bc.first_nonfinite(other, True) is None
-    nan_loss = {**other, "critic_loss": np.array([1.0, 1.0, 1.0, np.nan, 1.0])}
-    assert bc.first_nonfinite(nan_loss, True) == 3 and bc.first_nonfinite(nan_loss, False) == 3
-    assert bc.first_nonfinite(finite, False) == 4
-
-
 @pytest.mark.parametrize("method", [f.stem for f in method_files()])
 def test_the_divergence_check_reads_every_network_target_and_optimiser_and_no_constant(method):
     """The fields train_chunk checks (every field but the unified file's traced hyperparameters,
@@ -498,7 +487,8 @@ def test_every_method_file_loads_data_through_the_package_loader(method, pendulu
 
 def test_method_files_import_only_the_loader_and_the_record_writer_of_ours():
     """Third-party packages, the dataset loader (and its Transitions) and the record writer; the
-    model-based files and unifloral also import the world model from dynamics.py."""
+    model-based files and unifloral also import the world model from dynamics.py, and dynamics.py
+    the checkpoint's file format."""
     local = (
         {p.stem for p in REPO.iterdir()}
         | {p.stem for p in (REPO / "algorithms").iterdir()}
@@ -508,6 +498,9 @@ def test_method_files_import_only_the_loader_and_the_record_writer_of_ours():
         "from unifloral_kit.data import Transitions, load_dataset",
         "from unifloral_kit.records import write_record",
         "from unifloral_kit.data import D4RL_TO_MINARI, Transitions, load_dataset",
+        # dynamics.py: the checkpoint's file format, as a method file writes its record
+        "from unifloral_kit.checkpoints import FORMAT_VERSION, format_1_notice, newest_checkpoint",
+        "from unifloral_kit.checkpoints import read_header, read_payload, write_checkpoint",
     }
     for f in [*method_files(), REPO / "algorithms" / "dynamics.py"]:
         for line in f.read_text().splitlines():
@@ -636,16 +629,19 @@ def test_each_evaluation_of_a_run_and_of_every_seed_resets_from_its_own_seed():
     assert len(set(seeds)) == len(seeds)
 
 
-def test_the_first_non_finite_update_of_a_chunk_is_found_in_any_metric():
-    """The shared `first_nonfinite`: the first update (row) whose metrics hold a NaN or inf in any
-    entry (per-critic metrics are rows of several), the chunk's last when only the state is not
-    finite, None when everything is."""
-    finite = {"loss": np.ones(5), "q": np.ones((5, 3))}
+def test_the_first_non_finite_update_of_a_chunk_is_found_in_its_losses_alone():
+    """The shared `first_nonfinite`: the first update whose losses (one number an update) hold a
+    NaN or inf; a non-finite entropy, temperature or per-critic metric is no divergence; the
+    chunk's last update when only the networks (read once, at the chunk's end) are not finite;
+    None when both are finite."""
+    finite = {"actor_loss": np.ones(5), "critic_loss": np.ones(5), "q": np.ones((5, 3))}
     assert td3_bc.first_nonfinite(finite, True) is None
     assert td3_bc.first_nonfinite(finite, False) == 4
     q = np.ones((5, 3))
     q[3, 1] = np.inf
-    assert td3_bc.first_nonfinite({**finite, "q": q}, True) == 3
+    other = {**finite, "q": q, "entropy": np.full(5, -np.inf), "alpha": np.full(5, np.nan)}
+    assert td3_bc.first_nonfinite(other, True) is None
     loss = np.ones(5)
     loss[[2, 4]] = np.nan
-    assert td3_bc.first_nonfinite({"loss": loss, "q": q}, True) == 2
+    assert td3_bc.first_nonfinite({**other, "critic_loss": loss}, True) == 2
+    assert td3_bc.first_nonfinite({**other, "critic_loss": loss}, False) == 2

@@ -12,10 +12,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tyro
 import yaml
 
 import helpers
 from conftest import REPO, episode_mean_return, load_method
+from unifloral_kit import checkpoints
 from unifloral_kit.data import Transitions
 from unifloral_kit.records import iter_records, load_record
 from unifloral_kit.run import Options, run
@@ -117,6 +119,9 @@ def test_checkpoint_round_trip_and_refusals(
         and len(header["holdout_errors"]) == 7
         and header["mean_disagreement"] > 0
     )
+    # format 2 says what the model learned from and the rows of MOReL's released statistic
+    assert header["format"] == 2 and header["transitions"] == "episode"
+    assert header["statistic_rows"] == 3000 and header["disagreement_reward"] is True
     # the default: newest for the dataset
     model = dyn.load_world_model(None, str(results), pendulum_random, 4, 1)
     assert jax.tree.leaves(model.params)[0].shape[0] == 5
@@ -160,7 +165,7 @@ def test_checkpoint_round_trip_and_refusals(
         4,
         1,
     )
-    (tmp_path / "headless").write_bytes(dyn.MAGIC + b'{"format": 1}\n' + b"payload")
+    (tmp_path / "headless").write_bytes(checkpoints.MAGIC + b'{"format": 1}\n' + b"payload")
     refused(
         "invalid header .fields missing",
         str(tmp_path / "headless"),
@@ -169,9 +174,9 @@ def test_checkpoint_round_trip_and_refusals(
         4,
         1,
     )
-    first, rest = raw[len(dyn.MAGIC) :].split(b"\n", 1)
+    first, rest = raw[len(checkpoints.MAGIC) :].split(b"\n", 1)
     (tmp_path / "newer").write_bytes(
-        dyn.MAGIC + json.dumps({**json.loads(first), "format": 99}).encode() + b"\n" + rest
+        checkpoints.MAGIC + json.dumps({**json.loads(first), "format": 99}).encode() + b"\n" + rest
     )
     refused("format 99, newer", str(tmp_path / "newer"), str(results), pendulum_random, 4, 1)
 
@@ -783,7 +788,7 @@ def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(
     results directory holding them still finds its good checkpoint (naming the files it skipped)."""
     results, path = pendulum_model
     raw = path.read_bytes()
-    first, payload = raw[len(dyn.MAGIC) :].split(b"\n", 1)
+    first, payload = raw[len(checkpoints.MAGIC) :].split(b"\n", 1)
     header = json.loads(first)
     (tmp_path / "dynamics").mkdir()
     good = tmp_path / "dynamics" / "good.dynamics"
@@ -798,7 +803,7 @@ def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(
             "payload_sha256": __import__("hashlib").sha256(blob).hexdigest(),
         }
         out = tmp_path / "dynamics" / f"{name}.dynamics"
-        out.write_bytes(dyn.MAGIC + json.dumps(h).encode() + b"\n" + blob)
+        out.write_bytes(checkpoints.MAGIC + json.dumps(h).encode() + b"\n" + blob)
         return out
 
     from flax import serialization
@@ -814,6 +819,9 @@ def test_crafted_checkpoints_are_refused_in_one_line_and_discovery_skips_them(
             dict(termination={"name": "ant", "z_index": 0, "z_range": "0.2-1.0"}),
             "termination rule",
         ),
+        "unknown-transitions": (dict(transitions="d4rl"), "wrong type: transitions='d4rl'"),
+        "negative-rows": (dict(statistic_rows=-1), "wrong type: statistic_rows=-1"),
+        "reward-column-text": (dict(disagreement_reward="yes"), "disagreement_reward='yes'"),
         "bad-width": (dict(member=[3, -64, "swish"]), "member"),
         "bad-activation": (dict(member=[3, 64, "tanh"]), "member"),
         "wrong-shapes": (
@@ -1024,14 +1032,56 @@ def test_a_checkpoint_without_the_statistics_measures_them_and_one_with_them_doe
     header, blob = dyn.read_header(path)
     names = ("mean_disagreement", "max_disagreement", "cross_disagreement", "min_reward")
     later = ("max_disagreement", "cross_disagreement", "payload_bytes", "payload_sha256")
+    later += ("transitions", "statistic_rows")  # the fields format 2 added
     old = {k: v for k, v in header.items() if k not in later}  # as the first format wrote it
+    old["format"] = 1
     dyn.write_checkpoint(
-        tmp_path / "old.dynamics", old, dyn.serialization.msgpack_restore(blob), False
+        tmp_path / "old.dynamics", old, checkpoints.serialization.msgpack_restore(blob), False
     )
     measured = dyn.load_world_model(str(tmp_path / "old.dynamics"), "", pendulum_random, 4, 1)
     assert "predates the recorded disagreement statistics; measuring" in capsys.readouterr().out
     for name in names:
         np.testing.assert_allclose(getattr(measured, name), getattr(current, name), rtol=1e-5)
+
+
+FORMAT_1 = REPO / "tests" / "fixtures" / "pendulum-random-format1.dynamics"  # 3 members of 1x8
+
+
+def test_a_format_1_checkpoint_loads_with_one_notice_and_not_for_the_released_statistic(
+    pendulum_random, capsys
+):
+    """A file format 1 wrote (a fixture, trained on the random pendulum data) loads, with one line
+    naming what format 1 does not record: the rows of the released statistic, and the reward
+    column (which the first format-1 files did not say either). MOReL's --threshold_stat released
+    refuses it in one line with the command that rebuilds it, which dynamics.py's CLI parses into
+    the file's own settings."""
+    header, _ = dyn.read_header(FORMAT_1)
+    assert header["format"] == 1 and "transitions" not in header and "statistic_rows" not in header
+    model = dyn.load_world_model(str(FORMAT_1), "", pendulum_random, 4, 1)
+    notices = [line for line in capsys.readouterr().out.splitlines() if "format 1" in line]
+    assert len(notices) == 1 and "does not record the rows of its released statistic" in notices[0]
+    assert "its disagreement counts the reward column" in notices[0]
+    assert model.disagreement_reward and float(model.cross_disagreement) == pytest.approx(
+        header["cross_disagreement"]
+    )
+    first = {k: v for k, v in header.items() if k != "disagreement_reward"}
+    assert "(read: it does not)" in checkpoints.format_1_notice(FORMAT_1, first, False)
+    for stat in ("mean", "max"):
+        morel_args = model_args(morel, (None, FORMAT_1), pendulum_random, threshold_stat=stat)
+        dyn.load_for(morel_args, 4, 1)
+    morel_args = dataclasses.replace(morel_args, threshold_stat="released")
+    with pytest.raises(
+        SystemExit, match="is format 1, .* rebuild it with: python algorithms/"
+    ) as e:
+        dyn.load_for(morel_args, 4, 1)
+    assert "\n" not in str(e.value)
+    command = str(e.value).split("rebuild it with: ")[1].split()
+    assert command[:2] == ["python", "algorithms/dynamics.py"]
+    rebuilt = dataclasses.asdict(
+        tyro.cli(dyn.Args, args=command[2:], config=(tyro.conf.FlagConversionOff,))
+    )
+    recorded = {**header["args"], "checkpoint": None}
+    assert {k: rebuilt[k] for k in recorded} == recorded
 
 
 def test_an_existing_checkpoint_is_refused_before_training(tmp_path):
@@ -1096,8 +1146,9 @@ def test_a_stored_non_finite_row_trains_on_until_the_networks_turn_non_finite(
     reward written into a stored row of every rollout batch: the buffer holds it from update 1 on,
     yet the run trains on, chunk after chunk, as the released loop would, until a batch samples
     the row and the networks themselves turn NaN. Only then does --on_divergence stop stop; the
-    default (released) trains on through it. Which update samples the row depends on the keys alone (every
-    row of the released buffer is sampled), so both runs diverge at the same update."""
+    default (released) trains on through it. Which update samples the row depends on the keys
+    alone (every row of the released buffer is sampled), so both runs diverge at the same
+    update."""
     real = mopo.rollout
 
     def with_a_nan_row(args, state, data, rng):

@@ -18,6 +18,7 @@ from helpers import unifloral_config_args
 from flax.training.train_state import TrainState
 from test_model_based import SMALL_MODEL, linear_system, model_state
 
+from unifloral_kit import checkpoints
 from unifloral_kit.data import Transitions
 
 dyn = load_method("dynamics")
@@ -340,7 +341,7 @@ def test_released_termination_rule_is_termination_fns(env_id):
     dataset_id, by_hand = RELEASED_BY_HAND[env_id]
     spec = gym.spec(env_id)
     rule = json.loads(json.dumps(dyn.termination_rule(spec, dataset_id)))  # as the header holds it
-    assert not dyn.rule_problem(rule)
+    assert not checkpoints.rule_problem(rule)
     x = edge_rows(gym.make(spec).observation_space.shape[0])
     got = np.asarray(dyn.terminated(rule, x))
     np.testing.assert_array_equal(got, [by_hand(row) for row in x])
@@ -368,3 +369,46 @@ def test_released_rows_are_floor_n_over_500_batches_of_500_at_most_1000():
         assert len(rows) == len(set(rows.tolist())) == size and (rows < n).all()
     assert (dyn.released_rows(1234, 0) == dyn.released_rows(1234, 0)).all()
     assert (dyn.released_rows(1234, 0) != dyn.released_rows(1234, 1)).any()
+
+
+def test_released_transitions_are_d4rls_qlearning_dataset(pendulum_mixed, tmp_path, capsys):
+    """dynamics.py --transitions released: D4RL's qlearning_dataset over the dataset's steps in
+    order, its loop written out here on the D4RL arrays (each episode's observations but its last,
+    its terminals and timeouts): next_obs = observations[i + 1], so a terminal step's is the next
+    episode's first state; a timeout step is skipped, and so is the last step. The dataset holds
+    terminals followed by another episode, and truncations. The default, "episode", keeps every
+    step with its own next observation. The checkpoint records which form it learned from."""
+    import minari
+
+    episodes = list(minari.load_dataset(pendulum_mixed).iterate_episodes())
+    observations = np.concatenate([ep.observations[:-1] for ep in episodes])
+    rewards = np.concatenate([ep.rewards for ep in episodes])
+    terminals = np.concatenate([ep.terminations for ep in episodes])
+    timeouts = np.concatenate([ep.truncations for ep in episodes])
+    assert terminals[:-1].any() and timeouts.any()
+    rows = [
+        (observations[i], rewards[i], observations[i + 1], terminals[i])
+        for i in range(len(rewards) - 1)
+        if not timeouts[i]
+    ]
+    data, _ = dyn.load_dataset(pendulum_mixed)
+    released = dyn.released_transitions(data)
+    for field, expected in zip(("obs", "reward", "next_obs", "done"), zip(*rows)):
+        np.testing.assert_array_equal(getattr(released, field), np.asarray(expected, np.float32))
+    # every terminal step jumps to a reset state, never its episode's own final observation
+    jumps = released.next_obs[released.done == 1]
+    finals = data.next_obs[data.done == 1][: len(jumps)]
+    assert len(released.obs) == len(rows) and (jumps != finals).any(1).all()
+    assert len(data.obs) == len(rewards)  # the default: every step, its own next observation
+    np.testing.assert_array_equal(
+        data.next_obs, np.concatenate([e.observations[1:] for e in episodes]).astype(np.float32)
+    )
+    small = dict(num_members=3, num_elites=2, num_layers=1, layer_size=8, num_epochs=1)
+    for form, count in (("released", len(rows)), ("episode", len(rewards))):
+        path = dyn.main(
+            dyn.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), transitions=form, **small)
+        )
+        assert f"{count} transitions ({form})" in capsys.readouterr().out
+        header, _ = dyn.read_header(path)
+        assert header["transitions"] == form and header["format"] == 2
+        assert header["statistic_rows"] == min(count // 500, 1000) * 500

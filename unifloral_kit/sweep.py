@@ -38,6 +38,7 @@ import numpy as np
 import tyro
 import yaml
 
+from unifloral_kit.checkpoints import newest_checkpoint
 from unifloral_kit.methods import load_method
 from unifloral_kit.records import iter_records
 from unifloral_kit.run import OPTION_NAMES, is_learning_rate
@@ -442,7 +443,7 @@ def ensure_dynamics(args: SweepArgs, dataset: str, results_dir: Path) -> str:
     --dynamics_config) when there is none."""
     dyn = load_method("dynamics")
     with contextlib.suppress(SystemExit):
-        path = dyn.newest_checkpoint(str(results_dir), dyn.resolve_dataset_id(dataset))
+        path = newest_checkpoint(str(results_dir), dyn.resolve_dataset_id(dataset))
         print(f"[sweep] world model for {dataset}: {path}", flush=True)
         return str(path)
     try:
@@ -478,7 +479,7 @@ def ensure_dynamics(args: SweepArgs, dataset: str, results_dir: Path) -> str:
             cwd=REPO,
         ).returncode:
             raise ConfigError(f"error: training the world model for {dataset} failed; see {log}")
-    return str(dyn.newest_checkpoint(str(results_dir), dyn.resolve_dataset_id(dataset)))
+    return str(newest_checkpoint(str(results_dir), dyn.resolve_dataset_id(dataset)))
 
 
 def sweep(args: SweepArgs) -> dict:
