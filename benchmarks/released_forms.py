@@ -6,16 +6,21 @@
 Two comparisons, same seeds, same data (the random InvertedPendulum fixture, whose mean return is
 the learning tests' baseline), runs interleaved:
 
-- the released rollout (`--rollout_buffer released --rollout_past_terminal True
-  --rollout_nonfinite store`, MoBRAC also `--rollout_clip False`, on a world model with the
-  released termination rules; `--released buffer`: the buffer flag alone) against ours for MOPO,
-  MOReL, COMBO and MoBRAC, each world model trained with the defaults otherwise (the released
-  recipe) at the test fixture's size;
-- MOPO on that world model against one trained with MBPO's recipe (`--activation swish
-  --standardise True --member_order own --patience 10`, the fixture's settings before the
-  released recipe became the default).
+- each method's released form, every flag of it, against ours (the defaults) for MOPO, MOReL,
+  COMBO and MoBRAC: the world model trained on D4RL's qlearning_dataset transitions with the
+  released termination rules (`python algorithms/dynamics.py --transitions released
+  --termination released`), the released rollout (`--rollout_buffer released
+  --rollout_past_terminal True --rollout_nonfinite store`, MoBRAC also `--rollout_clip False`),
+  MOReL's released statistic (`--threshold_stat released`), COMBO's released loss
+  (`--cql_estimator released --cql_push_down False`) and the released divergence
+  (`--on_divergence released`, the default); both forms at the released real ratios (MOReL's
+  0.01, so its batches are of 256 rows, 2 of them real); `--released buffer` runs the buffer flag
+  alone on our world model;
+- MOPO on our world model (the released recipe) against one trained with MBPO's recipe
+  (`--activation swish --standardise True --member_order own --patience 10`, the fixture's
+  settings before the released recipe became the default).
 
-Prints each seed's gain over the dataset's mean return.
+Prints each seed's gain over the dataset's mean return, and which runs diverged.
 """
 
 import statistics
@@ -39,9 +44,9 @@ MODEL = dict(num_epochs=60, num_layers=3, layer_size=64, batch_size=64)  # the f
 MBPO = dict(activation="swish", standardise=True, member_order="own", patience=10)
 MODEL_BASED = dict(**FAST, num_critics=5, rollout_batch_size=500, rollout_interval=250)
 SETTINGS = {  # the learning tests' (test_mopo_beats_..., test_mobrac_sweeps_...; MOReL and COMBO
-    # at MOPO's budget, MOReL with a real ratio that leaves real rows in a batch of 64)
+    # at MOPO's budget, MOReL at its released real ratio in batches that hold real rows)
     "mopo": dict(**MODEL_BASED, num_updates=3000),
-    "morel": dict(**MODEL_BASED, num_updates=3000, real_ratio=0.05),
+    "morel": dict(**{**MODEL_BASED, "batch_size": 256}, num_updates=3000, real_ratio=0.01),
     "combo": dict(**MODEL_BASED, num_updates=3000, cql_num_samples=4),
     "mobrac": dict(
         **EVAL,
@@ -64,16 +69,22 @@ class Options:
     methods: tuple[str, ...] = ("mopo", "morel", "combo", "mobrac")  # model-based methods
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)  # one run per seed and form
     world_model: bool = True  # also MOPO on the released world model against MBPO's
-    # rollout: the released rollout, every flag (its buffer, past terminals, stored non-finite
-    # steps; MoBRAC's unclipped actions too); buffer: --rollout_buffer released alone
-    released: Literal["rollout", "buffer"] = "rollout"
+    # form: each method's released form, every flag (world model, rollout, statistic, loss,
+    # divergence); buffer: --rollout_buffer released alone, on our world model
+    released: Literal["form", "buffer"] = "form"
 
 
 RELEASED_ROLLOUT = dict(rollout_past_terminal=True, rollout_nonfinite="store")
+RELEASED_METHOD = {  # each method's released flags besides its rollout's
+    "morel": dict(threshold_stat="released"),
+    "combo": dict(cql_estimator="released", cql_push_down=False),
+    "mobrac": dict(rollout_clip=False),
+}
+RELEASED_WORLD_MODEL = dict(transitions="released", termination="released")
 
 
 def run(name: str, seed: int, dataset: str, model: Path, results: str, **flags) -> float:
-    """The final policy's mean return of one run."""
+    """The final policy's mean return of one run (its update of divergence printed, if any)."""
     common = dict(seed=seed, dataset=dataset, dynamics=str(model), results_dir=results)
     if name == "mobrac":
         module = load_method("unifloral")
@@ -81,14 +92,20 @@ def run(name: str, seed: int, dataset: str, model: Path, results: str, **flags) 
     else:
         module = load_method(name)
         args = module.Args(**SETTINGS[name], **common, **flags)
-    return float(load_record(module.main(args)).returns.mean())
+    record = load_record(module.main(args))
+    if record.meta["diverged_at"] is not None:
+        DIVERGED.append(f"{name} seed {seed} {flags}: diverged at {record.meta['diverged_at']}")
+    return float(record.returns.mean())
+
+
+DIVERGED: list[str] = []
 
 
 def released_flags(name: str, released: str) -> dict:
-    """What besides --rollout_buffer released gives the released form of `name`'s rollouts."""
+    """What besides --rollout_buffer released gives the released form of `name`."""
     if released == "buffer":
         return {}
-    return {**RELEASED_ROLLOUT, **({"rollout_clip": False} if name == "mobrac" else {})}
+    return {**RELEASED_ROLLOUT, **RELEASED_METHOD.get(name, {}), "on_divergence": "released"}
 
 
 def table(title: str, rows: dict, baseline: float, seeds) -> None:
@@ -108,9 +125,9 @@ def main(opts: Options) -> None:
     buffers, models = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         released = dynamics.main(dynamics.Args(dataset=dataset, results_dir=tmp, **MODEL))
-        # the released rollout steps a world model with the released termination rules
-        rules = dict(termination="released") if opts.released == "rollout" else {}
-        stepped = dynamics.main(dynamics.Args(dataset=dataset, results_dir=tmp, **MODEL, **rules))
+        # the released form's world model: qlearning_dataset's transitions, the released rules
+        form = RELEASED_WORLD_MODEL if opts.released == "form" else {}
+        stepped = dynamics.main(dynamics.Args(dataset=dataset, results_dir=tmp, **MODEL, **form))
         if opts.world_model:
             mbpo = dynamics.main(dynamics.Args(dataset=dataset, results_dir=tmp, **MODEL, **MBPO))
         for seed in opts.seeds:
@@ -129,9 +146,10 @@ def main(opts: Options) -> None:
                 models.setdefault(("mopo", "MBPO recipe"), []).append(
                     run("mopo", seed, dataset, mbpo, tmp)
                 )
-    table("Rollout buffer", buffers, baseline, opts.seeds)
+    table("Released forms", buffers, baseline, opts.seeds)
     if opts.world_model:
         table("World model", models, baseline, opts.seeds)
+    print("\nDiverged runs:", "; ".join(DIVERGED) if DIVERGED else "none")
 
 
 if __name__ == "__main__":

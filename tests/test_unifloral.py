@@ -500,3 +500,38 @@ def test_model_rollouts_store_the_policys_action_at_the_next_state(
     policy = np.clip(state.actor.apply_fn(state.actor.params, rows.next_obs), -1, 1)
     assert size > 0 and not np.allclose(rows.next_action, rows.action, atol=1e-3)
     np.testing.assert_allclose(rows.next_action, policy, rtol=1e-5, atol=1e-6)
+
+
+def test_released_unified_iql_critic_target_and_value_loss(hopper_random):
+    """The released unified file's IQL, one update, each loss the formula's value:
+    `--value_target False` regresses the critic on r + gamma (1 - d) min_n Q'_n(s', a'), a' the
+    policy's sample at s' drawn with the critic step's key (the config has no target noise), not
+    on V(s'); `--value_critic online` regresses V on the online critics after their step, not on
+    the target critics (moved away from them here, so reading one for the other shows)."""
+    small = dict(batch_size=32, actor_hidden_dims=(16, 16), critic_hidden_dims=(16, 16))
+    args = config_args("iql", value_target=False, value_critic="online", **small)
+    data = jax.device_put(uni.load_dataset(hopper_random)[0])
+    state = uni.create_state(args, 11, 3, jax.random.PRNGKey(0))
+    state = state._replace(
+        critic_target=jax.tree.map(lambda x: 1.5 * x + 0.01, state.critic_target)
+    )
+    rng = jax.random.PRNGKey(1)
+    after, metrics = jax.jit(uni.make_train_step(args, data))(state, rng)
+    rng_batch, rng_critic = jax.random.split(rng, 5)[:2]
+    batch = uni.sample_batch(data, args.batch_size, rng_batch)
+    mean, log_std = state.actor.apply_fn(state.actor.params, batch.next_obs)
+    sample = mean + np.exp(log_std) * jax.random.normal(rng_critic, mean.shape)
+    next_q = state.critic.apply_fn(state.critic_target, batch.next_obs, np.clip(sample, -1, 1))
+    target = batch.reward + args.gamma * (1 - batch.done) * next_q.min(0)
+    q = state.critic.apply_fn(state.critic.params, batch.obs, batch.action)
+    critic_loss = ((q - target) ** 2).mean(1).sum()
+    np.testing.assert_allclose(metrics["critic_loss"], critic_loss, rtol=1e-5)
+    q_online = after.critic.apply_fn(after.critic.params, batch.obs, batch.action).min(0)
+    u = q_online - state.value.apply_fn(state.value.params, batch.obs)
+    value_loss = (np.abs(args.value_expectile - (u < 0)) * u**2).mean()
+    np.testing.assert_allclose(metrics["value_loss"], value_loss, rtol=1e-5)
+    # the defaults read V(s') and the target critics: other losses on the same batch
+    default = config_args("iql", **small)
+    _, ours = jax.jit(uni.make_train_step(default, data))(state, rng)
+    assert abs(float(ours["critic_loss"]) - float(critic_loss)) > 1e-3 * abs(float(critic_loss))
+    assert abs(float(ours["value_loss"]) - float(value_loss)) > 1e-3 * abs(float(value_loss))
