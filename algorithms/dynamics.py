@@ -45,7 +45,7 @@ class Args:
     logvar_bounds: Literal["shared", "member"] = "shared"  # one learned pair (released), or each's
     disagreement_reward: bool = True  # MOReL's disagreement with the reward column (released)
     termination: Literal["env", "released"] = "env"  # released: termination_fns.py's, by name
-    transitions: Literal["episode", "released"] = "episode"  # released: D4RL's qlearning_dataset
+    transitions: Literal["episode", "released"] = "episode"  # released: D4RL's qlearning rows
     # --- Optimisation ---
     lr: float = 1e-3  # AdamW learning rate
     weight_decay: float = 2.5e-5  # AdamW weight decay
@@ -524,21 +524,9 @@ def check_args(args):
         raise SystemExit("error: " + "; ".join(problems))
 
 
-def released_transitions(data: Transitions) -> Transitions:
-    """D4RL's qlearning_dataset of the same steps, the released world model's data: the next
-    observation is the next row's, so a terminal step's is the next episode's first state, and
-    every time-limit step (an episode's last that did not terminate) and the last are dropped."""
-    last_of_episode = np.append(data.timestep[1:] == 0, True)
-    keep = ~(last_of_episode & (data.done == 0))
-    keep[-1] = False
-    data = data._replace(next_obs=np.roll(data.obs, -1, axis=0))
-    return Transitions(*(x[keep] for x in data))
-
-
 def main(args) -> Path:
     check_args(args)
-    data, info = load_dataset(args.dataset)
-    data = released_transitions(data) if args.transitions == "released" else data
+    data, info = load_dataset(args.dataset, args.transitions)
     released_for = info.dataset_id if args.termination == "released" else None
     rule = termination_rule(info.env_spec, released_for)  # refuses a dataset without one, at once
     print(

@@ -26,6 +26,7 @@ class Args:
     # --- Experiment ---
     seed: int = 0  # seeds initialisation, batch sampling and evaluation (resets and action noise)
     dataset: str = "unifloral-local/hopper/medium-v0"  # Minari id, D4RL-style name or local build
+    transitions: Literal["episode", "released"] = "episode"  # released: D4RL's qlearning rows
     num_updates: int = 3_000_000  # gradient updates in total (a multiple of eval_interval)
     eval_interval: int = 2500  # updates between evaluations (one compiled lax.scan each)
     eval_episodes: int = 10  # episodes per intermediate evaluation
@@ -348,7 +349,7 @@ def main(args):
             "error: --num_updates must be a positive multiple of --eval_interval, and "
             "--eval_episodes, --eval_workers and --eval_final_episodes positive"
         )
-    data, info = load_dataset(args.dataset)
+    data, info = load_dataset(args.dataset, args.transitions)
     data, obs_mean, obs_std = normalise(data, args.normalize_obs)
     print(f"[{ALGORITHM}] {info.dataset_id}: {len(data.obs)} transitions, env {info.env_spec.id}")
     rng_init, rng_train = jax.random.split(jax.random.PRNGKey(args.seed))

@@ -7,10 +7,11 @@ Two comparisons, same seeds, same data (the random InvertedPendulum fixture, who
 the learning tests' baseline), runs interleaved:
 
 - each method's released form, every flag of it, against ours (the defaults) for MOPO, MOReL,
-  COMBO and MoBRAC: the world model trained on D4RL's qlearning_dataset transitions with the
-  released termination rules (`python algorithms/dynamics.py --transitions released
-  --termination released`), the released rollout (`--rollout_buffer released
-  --rollout_past_terminal True --rollout_nonfinite store`, MoBRAC also `--rollout_clip False`),
+  COMBO and MoBRAC: D4RL's qlearning_dataset rows for the method's real batches and the world
+  model's training (`--transitions released` on both), the world model with the released
+  termination rules (`python algorithms/dynamics.py --transitions released --termination
+  released`), the released rollout (`--rollout_buffer released --rollout_past_terminal True
+  --rollout_nonfinite store`, MoBRAC also `--rollout_clip False`),
   MOReL's released statistic (`--threshold_stat released`), COMBO's released loss
   (`--cql_estimator released --cql_push_down False`) and the released divergence
   (`--on_divergence released`, the default); both forms at the released real ratios (MOReL's
@@ -105,7 +106,8 @@ def released_flags(name: str, released: str) -> dict:
     """What besides --rollout_buffer released gives the released form of `name`."""
     if released == "buffer":
         return {}
-    return {**RELEASED_ROLLOUT, **RELEASED_METHOD.get(name, {}), "on_divergence": "released"}
+    flags = {**RELEASED_ROLLOUT, **RELEASED_METHOD.get(name, {}), "on_divergence": "released"}
+    return {**flags, "transitions": "released"}  # the real rows: D4RL's qlearning_dataset
 
 
 def table(title: str, rows: dict, baseline: float, seeds) -> None:

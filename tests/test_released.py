@@ -3,6 +3,7 @@
 fails if the released form is computed differently (`pytest -k released` finds them, beside the
 CQL and COMBO estimators' in test_terms.py)."""
 
+import dataclasses
 import json
 from types import SimpleNamespace
 
@@ -19,7 +20,10 @@ from flax.training.train_state import TrainState
 from test_model_based import SMALL_MODEL, linear_system, model_state
 
 from unifloral_kit import checkpoints
+from unifloral_kit import data as kit_data
+from unifloral_kit import run as runner
 from unifloral_kit.data import Transitions
+from unifloral_kit.records import load_record
 
 dyn = load_method("dynamics")
 
@@ -372,39 +376,49 @@ def test_released_rows_are_floor_n_over_500_batches_of_500_at_most_1000():
 
 
 def test_released_transitions_are_d4rls_qlearning_dataset(pendulum_mixed, tmp_path, capsys):
-    """dynamics.py --transitions released: D4RL's qlearning_dataset over the dataset's steps in
-    order, its loop written out here on the D4RL arrays (each episode's observations but its last,
-    its terminals and timeouts): next_obs = observations[i + 1], so a terminal step's is the next
-    episode's first state; a timeout step is skipped, and so is the last step. The dataset holds
-    terminals followed by another episode, and truncations. The default, "episode", keeps every
-    step with its own next observation. The checkpoint records which form it learned from."""
+    """--transitions released (every method file and dynamics.py): D4RL's qlearning_dataset over
+    the dataset's steps in order, as the released files load it, its loop written out here on the
+    D4RL arrays (each episode's observations but its last, its terminals and timeouts):
+    next_obs = observations[i + 1], so a terminal step's is the next episode's first state; a
+    timeout step is skipped, and so is the last step; the next action is `roll(actions, -1)` over
+    the rows kept (ReBRAC's a'). The dataset holds terminals followed by another episode, and
+    truncations. The default, "episode", keeps every step with its own next observation and the
+    episode's next action. A method file and the runner train on the rows its flag names, and a
+    world-model checkpoint records which form it learned from."""
     import minari
 
     episodes = list(minari.load_dataset(pendulum_mixed).iterate_episodes())
-    observations = np.concatenate([ep.observations[:-1] for ep in episodes])
+    observations = np.concatenate([ep.observations[:-1] for ep in episodes]).astype(np.float32)
     rewards = np.concatenate([ep.rewards for ep in episodes])
     terminals = np.concatenate([ep.terminations for ep in episodes])
     timeouts = np.concatenate([ep.truncations for ep in episodes])
     assert terminals[:-1].any() and timeouts.any()
-    rows = [
-        (observations[i], rewards[i], observations[i + 1], terminals[i])
-        for i in range(len(rewards) - 1)
-        if not timeouts[i]
-    ]
-    data, _ = dyn.load_dataset(pendulum_mixed)
-    released = dyn.released_transitions(data)
-    for field, expected in zip(("obs", "reward", "next_obs", "done"), zip(*rows)):
-        np.testing.assert_array_equal(getattr(released, field), np.asarray(expected, np.float32))
+    kept = [i for i in range(len(rewards) - 1) if not timeouts[i]]
+    data, _ = kit_data.load_dataset(pendulum_mixed)
+    released, _ = kit_data.load_dataset(pendulum_mixed, "released")
+    np.testing.assert_array_equal(released.obs, observations[kept])
+    np.testing.assert_array_equal(released.next_obs, observations[np.add(kept, 1)])
+    np.testing.assert_array_equal(released.reward, rewards[kept].astype(np.float32))
+    np.testing.assert_array_equal(released.done, terminals[kept].astype(np.float32))
+    np.testing.assert_array_equal(released.action, data.action[kept])
+    np.testing.assert_array_equal(released.next_action, np.roll(data.action[kept], -1, axis=0))
     # every terminal step jumps to a reset state, never its episode's own final observation
     jumps = released.next_obs[released.done == 1]
     finals = data.next_obs[data.done == 1][: len(jumps)]
-    assert len(released.obs) == len(rows) and (jumps != finals).any(1).all()
+    assert (jumps != finals).any(1).all()
     assert len(data.obs) == len(rewards)  # the default: every step, its own next observation
-    np.testing.assert_array_equal(
-        data.next_obs, np.concatenate([e.observations[1:] for e in episodes]).astype(np.float32)
-    )
+    own_next = np.concatenate([e.observations[1:] for e in episodes]).astype(np.float32)
+    np.testing.assert_array_equal(data.next_obs, own_next)
+    bc = load_method("bc")
+    small = dict(num_updates=10, eval_interval=10, eval_episodes=1, eval_workers=1)
+    args = bc.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), transitions="released")
+    args = dataclasses.replace(args, **small, eval_final_episodes=1, hidden_dims=(8,))
+    for train in (bc.main, lambda a: runner.run(bc, a, runner.Options())):
+        rec = load_record(train(args))
+        assert f": {len(kept)} transitions, env" in capsys.readouterr().out
+        assert rec.meta["args"]["transitions"] == "released"
     small = dict(num_members=3, num_elites=2, num_layers=1, layer_size=8, num_epochs=1)
-    for form, count in (("released", len(rows)), ("episode", len(rewards))):
+    for form, count in (("released", len(kept)), ("episode", len(rewards))):
         path = dyn.main(
             dyn.Args(dataset=pendulum_mixed, results_dir=str(tmp_path), transitions=form, **small)
         )

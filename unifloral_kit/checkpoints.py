@@ -19,10 +19,11 @@ import jax
 import numpy as np
 from flax import serialization
 
+from unifloral_kit.data import TRANSITIONS
+
 FORMAT_VERSION = 2  # of the checkpoint file; a reader refuses newer ones and reads format 1
 MAGIC = b"unifloral-dynamics\n"  # the first line of every checkpoint
 NORM = ("in_mean", "in_std", "out_mean", "out_std")  # the payload's normalisation arrays
-TRANSITIONS = ("episode", "released")  # the world model's training data (format 2)
 
 
 def write_checkpoint(path: Path, header: dict, payload: dict, overwrite: bool):

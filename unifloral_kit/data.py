@@ -1,4 +1,4 @@
-"""The dataset loader every method file calls: `data, info = load_dataset(name)`.
+"""The dataset loader every method file calls: `data, info = load_dataset(name, transitions)`.
 
 `name` is a D4RL-style name (`hopper-medium`, `pen-human`, `antmaze-large-diverse`, ...), a Minari
 id (`mujoco/hopper/medium-v0`, downloaded on first use) or a local build (`unifloral-local/...`,
@@ -7,7 +7,8 @@ made offline from saved behaviour policies). What a method sees:
     data  Transitions of float32 numpy arrays, episode after episode: obs, action (rescaled to
           [-1, 1]), reward, next_obs, done (true terminations only: a time-limit truncation
           still bootstraps), next_action, timestep. Dict observations are flattened with keys
-          in sorted order at every level.
+          in sorted order at every level. transitions "released" gives D4RL's
+          qlearning_dataset rows instead, as the released files train on (qlearning_transitions).
     info  DatasetInfo: the Minari id, the evaluation environment's spec, the action bounds,
           the reference scores (None: unnormalised) and every episode's return;
           `info.make_envs(n)` builds n evaluation environments that take [-1, 1] actions and
@@ -197,9 +198,27 @@ def evaluation_env(ds: minari.MinariDataset) -> gym.Env:
         )
 
 
-def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
+TRANSITIONS = ("episode", "released")  # the forms load_dataset gives (every file's --transitions)
+
+
+def qlearning_transitions(data: Transitions) -> Transitions:
+    """D4RL's qlearning_dataset of the same steps, the released files' data: the next observation
+    is the next row's, so a terminal step's is the next episode's first state; every time-limit
+    step (an episode's last that did not terminate) and the last step are dropped; and the next
+    action is the next kept row's (the released files' `roll(actions, -1)`)."""
+    last_of_episode = np.append(data.timestep[1:] == 0, True)
+    keep = ~(last_of_episode & (data.done == 0))
+    keep[-1] = False
+    data = data._replace(next_obs=np.roll(data.obs, -1, axis=0))
+    kept = Transitions(*(x[keep] for x in data))
+    return kept._replace(next_action=np.roll(kept.action, -1, axis=0))
+
+
+def load_dataset(name: str, transitions: str = "episode") -> tuple[Transitions, DatasetInfo]:
     """The dataset `name` as transitions, and what evaluating on it needs (see the module's
-    docstring)."""
+    docstring). transitions "released": D4RL's qlearning_dataset rows (qlearning_transitions)."""
+    if transitions not in TRANSITIONS:
+        raise SystemExit(f"error: transitions '{transitions}' is not one of {TRANSITIONS}")
     ids = D4RL_TO_MINARI.get(name, name)
     ids = (ids,) if isinstance(ids, str) else ids
     datasets = [open_minari(i, name) for i in ids]
@@ -217,4 +236,5 @@ def load_dataset(name: str) -> tuple[Transitions, DatasetInfo]:
         )
     refs = [datasets[0].storage.metadata.get(f"ref_{k}_score") for k in ("min", "max")]
     returns = np.concatenate([p[1] for p in parts])
+    data = qlearning_transitions(data) if transitions == "released" else data
     return data, DatasetInfo("+".join(ids), env.spec, space.low, space.high, *refs, returns)

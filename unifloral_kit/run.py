@@ -333,7 +333,7 @@ def run(method, args, options: Options | None = None, varied: dict | None = None
     algorithm = module.ALGORITHM
     check_args(args, options)
     runs = policy_args(args, options.num_policies, varied)
-    data, info = load_dataset(args.dataset)
+    data, info = load_dataset(args.dataset, args.transitions)
     data, obs_mean, obs_std = module.normalise(data, args.normalize_obs)
     obs_dim, action_dim = data.obs.shape[1], data.action.shape[1]
     listed = f"; {len(runs)} policies in one program ({varied or 'seeds'})" if len(runs) > 1 else ""
