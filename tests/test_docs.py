@@ -382,3 +382,55 @@ def test_no_tracked_file_cites_a_path_outside_the_repository():
         if (REPO / name).is_file() and outside.search((REPO / name).read_text(errors="ignore"))
     ]
     assert not cited, cited
+
+
+TEST_ID = re.compile(r"`(tests/test_\w+\.py::[\w:]+)`")
+
+
+def flag_cells(text: str) -> list[str]:
+    """The flag column of docs/settings.md's table (its sixth cell; `\\|` is a pipe inside one)."""
+    rows = [line for line in text.splitlines() if line.startswith("|") and line.endswith("|")]
+    cells = [re.split(r"(?<!\\)\|", row)[1:-1] for row in rows]
+    header = ("method", "---")
+    return [c[5].strip() for c in cells if len(c) == 7 and not c[0].strip().startswith(header)]
+
+
+def restores_cells(text: str) -> list[str]:
+    """The flag cells that say their flag restores the released form."""
+    return [cell for cell in flag_cells(text) if cell.startswith("restores")]
+
+
+def test_every_restores_cell_names_tests_that_are_collected():
+    """Each `restores:` cell of docs/settings.md names the test that holds it, and every test
+    named in the flag column is one pytest collects (of either tier); a cell that names none, or a
+    name that is missing, fails. The check itself fails on a cell without a test."""
+    text = (REPO / "docs" / "settings.md").read_text()
+    cells = restores_cells(text)
+    assert len(cells) >= 15, len(cells)
+    kinds = ("restores", "away", "none")
+    assert [c for c in flag_cells(text) if c and not c.startswith(kinds)] == []
+    assert [cell for cell in cells if not TEST_ID.search(cell)] == []
+    assert restores_cells("| a | b | c | d | e | restores: `--x y` | why |") == [
+        "restores: `--x y`"
+    ]
+    named = sorted({i for cell in flag_cells(text) for i in TEST_ID.findall(cell)})
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "--collect-only",
+            "-q",
+            "-n",
+            "0",
+            "-p",
+            "no:cacheprovider",
+        ]
+        + ["-m", "slow or not slow", *named],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    collected = [line for line in out.stdout.splitlines() if "::" in line]
+    missing = [i for i in named if not any(c == i or c.startswith(i + "[") for c in collected)]
+    assert out.returncode == 0 and not missing, (missing, out.stdout[-2000:], out.stderr[-2000:])
