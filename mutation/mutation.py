@@ -39,12 +39,21 @@ Results go to --out/<target>-<kind>.jsonl (kept in the repository: the table is 
 a first line with the target's mutant count, then one line per mutant, appended (and synced) the
 moment its outcome is decided. The same command run again skips the mutants already decided
 (killed, survived or timed out; a harness error is tried again), so an interrupted run loses at
-most the mutants in flight. A mutant is identified by its target, line, operator and mutated line;
-a later line for the same mutant (a --rerun's) replaces the earlier one.
+most the mutants in flight. A mutant is named by what it is, not where it sits: its target, the
+qualified name of the function (or class, or module statement) holding its line, that line's
+text, the occurrence of that text in the function, the operator and the mutated text; a later
+line for the same mutant (a --rerun's) replaces the earlier one. Each result records a hash of
+its function's source and stays current while that source is unchanged: a line moved by an edit
+elsewhere keeps its result, and a run retests only the mutants that are new or whose function
+changed. No command rewrites a results file with fewer decided rows than it read; `--prune True`
+drops the rows of mutants the code no longer has, and prints each.
 """
 
+import ast
 import dataclasses
 import functools
+import gzip
+import hashlib
 import json
 import math
 import os
@@ -70,7 +79,9 @@ from unifloral_kit.shared_blocks import extract_blocks  # noqa: E402
 
 CATALOGUE = Path(__file__).with_name("mutants.yaml")
 HOOKS = Path(__file__).with_name("coverage_hooks")  # sitecustomize.py and the pytest plugin
-COVERAGE = REPO / "results" / "mutation-coverage"  # the --collect run's data and its line map
+COVERAGE = REPO / "results" / "mutation-coverage"  # the --collect run's raw coverage data
+# which tests run each line (kept in the repository, so anyone can re-check an excuse)
+LINE_MAP = Path(__file__).with_name("line_map.json.gz")
 DOCS = REPO / "docs" / "testing.md"
 METHODS = ["bc", "td3_bc", "iql", "rebrac", "sac_n", "edac", "cql", "dt"]
 METHODS += ["mopo", "morel", "combo", "unifloral", "dynamics"]
@@ -294,6 +305,7 @@ class Options:
     table: bool = True  # rewrite docs/testing.md's table from --out's results at the end
     rerun: str | None = None  # only mutants saved in this results folder whose outcome ...
     rerun_if: str = "^survived"  # ... matches this regex ("killed tests/test_terms": by that file)
+    prune: bool = False  # drop saved rows of mutants the code no longer has (each printed)
     # (a survivor mutants.yaml lists as equivalent is not rerun)
 
 
@@ -311,6 +323,9 @@ class Mutant:
     tests: str = ""  # tests run / tests that execute the line
     seconds: float = 0.0
     equivalent: str | None = None  # a survivor's reason from mutants.yaml
+    function: str = ""  # qualified name of the def, class or module statement holding the line
+    occurrence: int = 0  # how many lines of that function before this one have the same text
+    source_hash: str = ""  # of that function's source: the result is current while it is equal
 
 
 def target_path(target: str) -> str:
@@ -406,6 +421,61 @@ def layout_only(original: str, mutated: str) -> bool:
     )
 
 
+@functools.cache
+def owners(source: str) -> dict[int, tuple[str, str]]:
+    """line -> (qualified name, source hash) of the innermost def or class holding it, or of the
+    module statement holding it ("<module>", or the name it assigns)."""
+    lines, found = source.splitlines(keepends=True), {}
+
+    def own(node, name: str) -> None:
+        start = min([node.lineno, *(d.lineno for d in getattr(node, "decorator_list", []))])
+        text = "".join(lines[start - 1 : node.end_lineno])
+        digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+        for i in range(start, node.end_lineno + 1):
+            found[i] = (name, digest)
+
+    def visit(node, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                own(child, prefix + child.name)
+                visit(child, f"{prefix}{child.name}.")
+            else:
+                if not prefix and isinstance(child, ast.stmt):
+                    assigned = [n.id for n in getattr(child, "targets", []) if hasattr(n, "id")]
+                    target = getattr(getattr(child, "target", None), "id", None)
+                    own(child, (assigned or [target or "<module>"])[0])
+                visit(child, prefix)
+
+    visit(ast.parse(source), "")
+    return found
+
+
+def identify(mutant: Mutant, source: str) -> Mutant:
+    """The mutant's function, the occurrence of its line's text there and the function's hash."""
+    found, lines = owners(source), source.splitlines()
+    mutant.function, mutant.source_hash = found.get(mutant.line, ("<module>", ""))
+    mutant.occurrence = sum(
+        lines[i - 1].strip() == mutant.original and found.get(i, ("",))[0] == mutant.function
+        for i in range(1, mutant.line)
+    )
+    return mutant
+
+
+def function_hashes(target: str) -> dict[str, set[str]]:
+    """Each function's (or module statement's) source hashes in the target as the code stands."""
+    source = target_text(target) + ("\n" if target.startswith("shared.") else "")
+    hashes: dict[str, set[str]] = {}
+    for name, digest in owners(source).values():
+        hashes.setdefault(name, set()).add(digest)
+    return hashes
+
+
+def is_current(row: dict) -> bool:
+    """Whether a saved result describes the code as it stands: its function's source unchanged."""
+    hashes = function_hashes(row["target"]).get(row.get("function", ""), set())
+    return bool(row.get("source_hash")) and row["source_hash"] in hashes
+
+
 def catalogue_mutants(target: str) -> list[Mutant]:
     """The catalogue's entries for `target`, each located on exactly one mutable line."""
     text = target_text(target)
@@ -423,12 +493,14 @@ def catalogue_mutants(target: str) -> list[Mutant]:
         mutated = "\n".join(lines[: i - 1] + new.split("\n") + lines[i:]) + "\n"
         edits = apply(target, mutated)
         original, models = lines[i - 1].strip(), entry["models"]
-        mutants.append(Mutant(target, "catalogue", i, original, new.strip(), models, edits))
+        mutant = Mutant(target, "catalogue", i, original, new.strip(), models, edits)
+        mutants.append(identify(mutant, text + ("\n" if target.startswith("shared.") else "")))
     return mutants
 
 
-def tool_mutants(target: str) -> list[Mutant]:
-    """cosmic-ray's mutants of OPERATORS on the target's mutable lines."""
+def tool_mutants(target: str, originals: set[str] | None = None) -> list[Mutant]:
+    """cosmic-ray's mutants of OPERATORS on the target's mutable lines (only on lines whose text
+    is in `originals`, where given)."""
     from cosmic_ray.ast import Visitor, get_ast
     from cosmic_ray.mutating import mutate_code
     from cosmic_ray.plugins import get_operator
@@ -454,6 +526,8 @@ def tool_mutants(target: str) -> list[Mutant]:
         for occurrence, (line, k) in enumerate(positions.lines):
             if line not in own or k > 0:  # NumberReplacer's second offset (-1): its +1 suffices
                 continue
+            if originals is not None and lines[line - 1].strip() not in originals:
+                continue
             mutated = mutate_code(source, operator, occurrence)
             new = mutated.splitlines()
             if len(new) == len(lines) and layout_only(lines[line - 1], new[line - 1]):
@@ -462,9 +536,8 @@ def tool_mutants(target: str) -> list[Mutant]:
             label = name.removeprefix("core/")
             changed = " / ".join(c.strip() for c in changed)
             edits = apply(target, mutated)
-            mutants.append(
-                Mutant(target, "tool", line, lines[line - 1].strip(), changed, label, edits)
-            )
+            mutant = Mutant(target, "tool", line, lines[line - 1].strip(), changed, label, edits)
+            mutants.append(identify(mutant, source))
     return mutants
 
 
@@ -487,8 +560,20 @@ def stratified_sample(mutants: list[Mutant], n: int, seed: int) -> list[Mutant]:
 
 
 def entry_key(entry: dict) -> tuple:
-    """The one mutant a mutants.yaml entry names: target, original line, operator, mutated line."""
-    return entry["file"], entry["line"], entry["operator"], entry["mutated"]
+    """The one mutant a mutants.yaml entry names: target, function, original line, its occurrence
+    in the function (0 where the entry gives none), operator, mutated line."""
+    fields = entry["file"], entry.get("function", ""), entry["line"], entry.get("occurrence", 0)
+    return *fields, entry["operator"], entry["mutated"]
+
+
+def mutant_key(m: Mutant) -> tuple:
+    return m.target, m.function, m.original, m.occurrence, m.models, m.mutated
+
+
+def duplicate_entries(text: str, section: str) -> list[tuple]:
+    """The keys that more than one of the raw entries of mutants.yaml's `section` name."""
+    keys = [entry_key(e) for e in yaml.safe_load(text).get(section) or []]
+    return sorted({k for k in keys if keys.count(k) > 1})
 
 
 def listed(section: str) -> dict[tuple, dict]:
@@ -507,26 +592,56 @@ def equivalent_reason(mutant: Mutant) -> str | None:
     names this mutant exactly, once the mutant has run against every test covering its line (its
     `tests`, ran/covering; a survivor that ran fewer is rerun, not excused)."""
     ran, _, covering = (mutant.tests or "").partition("/")
-    entry = listed("equivalent").get(
-        (mutant.target, mutant.original, mutant.models, mutant.mutated)
+    entry = listed("equivalent").get(mutant_key(mutant))
+    # a line no test runs (0 covering) is a survivor, never excused
+    return (
+        entry["reason"]
+        if entry and ran == covering and covering.isdigit() and int(covering) > 0
+        else None
     )
-    return entry["reason"] if entry and ran == covering else None
 
 
-def unmatched_entries(results: dict) -> list[dict]:
-    """mutants.yaml's equivalence entries that name no saved survivor."""
-    survivors = {
-        (r["target"], r["original"], r["models"], r["mutated"])
-        for saved in results.values()
-        for r in saved["rows"]
-        if r["outcome"] == "survived"
-    }
-    return [e for key, e in listed("equivalent").items() if key not in survivors]
+def target_source(target: str) -> str:
+    """The text a target's mutants are made from (a shared block with its last line break)."""
+    return target_text(target) + ("\n" if target.startswith("shared.") else "")
+
+
+def entries_without_a_line(text: str, section: str = "equivalent") -> list[dict]:
+    """The entries of mutants.yaml's `section` (its text) whose function, line and occurrence are
+    not in the code as it stands (no mutant is made: the quick form of unmatched_entries)."""
+    missing = []
+    for e in yaml.safe_load(text).get(section) or []:
+        if e["file"] not in TESTS:
+            missing.append(e)
+            continue
+        source = target_source(e["file"])
+        found, lines = owners(source), source.splitlines()
+        hits = [
+            i
+            for i, line in enumerate(lines, 1)
+            if line.strip() == e["line"] and found.get(i, ("",))[0] == e.get("function", "")
+        ]
+        if len(hits) <= e.get("occurrence", 0):
+            missing.append(e)
+    return missing
+
+
+def unmatched_entries(text: str, section: str = "equivalent") -> list[dict]:
+    """The entries of mutants.yaml's `section` (its text) that name no mutant of the code as it
+    stands."""
+    entries = yaml.safe_load(text).get(section) or []
+    current: set[tuple] = set()
+    for target in {e["file"] for e in entries}:
+        originals = {e["line"] for e in entries if e["file"] == target}
+        current |= (
+            {mutant_key(m) for m in tool_mutants(target, originals)} if target in TESTS else set()
+        )
+    return [e for e in entries if entry_key(e) not in current]
 
 
 def collect(workers: int, only: tuple[str, ...] = ()) -> None:
     """Run the whole suite once under coverage (every process, each line labelled with its test)
-    and write COVERAGE/lines.json: path -> line -> indices of the tests that run it (-1: only
+    and write LINE_MAP: path -> line -> indices of the tests that run it (-1: only
     while a module is imported or in an environment server), with each test's seconds and tier.
     With `only`, run those tests (new ones) and add them to the existing map."""
     folder = COVERAGE / f"added-{int(time.time())}" if only else COVERAGE
@@ -550,11 +665,25 @@ def collect(workers: int, only: tuple[str, ...] = ()) -> None:
         print(out.stdout.strip().splitlines()[-1], f"({tier or 'added'}, {time.time() - t0:.0f} s)")
         if out.returncode != 0:
             raise SystemExit(f"error: the unmutated suite fails ({tier}):\n{out.stdout[-3000:]}")
-    line_map(rc, COVERAGE / "lines.json" if only else None)
+    line_map(rc, merge=bool(only))
 
 
-def line_map(rc: Path, merge: Path | None = None) -> None:
-    """COVERAGE/lines.json from the coverage run's data files and test log (added to `merge`)."""
+def read_line_map() -> dict:
+    """The map LINE_MAP holds: tests, their seconds and tiers, and path -> line -> test indices."""
+    if not LINE_MAP.exists():
+        raise SystemExit("error: no coverage map: run `mutation/mutation.py --collect True`")
+    return json.loads(gzip.decompress(LINE_MAP.read_bytes()))
+
+
+def write_line_map(table: dict) -> None:
+    """LINE_MAP, compact: sorted keys, no spaces, gzip with no timestamp (the same map, the same
+    bytes)."""
+    text = json.dumps(table, sort_keys=True, separators=(",", ":"))
+    LINE_MAP.write_bytes(gzip.compress(text.encode(), mtime=0))
+
+
+def line_map(rc: Path, merge: bool = False) -> None:
+    """LINE_MAP from the coverage run's data files and test log (added to the saved map)."""
     import coverage
 
     cov = coverage.Coverage(config_file=str(rc))
@@ -578,10 +707,10 @@ def line_map(rc: Path, merge: Path | None = None) -> None:
     durations = [sum(v for (t, _), v in seconds.items() if t == test) for test in tests]
     tiers = [slow[t] for t in tests]
     table = {"tests": tests, "seconds": durations, "slow": tiers, "lines": lines}
-    if merge is not None:
-        table = merged_map(json.loads(merge.read_text()), table)
-    (COVERAGE / "lines.json").write_text(json.dumps(table))
-    print(f"[mutation] {len(table['tests'])} tests in {COVERAGE / 'lines.json'}")
+    if merge:
+        table = merged_map(read_line_map(), table)
+    write_line_map(table)
+    print(f"[mutation] {len(table['tests'])} tests in {LINE_MAP.relative_to(REPO)}")
 
 
 def merged_map(old: dict, new: dict) -> dict:
@@ -683,8 +812,9 @@ def plan(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> Plan:
     return Plan([t for _, t in fast], [t for _, t in slow], estimate, len(named), note)
 
 
-def run_tests(work: Path, tests: list[str], fast: bool, timeout_s: float) -> tuple[str, str]:
-    """(outcome, first failing test) of pytest on `tests` in the copy `work`."""
+def run_tests(work: Path, tests: list[str], fast: bool, timeout_s: float) -> tuple[str, str, int]:
+    """(outcome, first failing test, tests pytest reported as passed) of pytest on `tests` in
+    the copy `work`."""
     cmd = [sys.executable, "-m", "pytest", "-x", "-q", "--tb=no", "-n", "0"]
     cmd += ["-p", "no:cacheprovider"] + (["-m", "not slow"] if fast else [])
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONDONTWRITEBYTECODE": "1"}
@@ -695,16 +825,20 @@ def run_tests(work: Path, tests: list[str], fast: bool, timeout_s: float) -> tup
             cmd + tests, cwd=work, capture_output=True, text=True, timeout=timeout_s, env=env
         )
     except subprocess.TimeoutExpired:
-        return "timeout", ""
+        return "timeout", "", 0
+    passed = re.search(
+        r"(\d+) passed", out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
+    )
+    passed = int(passed.group(1)) if passed else 0
     if out.returncode == 0:
-        return "survived", ""
+        return "survived", "", passed
     failed = re.search(r"^(?:FAILED|ERROR) (\S+)", out.stdout, re.M)
     # 2 or 4 with an ERROR line: a test module no longer imports (a kill; 4 when a named test of
     # it can then not be found); 3: pytest's internal error, which the unmutated copy did not
     # have (a module that now parses the command line or exits while it is imported)
     if out.returncode not in (1, 2, 3) and not (out.returncode == 4 and failed):
-        return "error", f"pytest exit {out.returncode}: {out.stdout.strip()[-300:]}"
-    return "killed", failed.group(1) if failed else f"pytest exit {out.returncode}"
+        return "error", f"pytest exit {out.returncode}: {out.stdout.strip()[-300:]}", passed
+    return "killed", failed.group(1) if failed else f"pytest exit {out.returncode}", passed
 
 
 def not_compiling(edits: dict[str, str]) -> bool:
@@ -722,8 +856,10 @@ def not_compiling(edits: dict[str, str]) -> bool:
 def test_mutant(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> None:
     """Write the mutant into the copy, run its plan, restore the copy."""
     t0, p = time.time(), plan(mutant, cover, opts, work)
-    # ran / covering ("?" under --selection given: a survivor of it is not excused)
-    mutant.tests = f"{len(p.fast) + len(p.slow)}/{p.covering if p.covering >= 0 else '?'}"
+    # ran / covering, ran as pytest reported it ("?" under --selection given: a survivor of it is
+    # not excused)
+    covering = p.covering if p.covering >= 0 else "?"
+    mutant.tests = f"0/{covering}"
     if p.note:
         mutant.outcome, mutant.killed_by = "survived", p.note
         return
@@ -734,14 +870,16 @@ def test_mutant(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -
     for path, text in mutant.edits.items():
         (work / path).write_text(text)
     try:
-        mutant.outcome = "survived"
+        mutant.outcome, ran = "survived", 0
         for tests, fast, estimate in (
             (p.fast, True, p.estimate[0]),
             (p.slow, False, p.estimate[1]),
         ):
             if tests and mutant.outcome == "survived":
                 timeout = 2 * estimate + 60 if cover else 900
-                mutant.outcome, mutant.killed_by = run_tests(work, tests, fast, timeout)
+                mutant.outcome, mutant.killed_by, passed = run_tests(work, tests, fast, timeout)
+                ran += passed
+        mutant.tests = f"{ran}/{covering}"
     finally:
         for path, text in originals.items():
             (work / path).write_text(text)
@@ -764,9 +902,7 @@ def test_mutants(mutants: list[Mutant], opts: Options, record=lambda m: None) ->
     `record(mutant)` the moment each is decided."""
     cover = {} if opts.selection == "given" else None
     if opts.selection == "coverage":
-        if not (COVERAGE / "lines.json").exists():
-            raise SystemExit("error: no coverage map: run `mutation/mutation.py --collect True`")
-        cover, gone = without_missing(json.loads((COVERAGE / "lines.json").read_text()))
+        cover, gone = without_missing(read_line_map())
         if gone:
             named = ", ".join(gone[:3]) + (" ..." if len(gone) > 3 else "")
             print(
@@ -801,7 +937,7 @@ def test_mutants(mutants: list[Mutant], opts: Options, record=lambda m: None) ->
         try:
             mine = [m for m in mutants if m.target == target]
             tests = baseline_tests(target, mine, cover, work, opts.tests)
-            outcome, failed = run_tests(work, tests, bool(cover), 900)
+            outcome, failed, _ = run_tests(work, tests, bool(cover), 900)
         finally:
             with lock:
                 free.append(work)
@@ -890,8 +1026,10 @@ DECIDED = ("killed", "survived", "timeout")  # outcomes a rerun of the command k
 
 
 def row_key(row: dict) -> tuple:
-    """A mutant's identity in the results: its target, line, operator and mutated line."""
-    return row["target"], row["line"], row["models"], row["mutated"]
+    """A mutant's identity in the results: target, function, line text, its occurrence in the
+    function, operator and mutated text (a row saved before these were recorded: "" and 0)."""
+    fields = row["target"], row.get("function", ""), row["original"], row.get("occurrence", 0)
+    return *fields, row["models"], row["mutated"]
 
 
 def results_path(out: Path, target: str, kind: str) -> Path:
@@ -918,18 +1056,29 @@ def read_results(path: Path) -> dict | None:
     return {"population": population, "rows": list(rows.values())}
 
 
-def start_results(path: Path, current: set) -> set:
-    """The results file with the target's mutant count first and the decided rows of its current
-    mutants kept (a row of code since changed is dropped), rewritten atomically; returns their
-    keys, which this run skips."""
+def start_results(path: Path, current: dict, prune: bool = False) -> set:
+    """The results file rewritten atomically with the target's mutant count first and every
+    decided row it held (with `prune`, only those of mutants the code still has; each dropped row
+    printed); returns the keys of the rows that are current (`current`: key -> source hash of the
+    target's mutants), which this run skips. It never writes fewer decided rows than it read,
+    unless pruning."""
     saved, population = read_results(path) or {"rows": []}, len(current)
-    kept = [r for r in saved["rows"] if r["outcome"] in DECIDED and row_key(r) in current]
+    decided = [r for r in saved["rows"] if r["outcome"] in DECIDED]
+    kept = [r for r in decided if not prune or row_key(r) in current]
+    for r in decided:
+        if r not in kept:
+            print(
+                f"[mutation] pruned {r['target']}: {r.get('function', '?')}: {r['original']!r} "
+                f"{r['models']} -> {r['mutated']!r}"
+            )
+    if len(kept) < len(decided) and not prune:
+        raise SystemExit(f"error: {path} would lose decided rows")  # no command may
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [json.dumps({"population": population}), *map(json.dumps, kept)]
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text("".join(f"{line}\n" for line in lines))
     os.replace(tmp, path)
-    return {row_key(r) for r in kept}
+    return {row_key(r) for r in kept if current.get(row_key(r)) == r.get("source_hash")}
 
 
 def append_result(path: Path, mutant: Mutant) -> None:
@@ -958,8 +1107,8 @@ def counts(rows: list[dict]) -> tuple[int, int, int]:
 
 
 def catalogue_cell(saved: dict | None) -> str:
-    if saved is None:
-        return "not run"
+    if saved is None or not saved["rows"]:
+        return "not run" + (f" ({saved['stale']} stale)" if saved and saved.get("stale") else "")
     killed, equivalent, _ = counts(saved["rows"])
     return f"{killed}/{len(saved['rows'])} killed" + (
         f", {equivalent} equivalent" * (equivalent > 0)
@@ -969,7 +1118,8 @@ def catalogue_cell(saved: dict | None) -> str:
 def tool_cells(saved: dict | None) -> list[str]:
     """tested / all, killed, equivalent, survived, the score (its 95% interval when sampled)."""
     if saved is None or not saved["rows"]:
-        return ["not run"] * 5
+        stale = f" ({saved['stale']} stale)" if saved and saved.get("stale") else ""
+        return [f"not run{stale}"] + ["-"] * 4
     rows, population = saved["rows"], saved["population"]
     killed, equivalent, survived = counts(rows)
     share = (killed + equivalent) / max(len(rows), 1)
@@ -992,15 +1142,17 @@ def killers(rows: list[dict]) -> str:
 
 
 def load(out: Path) -> dict:
-    """target-kind -> saved results, each survivor's reason from mutants.yaml as it stands."""
+    """target-kind -> saved results: only the rows current at the code as it stands (`rows`),
+    each survivor's reason from mutants.yaml as it stands, and how many rows are stale."""
     fields = {f.name for f in dataclasses.fields(Mutant)}
     results = {}
     for p in sorted(out.glob("*.jsonl")):
         saved = read_results(p)
-        for r in saved["rows"]:
+        rows = [r for r in saved["rows"] if r["target"] in TESTS and is_current(r)]
+        for r in rows:
             survivor = Mutant(**{k: v for k, v in r.items() if k in fields})
             r["equivalent"] = equivalent_reason(survivor) if r["outcome"] == "survived" else None
-        results[p.stem] = saved
+        results[p.stem] = {**saved, "rows": rows, "stale": len(saved["rows"]) - len(rows)}
     return results
 
 
@@ -1047,7 +1199,7 @@ def table(out: Path) -> str:
             if r["outcome"] != "survived":
                 continue
             mutated = cell(r["mutated"])
-            note = listed("survivors").get((target, r["original"], r["models"], r["mutated"]))
+            note = listed("survivors").get(row_key(r))
             reason = r.get("equivalent") or (
                 f"**survived**: {note['note']}"
                 if note
@@ -1060,9 +1212,10 @@ def table(out: Path) -> str:
 def write_table(out: Path) -> None:
     """Replace the table between docs/testing.md's markers with the saved results' table; name
     every equivalence entry that matches no survivor."""
-    for entry in unmatched_entries(load(out)):
+    for entry in unmatched_entries(CATALOGUE.read_text()):
         print(
-            f"[mutation] mutants.yaml entry matches no survivor: {entry['file']}: {entry['line']}"
+            f"[mutation] mutants.yaml entry names no current mutant: {entry['file']}: "
+            f"{entry.get('function', '?')}: {entry['line']}"
         )
     begin, end = "<!-- mutation table: begin -->", "<!-- mutation table: end -->"
     text = DOCS.read_text()
@@ -1076,8 +1229,9 @@ def mutant_fields(row: dict) -> dict:
     return {k: v for k, v in row.items() if k in names}
 
 
-def chosen_mutants(opts: Options) -> dict[str, tuple[list[Mutant], int]]:
-    """target -> (its mutants to test, the keys of all it has): the sample, or a rerun's."""
+def chosen_mutants(opts: Options) -> dict[str, tuple[list[Mutant], dict]]:
+    """target -> (its mutants to test, the key -> source hash of all it has): the sample, or a
+    rerun's."""
     make = catalogue_mutants if opts.kind == "catalogue" else tool_mutants
     chosen = {}
     for target in opts.targets:
@@ -1093,8 +1247,8 @@ def chosen_mutants(opts: Options) -> dict[str, tuple[list[Mutant], int]]:
                     r["outcome"] == "survived" and equivalent_reason(Mutant(**mutant_fields(r)))
                 )
             }
-            mutants = [m for m in every if row_key(asdict(m)) in keep]
-        chosen[target] = (mutants, {row_key(asdict(m)) for m in every})
+            mutants = [m for m in every if mutant_key(m) in keep]
+        chosen[target] = (mutants, {mutant_key(m): m.source_hash for m in every})
     return chosen
 
 
@@ -1110,10 +1264,10 @@ def main(opts: Options) -> None:
         paths, todo = {}, []
         for target, (ms, current) in chosen.items():
             paths[target] = results_path(out, target, opts.kind)
-            decided = start_results(paths[target], current)
+            decided = start_results(paths[target], current, opts.prune)
             if opts.rerun:  # a rerun tests its mutants again; their new lines replace the old
                 decided = set()
-            left = [m for m in ms if row_key(asdict(m)) not in decided]
+            left = [m for m in ms if mutant_key(m) not in decided]
             print(f"[mutation] {target}: {len(ms) - len(left)} of {len(ms)} already decided")
             todo += left
         print(f"[mutation] {len(todo)} {opts.kind} mutants to test of {', '.join(opts.targets)}")

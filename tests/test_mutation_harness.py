@@ -1,6 +1,7 @@
 """mutation/mutation.py's own arithmetic: the sample, its interval, shared-block mutants and which
 tests a mutant runs."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -108,12 +109,14 @@ def test_a_test_no_longer_in_the_suite_leaves_every_line_of_the_map():
 def test_results_are_read_last_line_wins_and_a_cut_last_line_is_dropped(tmp_path):
     """A results file: the count first, then a line per decided mutant; a --rerun's later line
     replaces the earlier one; a last line cut short by an interrupted write is dropped; a new run
-    keeps only the decided rows of mutants the target still has."""
+    keeps every decided row (a harness error is tried again) and skips the current ones."""
     path = tmp_path / "kit.records-tool.jsonl"
     a, b, c = (mutation.Mutant("kit.records", "tool", i, "x", f"y{i}", "op") for i in (1, 2, 3))
+    for m in (a, b, c):
+        m.function, m.source_hash = "f", "h"
     a.outcome, b.outcome, c.outcome = "survived", "killed", "error"
-    keys = {mutation.row_key(mutation.asdict(m)) for m in (a, b, c)}
-    assert mutation.start_results(path, keys) == set()
+    current = {mutation.mutant_key(m): "h" for m in (a, b, c)}
+    assert mutation.start_results(path, current) == set()
     for m in (a, b, c):
         mutation.append_result(path, m)
     a.outcome = "killed"  # its rerun
@@ -126,11 +129,72 @@ def test_results_are_read_last_line_wins_and_a_cut_last_line_is_dropped(tmp_path
         (2, "killed"),
         (3, "error"),
     }
-    still = keys - {mutation.row_key(mutation.asdict(b))}  # b's line has since changed
+    still = {**current, mutation.mutant_key(b): "changed"}  # b's function has since changed
     decided = mutation.start_results(path, still)
-    assert decided == {mutation.row_key(mutation.asdict(a))}  # the error is tried again
-    assert [r["line"] for r in mutation.read_results(path)["rows"]] == [1]
-    assert mutation.read_results(path)["population"] == 2
+    assert decided == {mutation.mutant_key(a)}  # b is retested, the error tried again
+    assert [r["line"] for r in mutation.read_results(path)["rows"]] == [1, 2]  # b kept
+
+
+SOURCE = """def first(x):
+    y = x + 1
+    return y
+
+
+class Second:
+    def method(self, x):
+        y = x + 1
+        y = x + 1
+        return y * y
+"""
+
+
+def test_a_mutant_is_named_by_its_function_and_its_result_survives_an_edit_elsewhere():
+    """A mutant's identity is its function, its line's text and that text's occurrence in the
+    function, not its line number; its function's source hash changes only when that function
+    does. A line added to `first` moves `Second.method`'s lines but keeps their names and hashes;
+    an edit inside `Second.method` changes its hash, so its results are retested."""
+
+    def named(source, line):
+        m = mutation.Mutant("bc", "tool", line, source.splitlines()[line - 1].strip(), "", "op")
+        m = mutation.identify(m, source)
+        return m.function, m.occurrence, m.source_hash
+
+    second = named(SOURCE, 9)
+    assert second[:2] == ("Second.method", 1) and named(SOURCE, 8)[:2] == ("Second.method", 0)
+    assert named(SOURCE, 2)[:2] == ("first", 0) and named(SOURCE, 2)[2] != second[2]
+    moved = SOURCE.replace("    y = x + 1\n    return y", "    y = x + 1\n    y = y\n    return y")
+    assert named(moved, 10) == second  # the same mutant, its result still current
+    edited = SOURCE.replace("return y * y", "return y + y")
+    assert named(edited, 9)[:2] == second[:2] and named(edited, 9)[2] != second[2]
+
+
+def test_a_rerun_on_a_moved_line_loses_nothing_and_only_pruning_drops_rows(tmp_path, capsys):
+    """bc's catalogue results saved with their lines one further down (as before an edit above
+    them) and a row of the old form (no function): the plain run skips the moved rows (they are
+    current) and keeps the old one; a --rerun of the survivors selects them by name and writes no
+    fewer rows; only --prune drops the old row, naming it."""
+    mutants = mutation.catalogue_mutants("bc")
+    path = mutation.results_path(tmp_path, "bc", "catalogue")
+    rows = []
+    for m in mutants:
+        row = {**mutation.asdict(m), "line": m.line + 1, "outcome": "survived", "tests": "1/1"}
+        rows.append({k: v for k, v in row.items() if k != "edits"})
+    old = {**rows[0], "function": "", "occurrence": 0, "source_hash": "", "mutated": "old"}
+    path.write_text("\n".join(map(json.dumps, [{"population": len(rows)}, *rows, old])) + "\n")
+    current = {mutation.mutant_key(m): m.source_hash for m in mutants}
+    assert mutation.start_results(path, current) == set(current)  # every moved row is current
+    assert len(mutation.read_results(path)["rows"]) == len(rows) + 1  # the old one kept
+    opts = mutation.Options(targets=("bc",), rerun=str(tmp_path))
+    rerun = mutation.chosen_mutants(opts)["bc"][0]
+    assert {mutation.mutant_key(m) for m in rerun} == set(current)
+    mutation.start_results(path, current)
+    assert len(mutation.read_results(path)["rows"]) == len(rows) + 1
+    loaded = mutation.load(tmp_path)["bc-catalogue"]
+    assert len(loaded["rows"]) == len(rows) and loaded["stale"] == 1  # the table counts current
+    mutation.start_results(path, current, prune=True)
+    assert len(mutation.read_results(path)["rows"]) == len(rows)
+    pruned = [line for line in capsys.readouterr().out.splitlines() if "pruned" in line]
+    assert len(pruned) == 1 and pruned[0].endswith("-> 'old'")  # the one row pruned, named
 
 
 @pytest.mark.slow
@@ -213,26 +277,78 @@ def test_a_mutant_that_does_not_compile_is_killed_without_running_tests(tmp_path
     assert not mutation.not_compiling({"notes.md": "{*", "a.py": "x = {**({}), 'k': 1}\n"})
 
 
-def test_every_equivalence_entry_names_one_saved_survivor_and_every_catalogue_entry_a_line():
-    """mutants.yaml's `equivalent` entries each name a survivor in mutation/results exactly (none
-    matches no mutant), and each catalogue entry finds its text on exactly one line of its
-    target as the code stands."""
-    results = mutation.load(REPO / "mutation" / "results")
-    assert mutation.unmatched_entries(results) == []
-    keys = list(mutation.listed("equivalent"))
-    assert keys and len(keys) == len(set(keys)) and all("*" not in k[0] for k in keys)
+BAD = """equivalent:
+  - {file: "bc", function: "create_state", line: "params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))", operator: "NumberReplacer", mutated: "x", reason: "r"}
+  - {file: "bc", function: "create_state", line: "params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))", operator: "NumberReplacer", mutated: "x", reason: "again"}
+  - {file: "bc", function: "make_act", line: "params = actor.init(rng_actor, jnp.zeros((1, obs_dim)))", operator: "NumberReplacer", mutated: "x", reason: "r"}
+"""  # noqa: E501
+
+
+def test_every_entry_names_one_current_line_and_no_two_entries_the_same_mutant():
+    """mutants.yaml's raw entries: no two name the same mutant, and each names its function, line
+    and occurrence as the code stands; each catalogue entry finds its text on exactly one line.
+    Both checks fail on a catalogue holding a repeated entry and one whose function does not
+    hold its line."""
+    text = mutation.CATALOGUE.read_text()
+    for section in ("equivalent", "survivors"):
+        assert mutation.duplicate_entries(text, section) == []
+        assert mutation.entries_without_a_line(text, section) == []
+    assert len(mutation.duplicate_entries(BAD, "equivalent")) == 1
+    assert [e["function"] for e in mutation.entries_without_a_line(BAD)] == ["make_act"]
     for target in mutation.TARGETS:
         mutation.catalogue_mutants(target)  # raises if an entry's text is not on exactly one line
 
 
+@pytest.mark.slow
+def test_every_equivalence_entry_names_a_mutant_of_the_code_as_it_stands():
+    """Each entry is one of cosmic-ray's mutants of the current code (its mutated text too); an
+    entry whose mutated text no operator gives is named."""
+    pytest.importorskip("cosmic_ray")
+    text = mutation.CATALOGUE.read_text()
+    assert (
+        mutation.unmatched_entries(text) == []
+        and mutation.unmatched_entries(text, "survivors") == []
+    )
+    assert len(mutation.unmatched_entries(BAD)) == 3
+
+
 def test_a_survivor_is_excused_only_after_every_test_covering_its_line():
     """ran/covering whole; under --selection given the covering tests are unknown ("?"): not
-    excused, however many given tests it survived."""
+    excused, however many given tests it survived; a line no test runs (0/0) is never excused."""
     (key, entry), *_ = mutation.listed("equivalent").items()
-    target, original, models, mutated = key
+    target, function, original, occurrence, models, mutated = key
     survivor = mutation.Mutant(target, "tool", 1, original, mutated, models)
-    for tests, excused in (("3/3", True), ("2/3", False), ("0/1", False), ("2/?", False)):
+    survivor.function, survivor.occurrence = function, occurrence
+    for tests, excused in (
+        ("3/3", True),
+        ("2/3", False),
+        ("0/1", False),
+        ("2/?", False),
+        ("0/0", False),
+    ):
         survivor.tests = tests
         assert (mutation.equivalent_reason(survivor) == entry["reason"]) == excused, tests
     survivor.mutated += " "  # another mutant of the same line: not this entry's
     assert mutation.equivalent_reason(survivor) is None
+
+
+def test_tests_ran_are_what_pytest_reported_not_what_was_planned():
+    """A survivor's `ran` counts the tests pytest reported as passed: of a quick test and a slow
+    one planned for the fast tier, pytest runs one (the slow one is deselected), so ran/covering
+    would read 1/2 and the survivor would not be excused."""
+    here = "tests/test_mutation_harness.py::"
+    quick = here + "test_wilson_interval_of_a_proportion"
+    slow = here + "test_a_run_killed_midway_resumes_and_loses_only_the_mutants_in_flight"
+    assert mutation.run_tests(REPO, [quick, slow], True, 300) == ("survived", "", 1)
+
+
+def test_the_line_map_is_kept_compact_and_the_same_map_gives_the_same_bytes(tmp_path, monkeypatch):
+    """The map an excuse rests on is kept in the repository (mutation/line_map.json.gz, gzip with no
+    timestamp, sorted keys): written twice it is the same file, and it reads back as written."""
+    monkeypatch.setattr(mutation, "LINE_MAP", tmp_path / "line_map.json.gz")
+    table = {"tests": ["t::a", "t::b"], "seconds": [1.0, 2.0], "slow": [False, True]}
+    table["lines"] = {"algorithms/bc.py": {"12": [0, 1], "13": [-1]}}
+    mutation.write_line_map(table)
+    first = mutation.LINE_MAP.read_bytes()
+    mutation.write_line_map(dict(reversed(table.items())))
+    assert mutation.LINE_MAP.read_bytes() == first and mutation.read_line_map() == table
