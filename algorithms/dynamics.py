@@ -356,7 +356,7 @@ def dataset_statistics(model: WorldModel, data, seed: int = 0, chunk: int = 8192
     return float(disagreement.mean()), float(disagreement.max()), cross, float(data.reward.min())
 
 
-def keep_better(better, new, old, shared: bool = False):
+def keep_better(better, new, old, shared: bool):
     """Each member's parameters from `new` where it improved, else from `old`; shared log-variance
     bounds, one pair for every member, always from `new`."""
     kept = jax.tree.map(

@@ -116,7 +116,7 @@ class Ensemble(nn.Module):
     """`num` independent critics evaluated in one vmapped call: output (num, batch)."""
 
     hidden_dims: tuple[int, ...]
-    num: int = 2
+    num: int  # critics: every construction names the count
 
     @nn.compact
     def __call__(self, obs, action):

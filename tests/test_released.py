@@ -110,8 +110,9 @@ def test_released_rollout_steps_on_past_terminal_states_and_stores_every_step(
     name, pendulum_model, pendulum_random
 ):
     """--rollout_past_terminal True --rollout_buffer released, the released rollout: all batch x
-    length steps are stored, in step order, each starting where the one before ended, past the
-    predicted terminal states (and MOReL's halts) that end a rollout by default."""
+    length steps are stored, in step order, each starting where the one before ended and one
+    timestep later, past the predicted terminal states (and MOReL's halts) that end a rollout by
+    default."""
     settings = dict(rollout_buffer="released", rollout_past_terminal=True, rollout_length=10)
     module, args, data, state = released_state(name, pendulum_model, pendulum_random, **settings)
     after, nonfinite = jax.jit(lambda s, k: module.rollout(args, s, data, k))(
@@ -123,6 +124,9 @@ def test_released_rollout_steps_on_past_terminal_states_and_stores_every_step(
     )
     assert int(nonfinite) == 0 and rows.obs.any(-1).all()  # every row a stored step
     np.testing.assert_array_equal(rows.obs[1:], rows.next_obs[:-1])
+    # a model row's timestep: its start's in the dataset, then one more each step
+    np.testing.assert_array_equal(rows.timestep[1:], rows.timestep[:-1] + 1)
+    assert np.isin(rows.timestep[0], np.asarray(data.timestep)).all()
     assert rows.done[:-1].any()  # steps stored after a predicted terminal state
     if name == "morel":  # halted steps too, with the halt reward
         halted = rows.reward == float(state.model.min_reward + args.term_penalty_offset)
