@@ -3,6 +3,7 @@ worker still owes episodes, with the returns the vector-environment evaluation g
 
 import dataclasses
 import functools
+import os
 import subprocess
 import sys
 
@@ -212,6 +213,21 @@ def test_a_split_key_does_not_depend_on_how_many_keys_are_split():
     np.testing.assert_array_equal(jax.random.split(key, 1024), jax.random.split(key, 1025)[:1024])
 
 
+def test_the_loader_sets_partitionable_threefry_whatever_the_environment_says():
+    """JAX_THREEFRY_PARTITIONABLE=0 turns the mode off; a method file (through the loader it
+    imports) turns it back on, so its evaluation's key blocks are the same for every size."""
+    code = (
+        "import jax, numpy as np; from unifloral_kit.methods import load_method; "
+        "off = jax.config.jax_threefry_partitionable; load_method('bc'); "
+        "k = jax.random.PRNGKey(3); "
+        "same = np.array_equal(jax.random.split(k, 1024), jax.random.split(k, 1025)[:1024]); "
+        "print(off, jax.config.jax_threefry_partitionable, same)"
+    )
+    env = {**os.environ, "JAX_THREEFRY_PARTITIONABLE": "0", "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.split() == ["False", "True", "True"], out.stderr[-2000:]
+
+
 def test_every_evaluation_step_past_the_first_1024_gets_its_own_key(pendulum_random):
     """The shared `evaluate` splits 1024 keys at a time: step t gets key t % 1024 of the split of
     fold_in(PRNGKey(seed), t - t % 1024). Six episodes of a balancing policy at the 200-step limit
@@ -231,3 +247,43 @@ def test_every_evaluation_step_past_the_first_1024_gets_its_own_key(pendulum_ran
     rng = jax.random.PRNGKey(3)
     splits = [np.asarray(jax.random.split(jax.random.fold_in(rng, t), 1024)) for t in (0, 1024)]
     np.testing.assert_array_equal(np.stack(seen), np.concatenate(splits)[:1200])
+
+
+def test_make_env_keeps_the_time_limit_without_the_checker_wrappers():
+    """What make_env promises: the dataset's environment with its time limit, and neither the
+    passive environment checker (which warns on an environment that breaks its own spaces) nor
+    the order-enforcing wrapper (which refuses a step before a reset)."""
+    from unifloral_kit.eval_envs import make_env
+
+    env, wrappers = make_env(gym.spec("InvertedPendulum-v5")), []
+    while isinstance(env, gym.Wrapper):
+        wrappers.append(type(env).__name__)
+        env = env.env
+    assert wrappers == ["TimeLimit"]
+
+
+def test_idle_environment_servers_are_closed_at_exit():
+    """An async evaluation's servers go back to the idle pool when it closes; at the interpreter's
+    exit every idle server is told to close its environments and is joined, so each has exited
+    (exit code 0) before multiprocessing would terminate it as a daemon."""
+    code = """
+import atexit
+import multiprocessing  # its own exit handler, registered first, runs last
+import gymnasium as gym
+servers = []
+atexit.register(lambda: print("exit codes", [p.exitcode for p in servers]))
+from unifloral_kit import eval_envs
+spec = gym.spec("InvertedPendulum-v5")
+space = gym.make(spec).action_space
+envs = eval_envs.EvalEnvs(spec, 2, space.low, space.high, backend="async")
+envs.reset([0, 1])
+envs.step([[0.0], [0.0]])
+envs.close()
+servers += [g.process for groups in eval_envs.IDLE.values() for g in groups]
+assert servers and all(p.is_alive() for p in servers)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    (line,) = [x for x in out.stdout.splitlines() if x.startswith("exit codes")]
+    codes = eval(line.removeprefix("exit codes"))
+    assert codes and all(c == 0 for c in codes), line

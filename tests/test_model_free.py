@@ -509,3 +509,25 @@ def test_the_critic_scores_several_actions_per_state_in_one_call(name):
     for k in range(4):
         one = jax.jit(critic.apply)(params, obs, actions[k])
         np.testing.assert_allclose(together[k], one, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", ENSEMBLES)
+def test_the_critics_and_iqls_value_take_inputs_of_any_leading_shape(name):
+    """Every axis a critic and IQL's value read is counted from the end (features -1, the output's
+    1 squeezed at -1, the state broadcast to the action's leading shape), so (2, 5, dim) inputs
+    give the (2, 5) outputs of the five-row calls stacked."""
+    method = load_method(name)
+    critic = method.Critic(hidden_dims=(8,))
+    r = np.random.default_rng(0)
+    obs, action = (jnp.asarray(r.normal(size=(2, 5, d)), jnp.float32) for d in (3, 2))
+    params = critic.init(jax.random.PRNGKey(0), obs[0], action[0])
+    q = critic.apply(params, obs, action)
+    assert q.shape == (2, 5)
+    rows = jnp.stack([critic.apply(params, obs[i], action[i]) for i in range(2)])
+    np.testing.assert_allclose(q, rows, rtol=1e-5, atol=1e-6)
+    if name == "iql":
+        value = method.Value((8,))
+        v_params = value.init(jax.random.PRNGKey(1), obs[0])
+        v = value.apply(v_params, obs)
+        assert v.shape == (2, 5)
+        np.testing.assert_allclose(v, jnp.stack([value.apply(v_params, o) for o in obs]), atol=1e-6)

@@ -430,3 +430,22 @@ def test_released_transitions_are_d4rls_qlearning_dataset(pendulum_mixed, tmp_pa
         header, _ = dyn.read_header(path)
         assert header["transitions"] == form and header["format"] == 2
         assert header["statistic_rows"] == min(count // 500, 1000) * 500
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "Ant-v5", "InvertedPendulum-v5"])
+def test_a_termination_rule_reads_next_observations_of_any_leading_shape(env_id):
+    """The rule reads the last axis (the observation's) only: (3, 40, obs_dim) next observations
+    give the terminations of the 120 rows one by one, in place."""
+    spec = gym.spec(env_id)
+    rule = dyn.termination_rule(spec)
+    obs_dim = gym.make(spec).observation_space.shape[0]
+    r = np.random.default_rng(1)
+    next_obs = (r.normal(size=(3, 40, obs_dim)) * [1.0, 0.3, *[1.0] * (obs_dim - 2)]).astype(
+        np.float32
+    )
+    next_obs[..., 0] += 1.0
+    done = np.asarray(dyn.terminated(rule, jnp.asarray(next_obs)))
+    rows = np.asarray(dyn.terminated(rule, jnp.asarray(next_obs.reshape(-1, obs_dim))))
+    assert done.shape == (3, 40)
+    np.testing.assert_array_equal(done.reshape(-1), rows)
+    assert rule["name"] == "never" or 0 < rows.mean() < 1  # both outcomes occur

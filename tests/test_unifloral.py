@@ -535,3 +535,15 @@ def test_released_unified_iql_critic_target_and_value_loss(hopper_random):
     _, ours = jax.jit(uni.make_train_step(default, data))(state, rng)
     assert abs(float(ours["critic_loss"]) - float(critic_loss)) > 1e-3 * abs(float(critic_loss))
     assert abs(float(ours["value_loss"]) - float(value_loss)) > 1e-3 * abs(float(value_loss))
+
+
+def test_the_gaussian_log_density_takes_actions_of_any_leading_shape():
+    """log N(x; mean, std) summed over the last axis (the action's): (2, 5, |A|) inputs give the
+    (2, 5) densities of the five-row calls, each the sum of the per-dimension normal log-densities
+    by hand."""
+    r = np.random.default_rng(0)
+    x, mean, log_std = (r.normal(size=(2, 5, 3)).astype(np.float32) for _ in range(3))
+    got = np.asarray(uni.gaussian_log_prob(x, mean, log_std))
+    by_hand = -0.5 * ((x - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
+    assert got.shape == (2, 5)
+    np.testing.assert_allclose(got, by_hand.sum(-1), rtol=1e-5)

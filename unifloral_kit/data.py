@@ -27,10 +27,16 @@ import sys
 from typing import NamedTuple
 
 import gymnasium as gym
+import jax
 import minari
 import numpy as np
 
 from unifloral_kit.eval_envs import Episodes, EvalEnvs
+
+# The evaluation's blocks of 1024 step keys rely on partitionable threefry (key i of a split into
+# n keys is the same for every n > i): set where every method file imports, whatever
+# JAX_THREEFRY_PARTITIONABLE says.
+jax.config.update("jax_threefry_partitionable", True)
 
 # gymnasium-robotics prints a notice about Adroit's rewards on import: shown for Adroit datasets
 # only.
