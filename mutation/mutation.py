@@ -1164,9 +1164,12 @@ def cell(code: str, width: int = 200) -> str:
     return code.replace("|", "\\|").replace("](", "] (")
 
 
-def table(out: Path) -> str:
-    """Per target: catalogue and tool scores; then every catalogue entry and every survivor."""
-    results = load(out)
+REPORT = Path(__file__).with_name("report.md")  # the per-mutant listings the table summarises
+
+
+def table(out: Path, results: dict | None = None) -> str:
+    """Per target: catalogue and tool scores, counting only the results current at the code."""
+    results = load(out) if results is None else results
     lines = [
         "| target | catalogue | tool: tested/all | killed | equivalent | survived | score | "
         "killed by (test file: kills) |",
@@ -1177,7 +1180,16 @@ def table(out: Path) -> str:
         rows = (catalogue or {"rows": []})["rows"] + (tool or {"rows": []})["rows"]
         cells = [catalogue_cell(catalogue), *tool_cells(tool), killers(rows)]
         lines.append(f"| {target} | {' | '.join(cells)} |")
-    lines += ["", "Catalogue (each mutant and the test that kills it):", ""]
+    return "\n".join(lines)
+
+
+def report(out: Path, results: dict | None = None) -> str:
+    """Every current catalogue mutant and the test that kills it, and every current survivor with
+    its reason (or none)."""
+    results = load(out) if results is None else results
+    lines = ["# Mutation results, mutant by mutant", ""]
+    lines += ["Written by `python mutation/mutation.py --table_only True` (docs/testing.md).", ""]
+    lines += ["Catalogue (each mutant and the test that kills it):", ""]
     lines += ["| target:line | mutated line | models | killed by |", "|---|---|---|---|"]
     for target in TARGETS:
         for r in results.get(f"{target}-catalogue", {"rows": []})["rows"]:
@@ -1209,18 +1221,47 @@ def table(out: Path) -> str:
     return "\n".join(lines)
 
 
+TABLE = "<!-- mutation table: begin -->", "<!-- mutation table: end -->"
+
+
+def commit() -> str:
+    """The commit the code stands at (with "+" when the work tree differs from it)."""
+    git = ["git", "-C", str(REPO)]
+    head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    dirty = subprocess.run(
+        [*git, "status", "--porcelain", "--", "algorithms", "unifloral_kit"],
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+    return head.stdout.strip() + ("+" if dirty else "")
+
+
+def documented_table() -> str:
+    """The table docs/testing.md holds between its markers, without its commit line."""
+    block = DOCS.read_text().split(TABLE[0])[1].split(TABLE[1])[0].strip("\n")
+    kept = [line for line in block.splitlines() if not line.startswith("Results current")]
+    return "\n".join(kept).strip("\n")
+
+
 def write_table(out: Path) -> None:
-    """Replace the table between docs/testing.md's markers with the saved results' table; name
-    every equivalence entry that matches no survivor."""
+    """Replace the table between docs/testing.md's markers with the saved results' table (and the
+    commit they are current at), write the per-mutant listings to mutation/report.md, and name
+    every equivalence entry that names no current mutant."""
     for entry in unmatched_entries(CATALOGUE.read_text()):
         print(
             f"[mutation] mutants.yaml entry names no current mutant: {entry['file']}: "
             f"{entry.get('function', '?')}: {entry['line']}"
         )
-    begin, end = "<!-- mutation table: begin -->", "<!-- mutation table: end -->"
-    text = DOCS.read_text()
-    head, rest = text.split(begin)
-    DOCS.write_text(f"{head}{begin}\n{table(out)}\n{end}{rest.split(end)[1]}")
+    results = load(out)
+    stamp = (
+        f"Results current at commit {commit()} (and at every later commit that leaves their "
+        "functions' sources unchanged); mutant by mutant: "
+        "[mutation/report.md](../mutation/report.md)."
+    )
+    head, rest = DOCS.read_text().split(TABLE[0])
+    tail = rest.split(TABLE[1])[1]
+    DOCS.write_text(f"{head}{TABLE[0]}\n{stamp}\n\n{table(out, results)}\n{TABLE[1]}{tail}")
+    REPORT.write_text(report(out, results) + "\n")
 
 
 def mutant_fields(row: dict) -> dict:

@@ -352,3 +352,13 @@ def test_the_line_map_is_kept_compact_and_the_same_map_gives_the_same_bytes(tmp_
     first = mutation.LINE_MAP.read_bytes()
     mutation.write_line_map(dict(reversed(table.items())))
     assert mutation.LINE_MAP.read_bytes() == first and mutation.read_line_map() == table
+
+
+def test_the_documented_table_is_what_the_saved_results_give_at_the_code_as_it_stands():
+    """docs/testing.md's table counts only results current at the code: rebuilt from
+    mutation/results it is the same table, so a row it claims that the saved results do not give
+    (a stale result counted, a result since lost) fails here; a changed cell does too."""
+    out = REPO / "mutation" / "results"
+    rebuilt = mutation.table(out, mutation.load(out))
+    assert mutation.documented_table() == rebuilt
+    assert mutation.documented_table() != rebuilt.replace("| bc |", "| bc | 5/5 killed |", 1)
