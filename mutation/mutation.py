@@ -1110,8 +1110,11 @@ def catalogue_cell(saved: dict | None) -> str:
     if saved is None or not saved["rows"]:
         return "not run" + (f" ({saved['stale']} stale)" if saved and saved.get("stale") else "")
     killed, equivalent, _ = counts(saved["rows"])
-    return f"{killed}/{len(saved['rows'])} killed" + (
-        f", {equivalent} equivalent" * (equivalent > 0)
+    left = saved["population"] - len(saved["rows"])  # not yet decided at this code
+    return (
+        f"{killed}/{len(saved['rows'])} killed"
+        + f", {equivalent} equivalent" * (equivalent > 0)
+        + f", {left} not yet run" * (left > 0)
     )
 
 
@@ -1315,12 +1318,13 @@ def main(opts: Options) -> None:
         test_mutants(todo, opts, lambda m: append_result(paths[m.target], m))
         for target, (ms, _) in chosen.items():
             saved = read_results(paths[target])
-            killed, equivalent, survived = counts(saved["rows"])
+            killed, equivalent, survived = counts([r for r in saved["rows"] if is_current(r)])
             mine = [m for m in todo if m.target == target]
             seconds = sum(m.seconds for m in mine) / max(len(mine), 1)
             print(
                 f"[mutation] {target} {opts.kind}: {killed} killed, {equivalent} equivalent, "
-                f"{survived} survived of {len(saved['rows'])} ({seconds:.1f} s a mutant)"
+                f"{survived} survived of {killed + equivalent + survived} current "
+                f"({seconds:.1f} s a mutant)"
             )
     if opts.table or opts.table_only:
         write_table(out)
