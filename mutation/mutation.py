@@ -1071,8 +1071,6 @@ def start_results(path: Path, current: dict, prune: bool = False) -> set:
                 f"[mutation] pruned {r['target']}: {r.get('function', '?')}: {r['original']!r} "
                 f"{r['models']} -> {r['mutated']!r}"
             )
-    if len(kept) < len(decided) and not prune:
-        raise SystemExit(f"error: {path} would lose decided rows")  # no command may
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [json.dumps({"population": population}), *map(json.dumps, kept)]
     tmp = path.with_name(f".{path.name}.tmp")

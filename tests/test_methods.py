@@ -290,14 +290,11 @@ def test_an_infinite_setting_is_no_divergence(pendulum_expert, tmp_path, capsys)
     file and in the runner."""
     uni = load_method("unifloral")
     small = dict(actor_hidden_dims=(8,), critic_hidden_dims=(8,), batch_size=8)
+    loop = chunked_bc(pendulum_expert, tmp_path, 200)  # the loops' tests' run, as unifloral's
+    shared = ("dataset", "num_updates", "eval_interval", "eval_episodes", "eval_workers")
+    run = {k: getattr(loop, k) for k in (*shared, "eval_final_episodes", "results_dir")}
     args = uni.Args(
-        dataset=pendulum_expert,
-        num_updates=200,
-        eval_interval=100,
-        eval_episodes=1,
-        eval_workers=1,
-        eval_final_episodes=1,
-        results_dir=str(tmp_path),
+        **run,
         awr_exp_adv_clip=float("inf"),
         noise_clip=float("inf"),
         **small,
