@@ -367,10 +367,10 @@ def action_gradients(apply_fn, params, obs, action):
 
 
 def ensemble_diversity(grads):
-    """EDAC eq. 4: sum over pairs i != j of <g_i, g_j> / (N - 1), batch mean; g unit-normalised."""
+    """EDAC eq. 4 on grads (N, ..., |A|): sum_{i != j} <g_i, g_j> / (N - 1), g unit, batch mean."""
     g = grads / (jnp.linalg.norm(grads, axis=-1, keepdims=True) + 1e-6)
     sum_all = (g.sum(0) ** 2).sum(-1)  # sum_ij <g_i, g_j> = |sum_i g_i|^2
-    return ((sum_all - (g**2).sum((0, 2))) / (g.shape[0] - 1)).mean()
+    return ((sum_all - (g**2).sum((0, -1))) / (g.shape[0] - 1)).mean()
 
 
 def policy_q(args, params, obs, action):

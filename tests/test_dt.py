@@ -298,6 +298,19 @@ def test_timesteps_past_the_embedding_share_its_last_entry():
     assert not np.allclose(actions(8), last, atol=1e-6)
 
 
+def test_a_last_only_block_computes_the_last_token_alone():
+    """With last_only, a block returns one token a sequence, (batch, 1, embed): the full block's
+    last output, its query attending to every token before it."""
+    block = dt.Block(embed_dim=16, num_heads=2, dropout=0.0)
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 6, 16)), jnp.float32)
+    mask = jnp.tril(jnp.ones((6, 6), bool))[None, None]
+    params = block.init(jax.random.PRNGKey(0), x, mask, True)
+    full = block.apply(params, x, mask, True)
+    last = block.apply(params, x, mask, True, last_only=True)
+    assert last.shape == (2, 1, 16)
+    np.testing.assert_allclose(last[:, 0], full[:, -1], rtol=1e-5, atol=1e-6)
+
+
 def test_attention_dropout_draws_each_sequences_own_mask():
     """Dropout on the attention weights is drawn per sequence (not one mask for the batch): two
     copies of a sequence get different attention outputs in training."""

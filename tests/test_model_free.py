@@ -158,6 +158,16 @@ def test_edac_diversity_equals_brute_force_pairwise_computation():
     np.testing.assert_allclose(edac.ensemble_diversity(grads), expected, rtol=1e-4)
 
 
+@pytest.mark.parametrize("name", ["edac", "unifloral"])
+def test_edac_diversity_averages_over_every_leading_batch_axis(name):
+    """grads (N, 2, 5, |A|) give the diversity of the same ten rows as one (N, 10, |A|) batch."""
+    grads = jnp.asarray(np.random.default_rng(1).normal(size=(4, 2, 5, 3)), jnp.float32)
+    diversity = load_method(name).ensemble_diversity
+    flat = diversity(grads.reshape(4, 10, 3))
+    np.testing.assert_allclose(diversity(grads), flat, rtol=1e-6)
+    np.testing.assert_allclose(diversity(grads[:, 0]), diversity(grads[:, :1]), rtol=1e-6)
+
+
 def test_cql_conservative_term_equals_numpy_and_passes_gradients():
     data = one_transition(seed=3)
     batch = jax.tree.map(lambda x: jnp.repeat(x, 3, axis=0), data)

@@ -270,7 +270,8 @@ def write_summary_table(rows_by_dataset, out_dir: Path, pulls=(1, 10, 100), iqm=
     one column per budget: the interquartile mean over the datasets every method shares."""
     datasets = sorted(rows_by_dataset)
     labels = sorted({g.label for entries in rows_by_dataset.values() for g, *_ in entries})
-    columns = [(d, p) for d in datasets for p in pulls if p <= len(rows_by_dataset[d][0][1])]
+    covered = {d: min(len(mean) for _, mean, _, _ in rows_by_dataset[d]) for d in datasets}
+    columns = [(d, p) for d in datasets for p in pulls if p <= covered[d]]
     cells = {}
     for d, p in columns:
         for group, mean, low, high in rows_by_dataset[d]:
