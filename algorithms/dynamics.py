@@ -96,7 +96,7 @@ class WorldModel:
     min_reward: jax.Array  # the dataset's smallest reward
     member: Member = struct.field(pytree_node=False)
     termination: str = struct.field(pytree_node=False)  # JSON of the rule (see termination_rule)
-    disagreement_reward: bool = struct.field(pytree_node=False, default=False)
+    disagreement_reward: bool = struct.field(pytree_node=False)
 
     def predict(self, obs, action):
         """Every elite's Gaussian for the same inputs, in data units: mean and std, (elites, batch,

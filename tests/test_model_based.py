@@ -43,7 +43,8 @@ def elites_model(params, norm, elites):
     elite_params = jax.tree.map(lambda p: p[elites], params)
     zeros = (jnp.zeros(()),) * 4
     norm_arrays = (jnp.asarray(norm[k]) for k in norm)
-    return dyn.WorldModel(elite_params, *norm_arrays, *zeros, dyn.Member(4, 2, 64, "swish"), "")
+    member = dyn.Member(4, 2, 64, "swish")
+    return dyn.WorldModel(elite_params, *norm_arrays, *zeros, member, "", False)
 
 
 def linear_system(n=4000, seed=0):
@@ -301,6 +302,67 @@ def test_no_stored_transition_follows_a_predicted_terminal(pendulum_model, pendu
     np.testing.assert_array_equal(
         kept.done, np.asarray(dyn.terminated(rule, kept.next_obs), np.float32)
     )
+
+
+def test_a_prediction_is_each_elites_gaussian_in_data_units_for_inputs_of_any_leading_shape(
+    pendulum_model, pendulum_random
+):
+    """WorldModel.predict by hand: inputs standardised by the training statistics, each elite's
+    network, its mean and std mapped back to the targets' units; (2, 5, dim) inputs give the same
+    numbers as those ten rows in one batch. The targets' statistics are set away from the
+    released model's (mean 0, std 1), as MBPO's standardised targets have them."""
+    _, data, state = model_state(mopo, pendulum_model, pendulum_random)
+    model = state.model.replace(
+        out_mean=jnp.linspace(-1.0, 2.0, 5), out_std=jnp.linspace(0.5, 3.0, 5)
+    )
+    obs, action = np.asarray(data.obs[:10]), np.asarray(data.action[:10])
+    mean, std = model.predict(obs, action)
+    x = (np.concatenate([obs, action], 1) - model.in_mean) / model.in_std
+    for e in range(len(mean)):
+        elite = jax.tree.map(lambda p: p[e], model.params)
+        out, logvar = model.member.apply(elite, x)
+        np.testing.assert_allclose(mean[e], out * model.out_std + model.out_mean, rtol=1e-5)
+        np.testing.assert_allclose(std[e], np.exp(0.5 * logvar) * model.out_std, rtol=1e-5)
+    stacked = model.predict(obs.reshape(2, 5, 4), action.reshape(2, 5, 1))
+    for a, b in zip(stacked, (mean, std)):
+        np.testing.assert_allclose(np.asarray(a).reshape(b.shape), b, rtol=1e-6)
+
+
+def test_the_released_statistic_is_the_largest_distance_between_two_elite_predictions(
+    pendulum_model, pendulum_random
+):
+    """dataset_statistics on 700 rows in chunks of 256, by brute force: the released statistic is
+    the largest distance between any elite's predicted (change, reward) for one of the 500 rows
+    released_rows draws and any elite's for another; then the mean and maximum disagreement over
+    every row and the smallest reward."""
+    _, data, state = model_state(morel, pendulum_model, pendulum_random)
+    model, part = state.model, jax.tree.map(lambda x: np.asarray(x[:700]), data)
+    mean, largest, cross, min_reward = dyn.dataset_statistics(model, part, seed=3, chunk=256)
+    rows = dyn.released_rows(700, 3)
+    points = np.asarray(model.predict(part.obs[rows], part.action[rows])[0], np.float64)
+    points = points.reshape(-1, 5)  # (elites x 500 rows, change and reward)
+    squared = (points**2).sum(1)
+    gram = squared[:, None] + squared[None] - 2 * points @ points.T
+    assert len(rows) == 500 and cross == pytest.approx(np.sqrt(gram.max()), rel=1e-5)
+    disagreement = np.asarray(model.disagreement(model.predict(part.obs, part.action)[0]))
+    assert (mean, largest) == pytest.approx((disagreement.mean(), disagreement.max()), rel=1e-5)
+    assert min_reward == float(part.reward.min())
+
+
+def test_the_holdout_error_is_each_members_mean_squared_error_in_chunks_of_any_size():
+    """make_holdout_error on 80 rows, in one chunk and in chunks of 16 and 32 (the last one padded):
+    each member's mean squared error of its predicted mean, by hand, weighted by scale**2."""
+    r = np.random.default_rng(4)
+    x, y = (jnp.asarray(r.normal(size=(80, n)), jnp.float32) for n in (6, 5))
+    member = dyn.Member(5, 2, 16, "swish")
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    params = jax.vmap(lambda k: member.init(k, x[:1]))(keys)
+    scale = np.linspace(0.5, 2.0, 5)
+    mean = np.asarray(jax.vmap(member.apply, in_axes=(0, None))(params, x)[0])
+    by_hand = (((mean - np.asarray(y)) ** 2) * scale**2).mean((1, 2))
+    for chunk in (8192, 16, 32):
+        error = dyn.make_holdout_error(member, x, y, chunk=chunk, scale=scale)(params)
+        np.testing.assert_allclose(np.asarray(error), by_hand, rtol=1e-5)
 
 
 def test_morel_disagreement_is_zero_for_identical_members_and_positive_otherwise(
@@ -754,6 +816,33 @@ def test_rollout_rows_past_the_stored_count_are_zeros_and_non_finite_predictions
         broken, jax.random.PRNGKey(6)
     )
     assert int(after.buffer.sizes[0]) == 0 and int(dropped) == 200
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "module", [mopo, morel, combo, uni], ids=["mopo", "morel", "combo", "unifloral"]
+)
+def test_an_update_without_a_rollout_counts_no_dropped_model_step(
+    module, pendulum_model, pendulum_random
+):
+    """A train step's rollout_nonfinite metric, on a model whose every prediction is infinite: the
+    whole rollout batch on an update that rolls out (every second actor step) and 0 on the rest."""
+    args, data, state = rollout_state(
+        module,
+        pendulum_model,
+        pendulum_random,
+        rollout_batch_size=32,
+        rollout_length=2,
+        rollout_interval=2,
+    )
+    state = state._replace(model=state.model.replace(out_std=state.model.out_std * np.inf))
+    train_step = jax.jit(module.make_train_step(args, data))
+    counts, expected = [], []
+    for k in range(4):
+        expected.append(32 if int(state.actor.step) % 2 == 0 else 0)
+        state, metrics = train_step(state, jax.random.PRNGKey(k))
+        counts.append(int(metrics["rollout_nonfinite"]))
+    assert counts == expected and 0 in counts and 32 in counts, counts
 
 
 def test_the_batch_has_the_real_and_model_rows_real_ratio_asks_for(

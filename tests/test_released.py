@@ -199,7 +199,8 @@ def test_released_world_model_trains_in_raw_units_and_keeps_the_last_epoch():
     x = np.concatenate([data.obs, data.action], 1)
     member = dyn.Member(4, 2, 64, "relu")
     stats = [jnp.zeros(())] * 4
-    model = dyn.WorldModel(params, *(jnp.asarray(norm[k]) for k in norm), *stats, member, "")
+    norm_arrays = (jnp.asarray(norm[k]) for k in norm)
+    model = dyn.WorldModel(params, *norm_arrays, *stats, member, "", False)
     mean, std = model.predict(data.obs, data.action)
     raw_mean, raw_logvar = jax.vmap(member.apply, in_axes=(0, None))(params, x)
     np.testing.assert_allclose(mean, raw_mean, rtol=1e-6)
