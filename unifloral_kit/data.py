@@ -212,9 +212,8 @@ def qlearning_transitions(data: Transitions) -> Transitions:
     is the next row's, so a terminal step's is the next episode's first state; every time-limit
     step (an episode's last that did not terminate) and the last step are dropped; and the next
     action is the next kept row's (the released files' `roll(actions, -1)`)."""
-    last_of_episode = np.append(data.timestep[1:] == 0, True)
-    keep = ~(last_of_episode & (data.done == 0))
-    keep[-1] = False
+    ends_an_episode = data.timestep[1:] == 0  # the next row starts one
+    keep = np.append(~(ends_an_episode & (data.done[:-1] == 0)), False)  # the last: no next row
     data = data._replace(next_obs=np.roll(data.obs, -1, axis=0))
     kept = Transitions(*(x[keep] for x in data))
     return kept._replace(next_action=np.roll(kept.action, -1, axis=0))
