@@ -708,7 +708,9 @@ def line_map(rc: Path, merge: bool = False) -> None:
     tiers = [slow[t] for t in tests]
     table = {"tests": tests, "seconds": durations, "slow": tiers, "lines": lines}
     if merge:
-        table = merged_map(read_line_map(), table)
+        table, gone = pruned_map(merged_map(read_line_map(), table), collected_tests())
+        for test in gone:
+            print(f"[mutation] dropped from the map, no longer in the suite: {test}")
     write_line_map(table)
     print(f"[mutation] {len(table['tests'])} tests in {LINE_MAP.relative_to(REPO)}")
 
@@ -730,6 +732,20 @@ def merged_map(old: dict, new: dict) -> dict:
             found = {index[new["tests"][i]] if i >= 0 else -1 for i in ids}
             known[str(line)] = sorted(set(known.get(str(line), [])) | found)
     return old
+
+
+def pruned_map(cover: dict, present: set[str]) -> tuple[dict, list[str]]:
+    """The map without the tests renamed or removed since it was collected, the others'
+    indices renumbered (the import-time marker -1 stays), and the dropped tests' ids."""
+    kept = [i for i, test in enumerate(cover["tests"]) if test in present]
+    renumbered = {old: new for new, old in enumerate(kept)} | {-1: -1}
+    lines = {
+        path: {at: [renumbered[i] for i in ids if i in renumbered] for at, ids in by_line.items()}
+        for path, by_line in cover["lines"].items()
+    }
+    table = {key: [cover[key][i] for i in kept] for key in ("tests", "seconds", "slow")}
+    gone = sorted(set(cover["tests"]) - set(table["tests"]))
+    return {**table, "lines": lines}, gone
 
 
 @dataclass

@@ -72,9 +72,16 @@ class Command(NamedTuple):
     argv: list[str]
     comment: str  # the text after " # " on its line
     tested: bool  # in a ```bash tested block
+    nth: int = 1  # its occurrence among the doc's commands of the same text
 
     def __str__(self):
         return f"{self.doc.relative_to(REPO)}:{self.line}: {shlex.join(self.argv)}"
+
+    def test_id(self) -> str:
+        """The doc and the command, without its line: an edit elsewhere in the doc keeps the id
+        (the mutation harness's coverage map names tests by id); a repeat adds its occurrence."""
+        name = f"{self.doc.relative_to(REPO)}: {shlex.join(self.argv)}"
+        return name if self.nth == 1 else f"{name} ({self.nth})"
 
 
 def blocks(language: str):
@@ -87,7 +94,7 @@ def blocks(language: str):
 
 
 def commands() -> list[Command]:
-    out = []
+    out, seen = [], {}
     for doc, first, body, info in blocks("bash"):
         joined, start = "", first
         for i, raw in enumerate(body.splitlines()):
@@ -98,9 +105,9 @@ def commands() -> list[Command]:
             text, comment = (re.split(r"(?:^|\s+)#\s", joined.strip(), maxsplit=1) + [""])[:2]
             joined = ""
             for part in filter(None, (p.strip() for p in text.split("&&"))):
-                out.append(
-                    Command(doc, start, shlex.split(part), comment.strip(), "tested" in info)
-                )
+                argv = shlex.split(part)
+                nth = seen[doc, part] = seen.get((doc, part), 0) + 1
+                out.append(Command(doc, start, argv, comment.strip(), "tested" in info, nth))
     return out
 
 
@@ -213,7 +220,7 @@ def pytest_paths(args: list[str], config) -> list[str]:
 STATIC = [c for c in COMMANDS if c.argv[0] in ("python", "pip", "bash", "wandb")]
 
 
-@pytest.mark.parametrize("command", STATIC, ids=str)
+@pytest.mark.parametrize("command", STATIC, ids=Command.test_id)
 def test_every_command_of_the_docs_names_real_programs_flags_and_files(
     command, monkeypatch, request
 ):
@@ -265,7 +272,7 @@ def test_python_snippets_import_what_exists():
 DIFFS = [c for c in COMMANDS if c.argv[0] == "diff"]
 
 
-@pytest.mark.parametrize("command", DIFFS, ids=str)
+@pytest.mark.parametrize("command", DIFFS, ids=Command.test_id)
 def test_every_diff_count_quoted_is_the_files(command):
     parent, child = (Path(a).stem for a in command.argv[1:3])
     counts = re.findall(r"^(\d+)\b", command.comment)
@@ -330,7 +337,7 @@ RUN = [c for c in COMMANDS if c.tested and c.argv[0] == "python"]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("command", RUN, ids=str)
+@pytest.mark.parametrize("command", RUN, ids=Command.test_id)
 def test_tested_commands_run_and_start_quietly(command, docs_root, tmp_path):
     argv = command.argv
     assert argv[1].startswith("algorithms/"), (

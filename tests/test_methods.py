@@ -210,7 +210,7 @@ def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
 ):
     """The loops' arithmetic when the first non-finite loss is update 7 (0-based) of chunk 2 of
     100 updates: the run diverged at update 100 + 7 + 1 and, under --on_divergence stop, keeps
-    chunk 1's policy and evaluation. In the runner with two packed policies, policy 0 diverges
+    chunk 1's policy and evaluation and trains no chunk after chunk 2. In the runner with two packed policies, policy 0 diverges
     there and policy 1 trains on."""
     real, calls = bc.first_nonfinite, []
 
@@ -219,10 +219,13 @@ def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
         return 7 if len(calls) == hit else calls[-1]
 
     monkeypatch.setattr(bc, "first_nonfinite", seventh_of_the_second_chunk)
+    ready, trained = jax.block_until_ready, []  # the loop waits on each chunk it trains
+    monkeypatch.setattr(jax, "block_until_ready", lambda x: trained.append(1) or ready(x))
     args = dataclasses.replace(chunked_bc(pendulum_expert, tmp_path, 300), on_divergence="stop")
     hit = 2  # the file: one call a chunk
     rec = load_record(bc.main(args))
     assert rec.meta["diverged_at"] == 108 and len(rec.meta["history"]) == 1
+    assert len(trained) == 2  # chunk 3 is not trained
     assert "[bc] update 108 diverged; --on_divergence stop" in capsys.readouterr().out
     calls.clear()
     hit = 3  # the runner: one call a chunk for each policy still training

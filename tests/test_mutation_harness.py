@@ -97,13 +97,25 @@ def test_tests_added_to_the_map_join_the_lines_they_run():
 
 
 def test_a_test_no_longer_in_the_suite_leaves_every_line_of_the_map():
-    """A renamed test (a docs command's id carries its line number) is dropped from the lines it
-    ran and named; the import-time marker (-1) and the tests still present stay."""
+    """A renamed test is dropped from the lines it ran and named; the import-time marker (-1)
+    and the tests still present stay."""
     cover = {"tests": ["t::a", "t::old"], "seconds": [1.0, 2.0], "slow": [False, False]}
     cover["lines"] = {"f.py": {"3": [-1, 0, 1], "4": [1]}}
     kept, gone = mutation.without_missing(cover, {"t::a", "t::new"})
     assert gone == ["t::old"] and kept["lines"] == {"f.py": {"3": [-1, 0], "4": []}}
     assert kept["tests"] == cover["tests"]  # indices stay valid
+
+
+def test_collecting_new_tests_drops_the_renamed_ones_from_the_map():
+    """After --collect_tests the map holds only tests the suite has: a renamed test's index
+    leaves every line, the later tests' indices shift down with their seconds and tiers, and the
+    import-time marker stays."""
+    cover = {"tests": ["t::a", "t::old", "t::c"], "seconds": [1.0, 2.0, 3.0]}
+    cover |= {"slow": [False, True, True], "lines": {"f.py": {"3": [-1, 0, 1, 2], "4": [1]}}}
+    table, gone = mutation.pruned_map(cover, {"t::a", "t::c", "t::new"})
+    assert gone == ["t::old"] and table["tests"] == ["t::a", "t::c"]
+    assert table["seconds"] == [1.0, 3.0] and table["slow"] == [False, True]
+    assert table["lines"] == {"f.py": {"3": [-1, 0, 1], "4": []}}
 
 
 def test_results_are_read_last_line_wins_and_a_cut_last_line_is_dropped(tmp_path):
