@@ -66,6 +66,7 @@ import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from difflib import SequenceMatcher
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -306,7 +307,8 @@ class Options:
     rerun: str | None = None  # only mutants saved in this results folder whose outcome ...
     rerun_if: str = "^survived"  # ... matches this regex ("killed tests/test_terms": by that file)
     prune: bool = False  # drop saved rows of mutants the code no longer has (each printed)
-    # (a survivor mutants.yaml lists as equivalent is not rerun)
+    # (a survivor mutants.yaml lists as equivalent is not rerun, unless:)
+    rerun_excused: bool = False  # with --rerun: the excused too (after a new map, their tests)
 
 
 @dataclass
@@ -669,10 +671,52 @@ def collect(workers: int, only: tuple[str, ...] = ()) -> None:
 
 
 def read_line_map() -> dict:
-    """The map LINE_MAP holds: tests, their seconds and tiers, and path -> line -> test indices."""
+    """The map LINE_MAP holds (tests, their seconds and tiers, and path -> line -> test
+    indices), its lines moved to the files as they stand (`realigned`)."""
     if not LINE_MAP.exists():
         raise SystemExit("error: no coverage map: run `mutation/mutation.py --collect True`")
-    return json.loads(gzip.decompress(LINE_MAP.read_bytes()))
+    return realigned(json.loads(gzip.decompress(LINE_MAP.read_bytes())))
+
+
+def line_hashes(text: str) -> list[str]:
+    """A short hash of each line of a file: what the map keeps of the files it measured."""
+    return [hashlib.blake2s(line.encode(), digest_size=4).hexdigest() for line in text.splitlines()]
+
+
+def file_text(path: str) -> str:
+    """A repository file's text ("" for a file removed since)."""
+    return (REPO / path).read_text() if (REPO / path).exists() else ""
+
+
+def realigned(cover: dict, text_of=file_text) -> dict:
+    """The map with each file's lines moved to where they stand now: a line the file still has,
+    unchanged, keeps its tests at its new number (matched by the file's line hashes at
+    collection, as a diff would); a line added or edited since is under `unknown`, run by the
+    tests of the nearest measured lines before and after it, and which tests cover it is not
+    known (its survivor is not excused, and never reported as run by no test)."""
+    lines, unknown = {}, {path: set(at) for path, at in cover.get("unknown", {}).items()}
+    for path, by_line in cover["lines"].items():
+        then = cover.get("sources", {}).get(path)
+        now = line_hashes(text_of(path)) if then is not None else None
+        if then is None or then == now:
+            lines[path] = by_line
+            continue
+        moved = {}
+        for a, b, size in SequenceMatcher(None, then, now, autojunk=False).get_matching_blocks():
+            moved.update({a + k + 1: b + k + 1 for k in range(size)})
+        kept = {moved[int(at)]: ids for at, ids in by_line.items() if int(at) in moved}
+        was = {moved[at] for at in unknown.get(path, ()) if at in moved}
+        edited = set(range(1, len(now) + 1)) - set(moved.values()) | was
+        measured = sorted(kept)
+        for at in edited:  # the tests of its measured neighbours
+            before = [m for m in measured if m < at][-1:]
+            after = [m for m in measured if m > at][:1]
+            kept[at] = sorted({i for m in before + after for i in kept[m]})
+        lines[path] = {str(at): ids for at, ids in sorted(kept.items())}
+        unknown[path] = edited
+    out = {key: value for key, value in cover.items() if key != "unknown"} | {"lines": lines}
+    unknown = {path: sorted(at) for path, at in unknown.items() if at}
+    return out | ({"unknown": unknown} if unknown else {})
 
 
 def write_line_map(table: dict) -> None:
@@ -711,6 +755,8 @@ def line_map(rc: Path, merge: bool = False) -> None:
         table, gone = pruned_map(merged_map(read_line_map(), table), collected_tests())
         for test in gone:
             print(f"[mutation] dropped from the map, no longer in the suite: {test}")
+    # each measured file as it was measured, so that a later edit moves the lines (`realigned`)
+    table["sources"] = {path: line_hashes((REPO / path).read_text()) for path in table["lines"]}
     write_line_map(table)
     print(f"[mutation] {len(table['tests'])} tests in {LINE_MAP.relative_to(REPO)}")
 
@@ -745,7 +791,7 @@ def pruned_map(cover: dict, present: set[str]) -> tuple[dict, list[str]]:
     }
     table = {key: [cover[key][i] for i in kept] for key in ("tests", "seconds", "slow")}
     gone = sorted(set(cover["tests"]) - set(table["tests"]))
-    return {**table, "lines": lines}, gone
+    return {**cover, **table, "lines": lines}, gone
 
 
 @dataclass
@@ -805,10 +851,11 @@ def plan(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> Plan:
         return Plan([], list(opts.tests), (0.0, 0.0), -1)
     if cover is None:  # --selection curated: one run of TESTS, in its own order
         return Plan([], curated(mutant.target, work, opts.learning_tests), (0.0, 0.0), 0)
-    found = set()
+    found, edited = set(), False
     for path, line in locations(mutant.target, mutant.line):
         found |= set(cover["lines"].get(path, {}).get(str(line), []))
-    if not found:
+        edited = edited or line in cover.get("unknown", {}).get(path, ())
+    if not found and not edited:
         return Plan([], [], (0.0, 0.0), 0, "no test runs this line")
     named = sorted(i for i in found if i >= 0)
     if not named or mutant.line in import_time_lines(target_text(mutant.target)):
@@ -825,7 +872,8 @@ def plan(mutant: Mutant, cover: dict | None, opts: Options, work: Path) -> Plan:
     slow = within_budget(tiers[True], opts.budget_s) if opts.learning_tests else []
     estimate = (sum(s for s, _ in fast), sum(s for s, _ in slow))
     note = "" if fast or slow else "only slow tests run this line (not run: --learning_tests)"
-    return Plan([t for _, t in fast], [t for _, t in slow], estimate, len(named), note)
+    covering = -1 if edited else len(named)  # a line edited since the map: not known
+    return Plan([t for _, t in fast], [t for _, t in slow], estimate, covering, note)
 
 
 def run_tests(work: Path, tests: list[str], fast: bool, timeout_s: float) -> tuple[str, str, int]:
@@ -1302,7 +1350,9 @@ def chosen_mutants(opts: Options) -> dict[str, tuple[list[Mutant], dict]]:
                 for r in (saved or {"rows": []})["rows"]
                 if re.search(opts.rerun_if, f"{r['outcome']} {r['killed_by']}")
                 and not (
-                    r["outcome"] == "survived" and equivalent_reason(Mutant(**mutant_fields(r)))
+                    r["outcome"] == "survived"
+                    and equivalent_reason(Mutant(**mutant_fields(r)))
+                    and not opts.rerun_excused
                 )
             }
             mutants = [m for m in every if mutant_key(m) in keep]

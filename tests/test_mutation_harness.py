@@ -55,7 +55,9 @@ def test_a_shared_block_mutant_is_written_into_every_file_that_holds_the_block()
 
 def test_a_mutant_runs_the_tests_that_run_its_line_fastest_first_within_the_budget():
     """Fast tier first, fastest first, within --budget_s; the slow tier with --learning_tests; a
-    line run at import (here an import) also runs the target's own tests (TESTS)."""
+    line run at import (here an import) also runs the target's own tests (TESTS); a line edited
+    since the map was collected has its covering tests unknown, and no measured test runs the
+    target's own."""
     bc_lines = (REPO / "algorithms/bc.py").read_text().splitlines()
     body = 1 + next(i for i, line in enumerate(bc_lines) if "return State(state.actor" in line)
     imported = 1 + bc_lines.index("import jax")
@@ -80,6 +82,9 @@ def test_a_mutant_runs_the_tests_that_run_its_line_fastest_first_within_the_budg
     opts.learning_tests = True
     assert plan(body).slow == ["tests/test_b.py::learn"]
     assert plan(body + 1000).note == "no test runs this line"
+    cover["unknown"] = {"algorithms/bc.py": [body, body + 1000]}  # edited since the map
+    assert plan(body).covering == -1 and plan(body).fast == ["tests/test_a.py::fast"]
+    assert plan(body + 1000).note == "" and plan(body + 1000).fast == [defaults]
 
 
 def test_tests_added_to_the_map_join_the_lines_they_run():
@@ -104,6 +109,27 @@ def test_a_test_no_longer_in_the_suite_leaves_every_line_of_the_map():
     kept, gone = mutation.without_missing(cover, {"t::a", "t::new"})
     assert gone == ["t::old"] and kept["lines"] == {"f.py": {"3": [-1, 0], "4": []}}
     assert kept["tests"] == cover["tests"]  # indices stay valid
+
+
+def test_an_edit_moves_the_maps_lines_and_leaves_the_edited_ones_unknown(tmp_path):
+    """The map keeps a hash of every line it measured: after a line is inserted above, the lines
+    below keep their tests at their new numbers; the inserted line and an edited one run their
+    measured neighbours' tests, with the tests covering them unknown (never excused, never "no
+    test runs this line"), and stay unknown when the map is written and read again."""
+    then = ["a = 1", "b = 2", "if b:", "    c = 3"]
+    now = ["a = 1", "x = 9", "b = 2", "if b:", "    c = 4"]
+    cover = {"tests": ["t::a", "t::b", "t::c"], "seconds": [1.0, 2.0, 3.0]}
+    cover |= {"slow": [False] * 3, "lines": {"f.py": {"1": [0], "2": [1], "3": [1], "4": [2]}}}
+    cover["sources"] = {"f.py": mutation.line_hashes("\n".join(then))}
+    moved = mutation.realigned(cover, lambda path: "\n".join(now))
+    assert moved["lines"]["f.py"] == {"1": [0], "2": [0, 1], "3": [1], "4": [1], "5": [1]}
+    assert moved["unknown"] == {"f.py": [2, 5]}
+    assert mutation.realigned(cover, lambda path: "\n".join(then))["lines"] == cover["lines"]
+    again = mutation.realigned(
+        {**moved, "sources": {"f.py": mutation.line_hashes("\n".join(now))}},
+        lambda path: "\n".join(now),
+    )
+    assert again["unknown"] == {"f.py": [2, 5]}
 
 
 def test_collecting_new_tests_drops_the_renamed_ones_from_the_map():
