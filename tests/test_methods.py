@@ -210,8 +210,8 @@ def test_a_divergence_is_counted_from_the_updates_before_its_chunk(
 ):
     """The loops' arithmetic when the first non-finite loss is update 7 (0-based) of chunk 2 of
     100 updates: the run diverged at update 100 + 7 + 1 and, under --on_divergence stop, keeps
-    chunk 1's policy and evaluation and trains no chunk after chunk 2. In the runner with two packed policies, policy 0 diverges
-    there and policy 1 trains on."""
+    chunk 1's policy and evaluation and trains no chunk after chunk 2. In the runner with two
+    packed policies, policy 0 diverges there and policy 1 trains on."""
     real, calls = bc.first_nonfinite, []
 
     def seventh_of_the_second_chunk(metrics, finite):

@@ -2,6 +2,7 @@
 writes its single run's record."""
 
 import dataclasses
+import os
 import signal
 import subprocess
 import sys
@@ -240,6 +241,11 @@ def test_eval_backend_runs_the_environments_where_asked(
     assert chosen.vector_backend == expected
 
 
+# Python's own buffering of a pipe, whatever the caller's environment sets (PYTHONUNBUFFERED=1
+# would hide a missing flush)
+BUFFERED = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+
+
 def test_the_runners_lines_reach_a_pipe_as_printed_and_survive_a_kill(pendulum_expert, tmp_path):
     """Under a pipe (a SLURM log, `tee`) stdout is block-buffered: the runner flushes its start
     line and each progress line, so they arrive while it runs and are kept after a SIGKILL."""
@@ -247,7 +253,7 @@ def test_the_runners_lines_reach_a_pipe_as_printed_and_survive_a_kill(pendulum_e
     cmd += ["--dataset", pendulum_expert, "--results_dir", str(tmp_path)]
     cmd += ["--num_updates", "1000000", "--eval_interval", "100", "--eval_episodes", "1"]
     cmd += ["--eval_workers", "1", "--batch_size", "16", "--hidden_dims", "8"]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True, env=BUFFERED)
     lines, seen = [], threading.Event()
 
     def read():
@@ -265,3 +271,61 @@ def test_the_runners_lines_reach_a_pipe_as_printed_and_survive_a_kill(pendulum_e
     assert arrived, "".join(lines)
     assert any(" transitions, env InvertedPendulum-v5" in line for line in lines)
     assert any(line.startswith("[bc] 100/1000000 updates, ") for line in lines)
+
+
+@pytest.mark.slow
+def test_the_start_line_reaches_a_pipe_before_the_first_chunk_ends(pendulum_expert, tmp_path):
+    """The runner flushes its start line: with one chunk of a million updates of batch 4096
+    (hours here), the line is in the pipe while the chunk compiles and trains, before any
+    progress line, and is kept after a SIGKILL."""
+    cmd = [sys.executable, "-m", "unifloral_kit.run", "algorithms/bc.py"]
+    cmd += ["--dataset", pendulum_expert, "--results_dir", str(tmp_path)]
+    cmd += ["--num_updates", "1000000", "--eval_interval", "1000000", "--batch_size", "4096"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True, env=BUFFERED)
+    lines, seen = [], threading.Event()
+
+    def read():
+        for line in proc.stdout:
+            lines.append(line)
+            if " transitions, env InvertedPendulum-v5" in line:
+                seen.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    arrived = seen.wait(timeout=60)  # about 5 s here
+    proc.kill()
+    proc.wait()
+    reader.join(timeout=10)
+    assert arrived, "".join(lines)
+    assert not any(" updates, " in line for line in lines)
+
+
+@pytest.mark.slow
+def test_a_divergence_line_reaches_a_pipe_before_the_final_evaluation_ends(
+    pendulum_expert, tmp_path
+):
+    """The runner flushes the line that says a policy diverged: a run whose only policy diverges
+    under --on_divergence stop goes straight on to its final evaluation (here a million episodes
+    on one worker, longer than the test waits), and the line is in the pipe while that runs,
+    not only when the process exits."""
+    cmd = [sys.executable, "-m", "unifloral_kit.run", "algorithms/bc.py"]
+    cmd += ["--dataset", pendulum_expert, "--results_dir", str(tmp_path), "--lr", "1e38"]
+    cmd += ["--on_divergence", "stop", "--num_updates", "1000000", "--eval_interval", "100"]
+    cmd += ["--eval_final_episodes", "1000000", "--eval_workers", "1", "--batch_size", "16"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True, env=BUFFERED)
+    lines, seen = [], threading.Event()
+
+    def read():
+        for line in proc.stdout:
+            lines.append(line)
+            if "[bc] update 2 diverged; --on_divergence stop" in line:
+                seen.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    arrived = seen.wait(timeout=60)  # about 10 s here
+    proc.kill()
+    proc.wait()
+    reader.join(timeout=10)
+    assert arrived, "".join(lines)
+    assert not list(tmp_path.rglob("*.npz"))  # still evaluating: no record yet

@@ -523,6 +523,28 @@ def test_ucb_pulls_the_arm_of_the_largest_mean_plus_sqrt_alpha_ln_t_plus_1_over_
         assert pulls.min() >= 1
 
 
+def test_a_tie_goes_to_the_tied_arm_with_the_largest_of_that_pulls_uniform_draws():
+    """Two arms of one deterministic reward tie whenever their pull counts are equal: the bandit
+    then pulls the arm whose uniform draw for that pull is the larger, so a seed gives the same
+    pulls. The generator is replayed in the bandit's order: the K policies, the first round's
+    order, then each pull's tie-break draws (after the first round) and its episode draw."""
+    repeats, k, max_pulls, seed = 50, 2, 12, 3
+    _, pulled, _ = curves_for([[1.0], [1.0]], k, max_pulls, repeats, seed)
+    rng = np.random.default_rng(seed)
+    arms = np.argsort(rng.random((repeats, 2)), axis=1)[:, :k]
+    rng.random((repeats, k))
+    pulls, ties = np.zeros((repeats, k)), 0
+    for t in range(max_pulls):
+        draws = rng.random((repeats, k)) if t >= k else None
+        for r in range(repeats):
+            if draws is not None and pulls[r, 0] == pulls[r, 1]:
+                ties += 1
+                assert pulled[r, t] == arms[r, np.argmax(draws[r])], (r, t)
+            pulls[r, list(arms[r]).index(pulled[r, t])] += 1
+        rng.random(repeats)
+    assert ties >= repeats  # every repeat ties after the first round
+
+
 def test_the_interval_is_the_percentile_bootstrap_of_the_mean_at_the_asked_level():
     """The (1 - c) / 2 and (1 + c) / 2 percentiles of the means of repeats resampled with
     replacement, for every pull count; the level must be in (0, 1)."""
@@ -544,7 +566,7 @@ def test_the_printed_table_and_summary_md_hold_the_csvs_numbers(tmp_path, capsys
     """What the bandit prints and writes beside its CSV: each group's line (nothing varies here:
     'none'), the warning for fewer policies than K, the table at N = 1, 5 and 10, summary.md's
     cells and separator row, the IQM note and the aggregate lines: every number the CSV's at that
-    N."""
+    N. No figure is drawn under --plots False."""
     bc = load_method("bc")
     for algorithm, base in (("td3_bc", 50), ("bc", 30)):
         for k in range(3):
@@ -557,6 +579,7 @@ def test_the_printed_table_and_summary_md_hold_the_csvs_numbers(tmp_path, capsys
     assert out.count("arguments that vary: none") == 2
     assert err.count("only 3 policies (< K=8); every bandit run uses all of them") == 2
     assert "\nAcross 1 dataset(s) (ns/a-v0); normalised score" in out
+    assert "\nplot: " not in out and not list((tmp_path / "bandit").glob("*.png"))  # --plots False
     csv = {}
     for line in csv_path.read_text().splitlines()[1:]:
         algorithm, _, _, pulls, mean, low, high, _ = line.split(",")
