@@ -262,6 +262,19 @@ def test_make_env_keeps_the_time_limit_without_the_checker_wrappers():
     assert wrappers == ["TimeLimit"]
 
 
+def test_stopping_a_server_waits_at_most_ten_seconds_for_it_to_exit():
+    """Remote.stop tells a real server to close its environments, then waits for its process at
+    most 10 s, so a server whose environment never closes cannot hold an exiting program longer
+    (multiprocessing then ends it as a daemon); this one exits at once, with code 0."""
+    from unifloral_kit.eval_envs import Remote
+
+    remote = Remote(gym.spec("InvertedPendulum-v5"), 1)
+    join, waits = remote.process.join, []
+    remote.process.join = lambda timeout=None: (waits.append(timeout), join(timeout))
+    remote.stop()
+    assert waits == [10] and remote.process.exitcode == 0
+
+
 def test_idle_environment_servers_are_closed_at_exit():
     """An async evaluation's servers go back to the idle pool when it closes; at the interpreter's
     exit every idle server is told to close its environments and is joined, so each has exited
