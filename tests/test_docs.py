@@ -106,7 +106,8 @@ def commands() -> list[Command]:
             joined = ""
             for part in filter(None, (p.strip() for p in text.split("&&"))):
                 argv = shlex.split(part)
-                nth = seen[doc, part] = seen.get((doc, part), 0) + 1
+                key = doc, shlex.join(argv)  # what its test id names
+                nth = seen[key] = seen.get(key, 0) + 1
                 out.append(Command(doc, start, argv, comment.strip(), "tested" in info, nth))
     return out
 

@@ -56,8 +56,8 @@ def test_a_shared_block_mutant_is_written_into_every_file_that_holds_the_block()
 def test_a_mutant_runs_the_tests_that_run_its_line_fastest_first_within_the_budget():
     """Fast tier first, fastest first, within --budget_s; the slow tier with --learning_tests; a
     line run at import (here an import) also runs the target's own tests (TESTS); a line edited
-    since the map was collected has its covering tests unknown, and no measured test runs the
-    target's own."""
+    since the map was collected has its covering tests unknown, and runs TESTS where no measured
+    neighbour gives it tests."""
     bc_lines = (REPO / "algorithms/bc.py").read_text().splitlines()
     body = 1 + next(i for i, line in enumerate(bc_lines) if "return State(state.actor" in line)
     imported = 1 + bc_lines.index("import jax")
@@ -111,7 +111,7 @@ def test_a_test_no_longer_in_the_suite_leaves_every_line_of_the_map():
     assert kept["tests"] == cover["tests"]  # indices stay valid
 
 
-def test_an_edit_moves_the_maps_lines_and_leaves_the_edited_ones_unknown(tmp_path):
+def test_an_edit_moves_the_maps_lines_and_leaves_the_edited_ones_unknown():
     """The map keeps a hash of every line it measured: after a line is inserted above, the lines
     below keep their tests at their new numbers; the inserted line and an edited one run their
     measured neighbours' tests, with the tests covering them unknown (never excused, never "no

@@ -241,33 +241,39 @@ def test_eval_backend_runs_the_environments_where_asked(
     assert chosen.vector_backend == expected
 
 
-# Python's own buffering of a pipe, whatever the caller's environment sets (PYTHONUNBUFFERED=1
-# would hide a missing flush)
-BUFFERED = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
-
-
-def test_the_runners_lines_reach_a_pipe_as_printed_and_survive_a_kill(pendulum_expert, tmp_path):
-    """Under a pipe (a SLURM log, `tee`) stdout is block-buffered: the runner flushes its start
-    line and each progress line, so they arrive while it runs and are kept after a SIGKILL."""
-    cmd = [sys.executable, "-m", "unifloral_kit.run", "algorithms/bc.py"]
-    cmd += ["--dataset", pendulum_expert, "--results_dir", str(tmp_path)]
-    cmd += ["--num_updates", "1000000", "--eval_interval", "100", "--eval_episodes", "1"]
-    cmd += ["--eval_workers", "1", "--batch_size", "16", "--hidden_dims", "8"]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True, env=BUFFERED)
+def runner_lines_until(args, marker, timeout_s):
+    """(whether a line holding `marker` arrived within timeout_s, the lines read) of
+    `python -m unifloral_kit.run algorithms/bc.py <args>` read through a pipe, which is then
+    killed (SIGKILL). Python buffers the pipe whatever the caller's environment sets:
+    PYTHONUNBUFFERED=1 would hide a missing flush."""
+    cmd = [sys.executable, "-m", "unifloral_kit.run", "algorithms/bc.py", *args]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True, env=env)
     lines, seen = [], threading.Event()
 
     def read():
         for line in proc.stdout:
             lines.append(line)
-            if " updates, " in line:
+            if marker in line:
                 seen.set()
 
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
-    arrived = seen.wait(timeout=120)  # a buffered line would arrive only after 4 KB of others
+    arrived = seen.wait(timeout=timeout_s)
     proc.kill()
     proc.wait()
     reader.join(timeout=10)
+    return arrived, lines
+
+
+def test_the_runners_lines_reach_a_pipe_as_printed_and_survive_a_kill(pendulum_expert, tmp_path):
+    """Under a pipe (a SLURM log, `tee`) stdout is block-buffered: the runner flushes its start
+    line and each progress line, so they arrive while it runs and are kept after a SIGKILL."""
+    args = ["--dataset", pendulum_expert, "--results_dir", str(tmp_path)]
+    args += ["--num_updates", "1000000", "--eval_interval", "100", "--eval_episodes", "1"]
+    args += ["--eval_workers", "1", "--batch_size", "16", "--hidden_dims", "8"]
+    # a buffered line would arrive only after 4 KB of others
+    arrived, lines = runner_lines_until(args, " updates, ", 120)
     assert arrived, "".join(lines)
     assert any(" transitions, env InvertedPendulum-v5" in line for line in lines)
     assert any(line.startswith("[bc] 100/1000000 updates, ") for line in lines)
@@ -278,25 +284,10 @@ def test_the_start_line_reaches_a_pipe_before_the_first_chunk_ends(pendulum_expe
     """The runner flushes its start line: with one chunk of a million updates of batch 4096
     (hours here), the line is in the pipe while the chunk compiles and trains, before any
     progress line, and is kept after a SIGKILL."""
-    cmd = [sys.executable, "-m", "unifloral_kit.run", "algorithms/bc.py"]
-    cmd += ["--dataset", pendulum_expert, "--results_dir", str(tmp_path)]
-    cmd += ["--num_updates", "1000000", "--eval_interval", "1000000", "--batch_size", "4096"]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True, env=BUFFERED)
-    lines, seen = [], threading.Event()
-
-    def read():
-        for line in proc.stdout:
-            lines.append(line)
-            if " transitions, env InvertedPendulum-v5" in line:
-                seen.set()
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
-    arrived = seen.wait(timeout=60)  # about 5 s here
-    proc.kill()
-    proc.wait()
-    reader.join(timeout=10)
-    assert arrived, "".join(lines)
+    args = ["--dataset", pendulum_expert, "--results_dir", str(tmp_path)]
+    args += ["--num_updates", "1000000", "--eval_interval", "1000000", "--batch_size", "4096"]
+    arrived, lines = runner_lines_until(args, " transitions, env InvertedPendulum-v5", 60)
+    assert arrived, "".join(lines)  # about 5 s here
     assert not any(" updates, " in line for line in lines)
 
 
@@ -308,24 +299,10 @@ def test_a_divergence_line_reaches_a_pipe_before_the_final_evaluation_ends(
     under --on_divergence stop goes straight on to its final evaluation (here a million episodes
     on one worker, longer than the test waits), and the line is in the pipe while that runs,
     not only when the process exits."""
-    cmd = [sys.executable, "-m", "unifloral_kit.run", "algorithms/bc.py"]
-    cmd += ["--dataset", pendulum_expert, "--results_dir", str(tmp_path), "--lr", "1e38"]
-    cmd += ["--on_divergence", "stop", "--num_updates", "1000000", "--eval_interval", "100"]
-    cmd += ["--eval_final_episodes", "1000000", "--eval_workers", "1", "--batch_size", "16"]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True, env=BUFFERED)
-    lines, seen = [], threading.Event()
-
-    def read():
-        for line in proc.stdout:
-            lines.append(line)
-            if "[bc] update 2 diverged; --on_divergence stop" in line:
-                seen.set()
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
-    arrived = seen.wait(timeout=60)  # about 10 s here
-    proc.kill()
-    proc.wait()
-    reader.join(timeout=10)
-    assert arrived, "".join(lines)
+    args = ["--dataset", pendulum_expert, "--results_dir", str(tmp_path), "--lr", "1e38"]
+    args += ["--on_divergence", "stop", "--num_updates", "1000000", "--eval_interval", "100"]
+    args += ["--eval_final_episodes", "1000000", "--eval_workers", "1", "--batch_size", "16"]
+    marker = "[bc] update 2 diverged; --on_divergence stop"
+    arrived, lines = runner_lines_until(args, marker, 60)
+    assert arrived, "".join(lines)  # about 10 s here
     assert not list(tmp_path.rglob("*.npz"))  # still evaluating: no record yet
